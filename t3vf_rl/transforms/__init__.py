@@ -1,0 +1,8 @@
+"""TorchRL transforms of T3VF: the gate, the delayed pairing, slots and instruction tokens."""
+
+from t3vf_rl.transforms.gate import GATE_MODES, RollingQuantileGate
+from t3vf_rl.transforms.pairing import DelayedPairing
+from t3vf_rl.transforms.slot import AdaptationSlot
+from t3vf_rl.transforms.tokenize import TokenizeInstruction
+
+__all__ = ["RollingQuantileGate", "GATE_MODES", "DelayedPairing", "AdaptationSlot", "TokenizeInstruction"]

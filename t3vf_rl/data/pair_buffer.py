@@ -1,0 +1,152 @@
+"""The predicted-attained pair set B of Eq. 4, per adaptation slot, on a TorchRL replay buffer."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from t3vf_rl import keys as K
+from t3vf_rl.transforms._utils import check_positive_int
+
+__all__ = ["PairBuffer"]
+
+
+class PairBuffer:
+    """Valid pairs grouped by adaptation slot; a slot holding B pairs releases exactly those B.
+
+    Algorithm 1 accumulates accepted pairs into B and updates once ``|B| = B``,
+    then empties B. With S slots (one per env), each slot is its own B. Pairs
+    live in a :class:`~torchrl.data.TensorDictReplayBuffer` over a
+    :class:`~torchrl.data.LazyTensorStorage` of ``num_slots * capacity`` rows;
+    slot s owns rows ``[s * capacity, (s + 1) * capacity)`` used as a FIFO ring,
+    written and read by index with the storage API (no random sampling: the
+    default sampler draws with replacement and would repeat pairs).
+
+    Guarantees: :meth:`pop_ready` returns, for every slot holding >= B pairs,
+    its B *oldest* pairs, each exactly once; leftovers stay for the next
+    update; extending past a slot's capacity raises instead of overwriting;
+    extending with zero pairs is a no-op. Bookkeeping is vectorised over slots.
+
+    Args:
+        num_slots: S, the number of adaptation slots.
+        batch_size: B, pairs per update. Defaults to 4.
+        capacity: pairs a slot may hold before it must be popped. Defaults to 64.
+        slot_key: the slot of a pair (inside the pair's inputs).
+        device: storage device.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> buf = PairBuffer(num_slots=2, batch_size=2)
+        >>> pairs = TensorDict({"x": torch.arange(3.0), ("inputs", "t3vf", "slot"): torch.tensor([1, 1, 0])}, [3])
+        >>> buf.extend(pairs)
+        >>> slots, batch = buf.pop_ready()
+        >>> slots.tolist(), batch["x"].tolist(), buf.counts.tolist()
+        ([1], [[0.0, 1.0]], [1, 0])
+    """
+
+    def __init__(
+        self,
+        num_slots: int,
+        *,
+        batch_size: int = 4,
+        capacity: int = 64,
+        slot_key: NestedKey = ("inputs",) + tuple(K.SLOT_KEY),
+        device: torch.device | str = "cpu",
+    ):
+        check_positive_int("num_slots", num_slots)
+        check_positive_int("batch_size", batch_size)
+        check_positive_int("capacity", capacity)
+        if capacity < batch_size:
+            raise ValueError(f"capacity={capacity} must be >= batch_size={batch_size}")
+        self.num_slots = num_slots
+        self.batch_size = batch_size
+        self.capacity = capacity
+        self.slot_key = slot_key
+        self.device = torch.device(device)
+        self.rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(num_slots * capacity, device=self.device), batch_size=batch_size
+        )
+        self.head = torch.zeros(num_slots, dtype=torch.long)  # oldest row of each slot's ring
+        self.counts = torch.zeros(num_slots, dtype=torch.long)  # pairs held per slot
+
+    def __len__(self) -> int:
+        return int(self.counts.sum())
+
+    @property
+    def storage(self) -> LazyTensorStorage:
+        return self.rb.storage
+
+    def extend(self, pairs: TensorDictBase) -> None:
+        """Add pairs ``[P]`` (already filtered to valid ones), routed by their slot."""
+        if pairs.batch_dims != 1:
+            pairs = pairs.reshape(-1)
+        num = pairs.shape[0]
+        if num == 0:
+            return  # an uninitialised LazyTensorStorage raises on empty writes
+        slots = pairs.get(self.slot_key, None)
+        if slots is None:
+            raise KeyError(f"PairBuffer.extend: pairs have no slot key {self.slot_key!r}")
+        slots = slots.reshape(-1).long().cpu()
+        if int(slots.min()) < 0 or int(slots.max()) >= self.num_slots:
+            raise ValueError(
+                f"PairBuffer.extend: slot values in [{int(slots.min())}, {int(slots.max())}] "
+                f"outside [0, {self.num_slots - 1}] (num_slots={self.num_slots})"
+            )
+        added = torch.bincount(slots, minlength=self.num_slots)
+        over = self.counts + added > self.capacity
+        if over.any():
+            s = int(over.nonzero()[0])
+            raise RuntimeError(
+                f"PairBuffer: slot {s} would hold {int(self.counts[s] + added[s])} pairs > "
+                f"capacity={self.capacity}; pop_ready() more often or raise capacity (nothing was written)"
+            )
+        # Rank of each pair among the new pairs of its slot, keeping arrival order (stable sort).
+        order = torch.sort(slots, stable=True).indices
+        sorted_slots = slots[order]
+        first = torch.searchsorted(sorted_slots, sorted_slots, right=False)
+        rank = torch.empty_like(slots)
+        rank[order] = torch.arange(num) - first
+        rows = slots * self.capacity + (self.head[slots] + self.counts[slots] + rank) % self.capacity
+        pairs = pairs.to(self.device)
+        if not self.storage.initialized:
+            # Materialise all rows once (the lazy storage counts written rows as its length).
+            total = self.num_slots * self.capacity
+            self.storage.set(torch.arange(total, device=self.device), pairs[:1].expand(total).clone())
+        self.storage.set(rows.to(self.device), pairs)
+        self.counts += added
+
+    def ready_slots(self) -> torch.Tensor:
+        """Slots holding at least B pairs."""
+        return (self.counts >= self.batch_size).nonzero().squeeze(-1)
+
+    def pop_ready(self) -> tuple[torch.Tensor, TensorDictBase | None]:
+        """Remove and return the B oldest pairs of every ready slot: ``(slots [R], pairs [R, B])``."""
+        slots = self.ready_slots()
+        if slots.numel() == 0:
+            return slots, None
+        offsets = torch.arange(self.batch_size)
+        rows = slots.unsqueeze(1) * self.capacity + (self.head[slots].unsqueeze(1) + offsets) % self.capacity
+        batch = self.storage.get(rows.reshape(-1).to(self.device)).clone()
+        self.head[slots] = (self.head[slots] + self.batch_size) % self.capacity
+        self.counts[slots] -= self.batch_size
+        return slots, batch.reshape(slots.numel(), self.batch_size)
+
+    def clear(self, slots: torch.Tensor | None = None) -> None:
+        """Drop the pairs of ``slots`` (all when ``None``), e.g. when their episode ended."""
+        if slots is None:
+            self.counts.zero_()
+            self.head.zero_()
+            return
+        slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1)
+        self.counts[slots] = 0
+        self.head[slots] = 0
+
+    def state_dict(self) -> dict:
+        return {"head": self.head.clone(), "counts": self.counts.clone(), "rb": self.rb.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.head.copy_(state["head"])
+        self.counts.copy_(state["counts"])
+        self.rb.load_state_dict(state["rb"])

@@ -1,0 +1,175 @@
+"""The query optimizer: Adam / AdamW / SGD over per-slot query parameters, one state per slot."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Literal
+
+import torch
+from torch import nn
+
+from t3vf_rl.transforms._utils import check_positive_int
+
+__all__ = ["SlotQueryOptimizer", "OPTIMIZERS"]
+
+OPTIMIZERS: tuple[str, ...] = ("adam", "adamw", "sgd")
+
+
+class SlotQueryOptimizer:
+    """Optimise parameters shaped ``[S, ...]`` slot by slot: updating some slots leaves the others bit-identical.
+
+    ``torch.optim`` keeps one step count per tensor, so S episodes adapted in
+    one ``[S, Q, D]`` tensor would share Adam's bias correction. Here every
+    slot has its own moments and step count, and :meth:`step` writes only the
+    rows of the slots it is given. :meth:`reset` restores the checkpoint's
+    values of those slots exactly (captured at construction) and clears their
+    optimizer state: the paper's per-episode reset.
+
+    Departure from the official code: there, AdamW runs over the whole
+    token-embedding matrix with non-query rows' gradients zeroed, so the
+    default weight decay still shrinks every row and the reset restores only
+    the queries. Here only the adapted tensors are optimised, and AdamW's
+    weight decay defaults to 0.
+
+    Args:
+        params: name -> parameter, each with leading slot dim S (``backbone.adapted_parameters()``).
+        optimizer: ``"adam"`` (default), ``"adamw"`` or ``"sgd"``.
+        lr: learning rate alpha.
+        betas: Adam(W) moment decays.
+        eps: Adam(W) epsilon.
+        weight_decay: L2 (Adam, SGD) or decoupled (AdamW) weight decay. Defaults to 0.
+        momentum: SGD momentum.
+
+    Examples:
+        >>> q = nn.Parameter(torch.zeros(3, 2))
+        >>> opt = SlotQueryOptimizer({"q": q}, optimizer="sgd", lr=0.5)
+        >>> q.grad = torch.ones(3, 2)
+        >>> opt.step(torch.tensor([1]))
+        >>> q.data.tolist()
+        [[0.0, 0.0], [-0.5, -0.5], [0.0, 0.0]]
+        >>> opt.reset(torch.tensor([1])); q.data.abs().sum().item()
+        0.0
+    """
+
+    def __init__(
+        self,
+        params: Mapping[str, nn.Parameter],
+        *,
+        optimizer: Literal["adam", "adamw", "sgd"] = "adam",
+        lr: float = 1e-2,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        weight_decay: float = 0.0,
+        momentum: float = 0.0,
+    ):
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer={optimizer!r} is not supported; expected one of {list(OPTIMIZERS)}")
+        if not params:
+            raise ValueError("params is empty: nothing to adapt")
+        if not lr > 0:
+            raise ValueError(f"lr={lr!r} must be > 0")
+        if weight_decay < 0:
+            raise ValueError(f"weight_decay={weight_decay!r} must be >= 0")
+        if not (0 <= betas[0] < 1 and 0 <= betas[1] < 1):
+            raise ValueError(f"betas={betas!r} must be in [0, 1)")
+        slots = {p.shape[0] for p in params.values()}
+        if len(slots) != 1:
+            raise ValueError(f"params disagree on the slot dimension: {sorted(slots)}")
+        self.num_slots = check_positive_int("num_slots", slots.pop())
+        self.params = dict(params)
+        self.kind = optimizer
+        self.lr = float(lr)
+        self.betas = betas
+        self.eps = eps
+        self.weight_decay = weight_decay
+        self.momentum = momentum
+        self.initial = {k: p.detach().clone() for k, p in self.params.items()}
+        self.exp_avg = {k: torch.zeros_like(p) for k, p in self.params.items()}
+        self.exp_avg_sq = {k: torch.zeros_like(p) for k, p in self.params.items()} if optimizer != "sgd" else {}
+        self.steps = torch.zeros(self.num_slots, dtype=torch.long)
+
+    def zero_grad(self) -> None:
+        for p in self.params.values():
+            p.grad = None
+
+    def _slots(self, slots: torch.Tensor | None) -> torch.Tensor:
+        if slots is None:
+            return torch.arange(self.num_slots)
+        slots = torch.as_tensor(slots)
+        if slots.dtype == torch.bool:
+            slots = slots.nonzero().squeeze(-1)
+        slots = slots.reshape(-1).long()
+        if slots.numel() and (int(slots.min()) < 0 or int(slots.max()) >= self.num_slots):
+            raise IndexError(f"slots {slots.tolist()} outside [0, {self.num_slots - 1}]")
+        if slots.unique().numel() != slots.numel():
+            raise ValueError(f"slots {slots.tolist()} has duplicates")
+        return slots
+
+    @torch.no_grad()
+    def step(self, slots: torch.Tensor | None = None) -> None:
+        """One update of the given slots (index or bool mask; all when ``None``) from ``param.grad``."""
+        slots = self._slots(slots)
+        if slots.numel() == 0:
+            return
+        self.steps[slots] += 1
+        step = self.steps[slots].to(torch.float64)
+        for name, p in self.params.items():
+            if p.grad is None:
+                continue
+            idx = slots.to(p.device)
+            grad = p.grad[idx]
+            value = p.data[idx]
+            shape = (-1,) + (1,) * (p.dim() - 1)
+            if self.kind == "sgd":
+                if self.weight_decay:
+                    grad = grad + self.weight_decay * value
+                if self.momentum:
+                    buf = self.exp_avg[name][idx] * self.momentum + grad
+                    # torch.optim.SGD starts the momentum buffer at the first gradient.
+                    first = (self.steps[slots] == 1).to(p.device).reshape(shape)
+                    buf = torch.where(first, grad, buf)
+                    self.exp_avg[name][idx] = buf
+                    grad = buf
+                p.data[idx] = value - self.lr * grad
+                continue
+            beta1, beta2 = self.betas
+            if self.kind == "adamw":
+                value = value * (1 - self.lr * self.weight_decay)
+            elif self.weight_decay:
+                grad = grad + self.weight_decay * value
+            m = self.exp_avg[name][idx].mul(beta1).add(grad, alpha=1 - beta1)
+            v = self.exp_avg_sq[name][idx].mul(beta2).addcmul(grad, grad, value=1 - beta2)
+            self.exp_avg[name][idx] = m
+            self.exp_avg_sq[name][idx] = v
+            bc1 = (1 - beta1**step).to(p.dtype).to(p.device).reshape(shape)
+            bc2 = (1 - beta2**step).to(p.dtype).to(p.device).reshape(shape)
+            denom = (v.sqrt() / bc2.sqrt()).add(self.eps)
+            p.data[idx] = value - (self.lr / bc1) * m / denom
+
+    @torch.no_grad()
+    def reset(self, slots: torch.Tensor | None = None) -> None:
+        """Restore the checkpoint's values of ``slots`` (all when ``None``) and clear their state."""
+        slots = self._slots(slots)
+        if slots.numel() == 0:
+            return
+        for name, p in self.params.items():
+            idx = slots.to(p.device)
+            p.data[idx] = self.initial[name][idx]
+            self.exp_avg[name][idx] = 0
+            if name in self.exp_avg_sq:
+                self.exp_avg_sq[name][idx] = 0
+        self.steps[slots] = 0
+
+    def state_dict(self) -> dict:
+        return {
+            "steps": self.steps.clone(),
+            "exp_avg": {k: v.clone() for k, v in self.exp_avg.items()},
+            "exp_avg_sq": {k: v.clone() for k, v in self.exp_avg_sq.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.steps.copy_(state["steps"])
+        for k, v in state["exp_avg"].items():
+            self.exp_avg[k].copy_(v)
+        for k, v in state["exp_avg_sq"].items():
+            self.exp_avg_sq[k].copy_(v)

@@ -1,0 +1,217 @@
+"""The TTT trainer: pairs in, one query update per B accepted pairs per slot (paper Eq. 4)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from t3vf_rl import keys as K
+from t3vf_rl.data.pair_buffer import PairBuffer
+from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone
+from t3vf_rl.transforms._utils import check_positive_int
+from t3vf_rl.ttt.query_optimizer import SlotQueryOptimizer
+
+__all__ = ["TTTConfig", "TTTTrainer", "UpdateResult", "RESET_POLICIES"]
+
+logger = logging.getLogger(__name__)
+
+RESET_POLICIES: tuple[str, ...] = ("episode", "never")
+
+
+@dataclass
+class TTTConfig:
+    """Hyperparameters of the test-time update (defaults: the paper's B=4)."""
+
+    batch_size: int = 4
+    """B: accepted pairs per update (per slot)."""
+    lr: float = 5e-2
+    """Learning rate of the query optimizer."""
+    optimizer: Literal["adam", "adamw", "sgd"] = "adam"
+    """Query optimizer."""
+    weight_decay: float = 0.0
+    """Weight decay (AdamW: decoupled). The official code uses AdamW's default 1e-2 on all embeddings."""
+    grad_steps: int = 1
+    """Gradient steps per update on the same B pairs (the paper: 1)."""
+    group: str = DEFAULT_GROUP
+    """Adapted parameter group (the paper: the image queries)."""
+    reset_policy: Literal["episode", "never"] = "episode"
+    """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual."""
+    capacity: int = 256
+    """Pairs a slot may hold before an update must drain it."""
+
+    def __post_init__(self) -> None:
+        check_positive_int("batch_size", self.batch_size)
+        check_positive_int("grad_steps", self.grad_steps)
+        check_positive_int("capacity", self.capacity)
+        if self.reset_policy not in RESET_POLICIES:
+            raise ValueError(
+                f"reset_policy={self.reset_policy!r} is not supported; expected one of {list(RESET_POLICIES)}"
+            )
+
+
+@dataclass
+class UpdateResult:
+    """What one call of :meth:`TTTTrainer.update` did."""
+
+    slots: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    """Slots whose q was updated."""
+    losses: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    """L_TTT of each updated slot (first gradient step)."""
+    skipped: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    """Slots whose update was skipped for a non-finite loss or gradient."""
+    seconds: float = 0.0
+    """Wall time of the update."""
+
+
+class TTTTrainer:
+    """Test-time training of a :class:`~t3vf_rl.modules.contract.VFBackbone`'s queries, slot by slot.
+
+    :meth:`observe` adds the valid pairs of a step to the :class:`PairBuffer`;
+    :meth:`update` takes, for every slot holding >= B pairs, exactly B of them
+    and minimises ``L_TTT = (1/B) sum L_img`` over that slot's queries, all slots
+    in one batched forward/backward (slots never mix, so this equals separate
+    per-slot updates). Only ``backbone.adapted_parameters(group)`` receive
+    gradients (``torch.autograd.grad`` with those inputs), everything else stays
+    bit-identical. A slot with a non-finite loss or gradient is skipped and its
+    q left untouched. :meth:`end_episodes` applies the reset policy.
+
+    Args:
+        backbone: the VF backbone (its slots must already be allocated).
+        config: :class:`TTTConfig`.
+        pair_inputs_key: inside a pair, the sub-tensordict of stored inputs.
+        pair_target_key: inside a pair, the attained image.
+        slot_key: the slot key (inside the stored inputs).
+
+    Examples:
+        >>> import sys; sys.path.insert(0, "tests")
+        >>> from mocks import TinyBackbone
+        >>> from tensordict import TensorDict
+        >>> backbone = TinyBackbone(num_slots=2)
+        >>> trainer = TTTTrainer(backbone, TTTConfig(batch_size=2))
+        >>> pairs = TinyBackbone.random_pairs(4, slots=[0, 0, 1, 0])
+        >>> trainer.observe(pairs)
+        >>> trainer.update().slots.tolist()
+        [0]
+    """
+
+    def __init__(
+        self,
+        backbone: VFBackbone,
+        config: TTTConfig | None = None,
+        *,
+        pair_inputs_key: NestedKey = "inputs",
+        pair_target_key: NestedKey = "target_image",
+        slot_key: NestedKey = K.SLOT_KEY,
+    ):
+        self.backbone = backbone
+        self.config = config or TTTConfig()
+        backbone.check_group(self.config.group)
+        self.params = backbone.adapted_parameters(self.config.group)
+        self.optimizer = SlotQueryOptimizer(
+            self.params,
+            optimizer=self.config.optimizer,
+            lr=self.config.lr,
+            weight_decay=self.config.weight_decay,
+        )
+        self.num_slots = self.optimizer.num_slots
+        self.pair_inputs_key = pair_inputs_key
+        self.pair_target_key = pair_target_key
+        inputs = (pair_inputs_key,) if isinstance(pair_inputs_key, str) else tuple(pair_inputs_key)
+        slot = (slot_key,) if isinstance(slot_key, str) else tuple(slot_key)
+        self.buffer = PairBuffer(
+            self.num_slots,
+            batch_size=self.config.batch_size,
+            capacity=self.config.capacity,
+            slot_key=inputs + slot,
+        )
+        self.num_updates = torch.zeros(self.num_slots, dtype=torch.long)
+        self.num_skipped = 0
+
+    # -- pairs -----------------------------------------------------------------------------
+    def observe(self, pairs: TensorDictBase, valid: torch.Tensor | None = None) -> int:
+        """Add the pairs flagged ``valid`` (default: the pairs' own ``"valid"`` entry); returns how many."""
+        pairs = pairs.reshape(-1)
+        if valid is None:
+            valid = pairs.get("valid", None)
+        if valid is not None:
+            pairs = pairs[valid.reshape(-1).bool()]
+        self.buffer.extend(pairs.exclude("valid", "age"))
+        return pairs.shape[0]
+
+    # -- the update --------------------------------------------------------------------------
+    def _slot_losses(self, batch: TensorDictBase, num_ready: int) -> torch.Tensor:
+        flat = batch.reshape(-1)
+        losses = self.backbone.image_loss(flat.get(self.pair_inputs_key), flat.get(self.pair_target_key))
+        if losses.shape != (flat.shape[0],):
+            raise ValueError(
+                f"{type(self.backbone).__name__}.image_loss returned shape {tuple(losses.shape)}; "
+                f"expected one loss per pair [{flat.shape[0]}]"
+            )
+        return losses.reshape(num_ready, self.config.batch_size).mean(1)
+
+    def update(self) -> UpdateResult:
+        """One optimizer step per ready slot (``grad_steps`` steps on the same B pairs)."""
+        slots, batch = self.buffer.pop_ready()
+        if batch is None:
+            return UpdateResult()
+        start = time.perf_counter()
+        names = list(self.params)
+        first_losses = None
+        skipped = torch.zeros(self.num_slots, dtype=torch.bool)
+        was_training = self.backbone.training
+        self.backbone.eval()
+        with torch.enable_grad():
+            for _ in range(self.config.grad_steps):
+                losses = self._slot_losses(batch, slots.numel())
+                finite = torch.isfinite(losses.detach())
+                if first_losses is None:
+                    first_losses = losses.detach().clone()
+                if finite.any():
+                    grads = torch.autograd.grad(
+                        losses[finite].sum(), [self.params[n] for n in names], allow_unused=True
+                    )
+                else:
+                    grads = [None] * len(names)
+                ok = finite & ~skipped[slots]
+                for name, grad in zip(names, grads, strict=True):
+                    g = torch.zeros_like(self.params[name]) if grad is None else grad
+                    # a slot is ok only if all its gradient rows are finite
+                    g_ok = torch.isfinite(g[slots].flatten(1)).all(1)
+                    ok &= g_ok.to(ok.device)
+                    self.params[name].grad = g
+                skipped[slots[~ok]] = True
+                self.optimizer.step(slots[ok])
+                self.optimizer.zero_grad()
+        self.backbone.train(was_training)
+        done = slots[~skipped[slots]]
+        self.num_updates[done] += 1
+        n_skip = int(skipped.sum())
+        if n_skip:
+            self.num_skipped += n_skip
+            logger.warning("TTT: skipped %d slot update(s) with a non-finite loss or gradient", n_skip)
+        return UpdateResult(
+            slots=done,
+            losses=first_losses[~skipped[slots]],
+            skipped=skipped.nonzero().squeeze(-1),
+            seconds=time.perf_counter() - start,
+        )
+
+    # -- episodes ----------------------------------------------------------------------------
+    def end_episodes(self, slots: torch.Tensor) -> None:
+        """Apply the reset policy to the slots whose episode ended."""
+        slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).unique()
+        if slots.numel() == 0 or self.config.reset_policy == "never":
+            return
+        self.optimizer.reset(slots)
+        self.buffer.clear(slots)
+
+    def reset(self) -> None:
+        """Restore every slot and empty the buffer."""
+        self.optimizer.reset()
+        self.buffer.clear()
