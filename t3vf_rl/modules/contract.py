@@ -40,6 +40,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import TensorSpec
 
 from t3vf_rl import keys as K
 
@@ -64,6 +65,10 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     @property
     def pair_input_keys(self) -> list[NestedKey]:
         return list(self.in_keys)
+
+    def pair_input_specs(self) -> dict[NestedKey, TensorSpec]:
+        """Unbatched specs of pair inputs the *policy* writes (e.g. a prefix cache); the env has no spec for them."""
+        return {}
 
     @property
     @abc.abstractmethod

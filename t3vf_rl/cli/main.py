@@ -1,0 +1,42 @@
+"""``t3vf-rl``: one entry point, one sub-command per job (collect, train, eval, reproduce)."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "eval": ("t3vf_rl.cli.eval", "evaluate a checkpoint: base vs T3VF on the tabletop suite (default)"),
+    "reproduce": ("t3vf_rl.cli.reproduce", "re-measure the paper's Table 1, Table 2 and efficiency"),
+    "collect": ("t3vf_rl.cli.collect", "collect scripted demonstrations to a memory-mapped dataset"),
+    "train": ("t3vf_rl.cli.train", "behaviour-clone the reference VF-VLA on a dataset"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: t3vf-rl <command> [options]   (no command: eval)", "", "commands:"]
+    lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    command = "eval"
+    if argv and not argv[0].startswith("-"):
+        command = argv.pop(0)
+    if command not in COMMANDS:
+        import difflib
+
+        close = difflib.get_close_matches(command, COMMANDS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        print(f"t3vf-rl: unknown command {command!r}{hint}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[command][0])
+    return int(module.main(argv) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

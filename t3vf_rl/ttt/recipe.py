@@ -1,0 +1,122 @@
+"""Assembling the pieces: the T3VF env transforms, the policy and the methods of the paper's tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from tensordict.nn import TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.data import TensorSpec
+from torchrl.envs import Compose, EnvBase, TransformedEnv
+
+from t3vf_rl.modules.action_variance import ActionVariance
+from t3vf_rl.modules.contract import VFBackbone
+from t3vf_rl.transforms import AdaptationSlot, DelayedPairing, RollingQuantileGate, TokenizeInstruction
+from t3vf_rl.ttt.trainer import TTTConfig
+
+__all__ = ["GateConfig", "METHODS", "Method", "make_t3vf_env", "make_policy", "method_preset"]
+
+
+@dataclass
+class GateConfig:
+    """Arguments of :class:`~t3vf_rl.transforms.RollingQuantileGate` (paper defaults)."""
+
+    mode: str = "rolling"
+    """``rolling`` (paper), ``history`` (official code), ``fixed`` or ``off``."""
+    window: int = 10
+    """|V|."""
+    rho: float | None = None
+    """Quantile (None: 0.3 for rolling, 0.7 for history)."""
+    warmup: int = 10
+    """``history``: accept-all steps at episode start."""
+    threshold: float | None = None
+    """``fixed``: tau."""
+    interpolation: str = "linear"
+
+
+@dataclass
+class Method:
+    """One row of the paper's tables: whether to adapt and how to gate."""
+
+    name: str
+    adapt: bool
+    gate: GateConfig = field(default_factory=GateConfig)
+
+
+#: The methods of Table 1 / Table 2. Every method executes the K-sample mean
+#: (same action-selection rule), so only the update differs.
+METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf", "t3vf-history")
+
+
+def method_preset(name: str, *, gate: GateConfig | None = None, fixed_threshold: float | None = None) -> Method:
+    """The :class:`Method` called ``name`` (``gate`` overrides the gate of ``t3vf``)."""
+    if name == "base":
+        return Method(name, adapt=False, gate=gate or GateConfig())
+    if name == "ttt":
+        return Method(name, adapt=True, gate=GateConfig(mode="off"))
+    if name == "ttt-fixed":
+        if fixed_threshold is None:
+            raise ValueError("method 'ttt-fixed' needs fixed_threshold (tau), e.g. chosen on validation episodes")
+        return Method(name, adapt=True, gate=GateConfig(mode="fixed", threshold=fixed_threshold))
+    if name == "t3vf":
+        return Method(name, adapt=True, gate=gate or GateConfig())
+    if name == "t3vf-history":
+        return Method(name, adapt=True, gate=GateConfig(mode="history"))
+    raise ValueError(f"method={name!r} is unknown; expected one of {list(METHODS)}")
+
+
+def make_t3vf_env(
+    base_env: EnvBase,
+    backbone: VFBackbone,
+    *,
+    num_envs: int,
+    gap: int = 4,
+    gate: GateConfig | None = None,
+    shared_slot: bool = False,
+    input_specs: dict[NestedKey, TensorSpec] | None = None,
+) -> TransformedEnv:
+    """Wrap a batched env with tokens, slots, the gate and the pairing, in that order.
+
+    The order matters: the pairing stores the slot and tokens of step t and
+    reads the gate's decision for step t from the same step's ``next``.
+
+    Examples:
+        >>> import sys; sys.path.insert(0, "tests")
+        >>> from mocks import CountingVLAEnv, TinyBackbone
+        >>> from torchrl.envs import SerialEnv
+        >>> env = make_t3vf_env(SerialEnv(2, CountingVLAEnv), TinyBackbone(num_slots=2), num_envs=2, gap=2)
+        >>> sorted(env.reset()["t3vf"].keys())
+        ['accept', 'episode_id', 'instruction_tokens', 'pair', 'slot']
+    """
+    gate = gate or GateConfig()
+    specs = {**backbone.pair_input_specs(), **(input_specs or {})}
+    slots = 1 if shared_slot else num_envs
+    if backbone.num_slots != slots:
+        backbone.set_num_slots(slots)
+    return TransformedEnv(
+        base_env,
+        Compose(
+            TokenizeInstruction(num_envs),
+            AdaptationSlot(num_envs, shared=shared_slot),
+            RollingQuantileGate(
+                num_envs,
+                mode=gate.mode,
+                window=gate.window,
+                rho=gate.rho,
+                warmup=gate.warmup,
+                threshold=gate.threshold,
+                interpolation=gate.interpolation,
+            ),
+            DelayedPairing(num_envs, gap=gap, input_keys=backbone.pair_input_keys, input_specs=specs),
+        ),
+    )
+
+
+def make_policy(backbone: VFBackbone, *, select: str = "mean") -> TensorDictSequential:
+    """The T3VF policy: the backbone's K samples, then :class:`ActionVariance` (executes the mean)."""
+    return TensorDictSequential(backbone, ActionVariance(select=select))
+
+
+def default_ttt_config(**overrides) -> TTTConfig:
+    """:class:`TTTConfig` with overrides (a convenience for CLIs)."""
+    return TTTConfig(**overrides)
