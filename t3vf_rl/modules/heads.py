@@ -1,0 +1,248 @@
+"""The two heads of a VF-VLA (paper Sec. 3.1): the image head ``I_h`` and the action head ``A_h``.
+
+* :class:`ForesightImageHead` predicts ``o_{t+n}`` from the image-query states
+  and a *low-resolution* view of ``o_t`` (no high-resolution skip, so it cannot
+  copy the current frame: the detail has to come through the queries).
+* :class:`FlowMatchingActionHead` is a conditional flow-matching model over an
+  action chunk; K samples are integrated in one batched call.
+
+Departures from Mantis (documented in ``docs/modules.md``): the image loss is a
+pixel MSE (optionally weighted toward changing pixels) instead of a flow-matching
+loss on VAE latents, which makes it deterministic per pair; the action head is
+rectified flow with a few Euler steps instead of a 10-step DDIM diffusion head.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["ForesightImageHead", "FlowMatchingActionHead", "low_res_context"]
+
+
+def low_res_context(image: torch.Tensor, size: int) -> torch.Tensor:
+    """Average-pool a float image ``[B, 3, H, W]`` in [0, 1] down to ``[B, 3, size, size]``."""
+    if image.shape[-1] % size or image.shape[-2] % size:
+        raise ValueError(
+            f"image size {tuple(image.shape[-2:])} is not a multiple of context size {size}"
+        )
+    return F.adaptive_avg_pool2d(image, size)
+
+
+class ForesightImageHead(nn.Module):
+    """Predicts the frame ``n`` steps ahead from query states and a low-res context.
+
+    A grid of ``context_size**2`` learned position tokens cross-attends to the
+    query states; the result is a ``context_size x context_size`` feature map,
+    fused with the average-pooled current frame by a 3x3 conv, upsampled by
+    ``len(channels) - 1`` nearest + 3x3-conv stages, and turned into pixels by
+    a linear depth-to-space (pixel shuffle) layer: full-resolution convolutions
+    dominate the CPU cost, so none are used. The output is a residual on the
+    bilinearly upsampled context, so the head predicts the *change* and the
+    detail, never a copy of the high-resolution ``o_t``.
+
+    Args:
+        dim: width of the query states.
+        image_size: output resolution (square).
+        context_size: resolution of the current-frame context (and of the latent grid).
+        channels: channels at the grid resolution, then after each x2 upsampling stage.
+        num_heads: heads of the cross-attention.
+
+    Examples:
+        >>> head = ForesightImageHead(dim=32, image_size=32, context_size=8, channels=(16, 8))
+        >>> head(torch.randn(2, 4, 32), torch.rand(2, 3, 8, 8)).shape
+        torch.Size([2, 3, 32, 32])
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        image_size: int = 64,
+        context_size: int = 8,
+        channels: Sequence[int] = (64, 32),
+        num_heads: int = 4,
+    ):
+        super().__init__()
+        last = context_size * 2 ** (len(channels) - 1)
+        if not channels or image_size % last:
+            raise ValueError(
+                f"image_size={image_size} must be a multiple of context_size * 2**(len(channels) - 1) = {last} "
+                f"(context_size={context_size}, channels={tuple(channels)})"
+            )
+        self.image_size = image_size
+        self.context_size = context_size
+        self.shuffle = image_size // last
+        heads = num_heads if dim % num_heads == 0 else 1
+        self.pos = nn.Parameter(torch.randn(context_size * context_size, dim) * 0.02)
+        self.norm_mem = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, channels[0])
+        )
+        self.fuse = nn.Conv2d(channels[0] + 3, channels[0], 3, padding=1)
+        self.stages = nn.Sequential(
+            *[
+                nn.Sequential(
+                    nn.Upsample(scale_factor=2, mode="nearest"),
+                    nn.Conv2d(c_in, c_out, 3, padding=1),
+                    nn.GELU(),
+                )
+                for c_in, c_out in zip(channels[:-1], channels[1:], strict=True)
+            ]
+        )
+        self.out = nn.Conv2d(channels[-1], 3 * self.shuffle**2, 1)
+        # Start as "no change": the first prediction is the blurred current frame.
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, states: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """``states [B, Q, D]``, ``context [B, 3, g, g]`` in [0, 1] -> predicted image ``[B, 3, H, W]``."""
+        b = states.shape[0]
+        g = self.context_size
+        mem = self.norm_mem(states)
+        grid, _ = self.attn(self.pos.expand(b, -1, -1), mem, mem, need_weights=False)
+        grid = self.mlp(grid + self.pos)  # [B, g*g, C0]
+        feat = grid.transpose(1, 2).reshape(b, -1, g, g)
+        feat = F.gelu(self.fuse(torch.cat([feat, context * 2 - 1], dim=1)))
+        delta = F.pixel_shuffle(self.out(self.stages(feat)), self.shuffle)
+        base = F.interpolate(context, size=self.image_size, mode="bilinear", align_corners=False)
+        return base + delta
+
+
+def _time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / half)
+    ang = t[..., None] * freqs * 2 * math.pi
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(width), nn.Linear(width, width), nn.GELU(), nn.Linear(width, width)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(x)
+
+
+class FlowMatchingActionHead(nn.Module):
+    """Conditional rectified flow over an action chunk ``[chunk, action_dim]``.
+
+    Training (``loss``): ``x_t = (1 - t) x_0 + t a`` with ``x_0 ~ N(0, I)``,
+    ``t ~ U(0, 1)``; the network regresses the velocity ``a - x_0``. Sampling
+    (``sample``): Euler integration from ``x_0`` to ``t = 1`` in ``num_steps``
+    steps. K samples share one conditioning vector and are integrated in one
+    batched call; ``noise=None`` with ``deterministic=True`` starts every sample
+    at ``x_0 = 0`` so all K collapse to the same action.
+
+    Args:
+        cond_tokens: number of conditioning tokens (the action queries).
+        dim: width of the conditioning tokens.
+        chunk_size: actions per chunk.
+        action_dim: action dimension.
+        hidden: width of the velocity network.
+        depth: residual blocks of the velocity network.
+        num_steps: Euler steps at sampling time.
+        repeats: (x_0, t) draws per training example (cheap variance reduction).
+
+    Examples:
+        >>> head = FlowMatchingActionHead(cond_tokens=2, dim=16, chunk_size=4, action_dim=4, hidden=32)
+        >>> cond = torch.randn(3, 2, 16)
+        >>> head.sample(cond, num_samples=5).shape
+        torch.Size([3, 5, 4, 4])
+        >>> head.loss(cond, torch.rand(3, 4, 4) * 2 - 1).shape
+        torch.Size([3])
+    """
+
+    def __init__(
+        self,
+        cond_tokens: int,
+        dim: int,
+        chunk_size: int = 4,
+        action_dim: int = 4,
+        hidden: int = 256,
+        depth: int = 3,
+        num_steps: int = 10,
+        repeats: int = 4,
+    ):
+        super().__init__()
+        if num_steps < 1 or repeats < 1:
+            raise ValueError(f"num_steps={num_steps} and repeats={repeats} must be >= 1")
+        self.chunk_size = chunk_size
+        self.action_dim = action_dim
+        self.num_steps = num_steps
+        self.repeats = repeats
+        self.time_dim = 64
+        flat = chunk_size * action_dim
+        self.cond = nn.Sequential(
+            nn.LayerNorm(cond_tokens * dim), nn.Linear(cond_tokens * dim, hidden)
+        )
+        self.inp = nn.Linear(flat, hidden)
+        self.time = nn.Sequential(
+            nn.Linear(self.time_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden)
+        )
+        self.blocks = nn.Sequential(*[_ResBlock(hidden) for _ in range(depth)])
+        self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, flat))
+
+    def _embed_cond(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.cond(cond.flatten(-2))
+
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Velocity at flat actions ``x [..., chunk*A]``, times ``t [...]``, embedded condition ``c [..., hidden]``."""
+        h = self.inp(x) + self.time(_time_embedding(t, self.time_dim)) + c
+        return self.out(self.blocks(h))
+
+    def loss(
+        self, cond: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-example flow-matching loss ``[B]``.
+
+        Args:
+            cond: action-query states ``[B, Qa, D]``.
+            actions: target chunk ``[B, chunk, A]`` in [-1, 1].
+            mask: optional validity of each chunk step ``[B, chunk]`` (e.g. past the episode end).
+        """
+        b = actions.shape[0]
+        c = self._embed_cond(cond).unsqueeze(1).expand(-1, self.repeats, -1)
+        x1 = actions.reshape(b, 1, -1).expand(-1, self.repeats, -1)
+        x0 = torch.randn_like(x1)
+        t = torch.rand(b, self.repeats, device=actions.device, dtype=actions.dtype)
+        xt = (1 - t[..., None]) * x0 + t[..., None] * x1
+        err = (self.velocity(xt, t, c) - (x1 - x0)).pow(2)
+        err = err.reshape(b, self.repeats, self.chunk_size, self.action_dim).mean(dim=(1, 3))
+        if mask is None:
+            return err.mean(-1)
+        m = mask.to(err.dtype)
+        return (err * m).sum(-1) / m.sum(-1).clamp_min(1.0)
+
+    def sample(
+        self,
+        cond: torch.Tensor,
+        num_samples: int,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``num_samples`` action chunks per conditioning, ``[B, K, chunk, A]`` clipped to [-1, 1]."""
+        b = cond.shape[0]
+        flat = self.chunk_size * self.action_dim
+        c = self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
+        if noise is not None:
+            x = noise.reshape(b, num_samples, flat).to(cond)
+        elif deterministic:
+            x = cond.new_zeros(b, num_samples, flat)
+        else:
+            x = torch.randn(
+                b, num_samples, flat, generator=generator, device=cond.device, dtype=cond.dtype
+            )
+        dt = 1.0 / self.num_steps
+        for i in range(self.num_steps):
+            t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast
+            x = x + dt * self.velocity(x, t, c)
+        return x.clamp(-1, 1).reshape(b, num_samples, self.chunk_size, self.action_dim)

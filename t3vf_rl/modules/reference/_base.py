@@ -1,0 +1,679 @@
+"""Shared machinery of the Mantis-shaped backbones: inputs, masks, prefix cache, heads, losses.
+
+A backbone here is a sequence model over::
+
+    [ instruction | state | gap | image tokens ]  [ image queries | action queries ]
+    `------------------ prefix ----------------'  `----------- queries -----------'
+
+The prefix never attends to the queries, so its per-layer keys/values are a
+function of the inputs only: the act-time forward runs the prefix once, keeps
+its K/V (detached) and runs the queries against them. The TTT update does the
+same from the stored K/V (``cache_prefix=True``) or recomputes the prefix from
+the raw inputs (``cache_prefix=False``); both run the very same query-stage
+code, so they agree to float rounding.
+
+Masks (True = may attend):
+
+* prefix rows: the prefix only (bidirectional or causal, per backbone);
+  instruction/state/gap never read the image tokens, so under the foresight
+  bottleneck no image information reaches the action queries through them;
+* image-query rows: the whole prefix and earlier queries (causal);
+* action-query rows: the prefix and all image queries, but **not** the image
+  tokens when ``foresight_bottleneck`` is on: the action pathway goes through
+  what test-time training adapts.
+
+Subclasses provide the instruction embedding and the trunk (`_embed_instruction`,
+`_trunk`, `_kv_shape`).
+"""
+
+from __future__ import annotations
+
+import abc
+import contextlib
+import dataclasses
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, interaction_type
+from tensordict.utils import NestedKey
+from torch import nn
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone, check_input_keys, default_in_keys
+from t3vf_rl.modules.heads import FlowMatchingActionHead, ForesightImageHead, low_res_context
+from t3vf_rl.modules.queries import SlotQueries
+from t3vf_rl.modules.reference._layers import ImageTokenizer, SlotAffine, StateEncoder
+
+__all__ = [
+    "ForesightVLAConfig",
+    "ForesightVLABase",
+    "FUTURE_IMAGE_KEY",
+    "CHUNK_MASK_KEY",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Behaviour-cloning target: the demonstration frame o_{t+n} (uint8 ``[B, 3, H, W]``).
+FUTURE_IMAGE_KEY: NestedKey = (K.T3VF_KEY, "future_image")
+#: Optional validity of each step of the target chunk (``[B, chunk]`` bool), e.g. past an episode's end.
+CHUNK_MASK_KEY: NestedKey = (K.T3VF_KEY, "chunk_mask")
+
+# Token groups (for the attention masks).
+INSTR, STATE, GAP, IMG, IQ, AQ = range(6)
+_PREFIX_GROUPS = (INSTR, STATE, GAP, IMG)
+
+
+@dataclass
+class ForesightVLAConfig:
+    """Fields shared by the Mantis-shaped backbones.
+
+    Attributes:
+        image_size: side of the square uint8 input image.
+        state_dim: proprioceptive state size (gripper xyz + opening).
+        action_dim: action size.
+        chunk_size: actions per predicted chunk.
+        foresight_gap: n, the frames between o_t and the predicted o_{t+n} (metadata for data/pairing).
+        max_instruction_length: L, byte tokens per instruction.
+        dim: token width D.
+        num_image_queries: image queries (adapted by TTT), placed before the action queries.
+        num_action_queries: action queries (condition the action head).
+        num_slots: adaptation slots S (1 for training; :meth:`set_num_slots` at test time).
+        num_samples: K, action samples per forward.
+        foresight_bottleneck: action queries cannot read the raw image tokens.
+        cache_prefix: write the detached prefix K/V at act time and use it in :meth:`image_loss`.
+        write_foresight: also write the predicted o_{t+n} (float in [0, 1]) at ``FORESIGHT_KEY``.
+        default_interaction: sampling when no interaction type is set: "random" (default, so the
+            gate sees real variance outside a collector) or "deterministic".
+        query_init_std: initial scale of the query tokens.
+        encoder_channels: channels of the space-to-depth projection and the two 3x3 convs.
+        patch_size: patch size on the ``image_size / 4`` feature map.
+        num_keypoints: spatial soft-argmax keypoints (0 disables the keypoint tokens).
+        keypoints_per_token: keypoints embedded into one token.
+        context_size: resolution of the current-frame context given to the image head.
+        decoder_channels: image-head channels at the context grid, then after each x2 stage.
+        change_weight: alpha of the change-weighted image loss ``w = 1 + alpha * |o_{t+n} - o_t| / mean``
+            (0 = plain MSE; > 0 adds the raw image to :attr:`pair_input_keys`).
+        action_hidden: width of the flow-matching velocity network.
+        action_depth: residual blocks of the velocity network.
+        flow_steps: Euler steps when sampling actions.
+        flow_repeats: (noise, time) draws per example in the flow-matching loss.
+        image_loss_weight: weight of L_img in :meth:`training_loss`.
+        action_loss_weight: lambda, weight of L_act in :meth:`training_loss`.
+    """
+
+    image_size: int = 64
+    state_dim: int = 4
+    action_dim: int = 4
+    chunk_size: int = 4
+    foresight_gap: int = 4
+    max_instruction_length: int = 64
+    dim: int = 128
+    num_image_queries: int = 8
+    num_action_queries: int = 4
+    num_slots: int = 1
+    num_samples: int = 5
+    foresight_bottleneck: bool = True
+    cache_prefix: bool = True
+    write_foresight: bool = False
+    default_interaction: str = "random"
+    query_init_std: float = 0.5
+    encoder_channels: tuple[int, int, int] = (64, 64, 64)
+    patch_size: int = 4
+    num_keypoints: int = 16
+    keypoints_per_token: int = 4
+    context_size: int = 8
+    decoder_channels: tuple[int, ...] = (64, 32)
+    change_weight: float = 0.0
+    action_hidden: int = 256
+    action_depth: int = 3
+    flow_steps: int = 10
+    flow_repeats: int = 4
+    image_loss_weight: float = 1.0
+    action_loss_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("encoder_channels", "decoder_channels"):
+            setattr(self, name, tuple(getattr(self, name)))
+        if self.default_interaction not in ("random", "deterministic"):
+            raise ValueError(
+                f"default_interaction={self.default_interaction!r}; expected 'random' or 'deterministic'"
+            )
+        for name in (
+            "num_samples",
+            "num_slots",
+            "num_image_queries",
+            "num_action_queries",
+            "chunk_size",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ForesightVLAConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(
+                f"{cls.__name__}: unknown config fields {unknown}; expected a subset of {sorted(names)}"
+            )
+        return cls(**data)
+
+
+class Prefix(NamedTuple):
+    """What the query stage needs from the prefix: per-layer K/V, key validity and the head's context."""
+
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
+    valid: torch.Tensor | None  # [B, Tp] bool, None = all valid
+    context: torch.Tensor  # [B, 3, g, g] in [0, 1]
+
+
+class ForesightVLABase(VFBackbone):
+    """Common implementation of the VF backbone contract (see module docstring)."""
+
+    config_class: ClassVar[type[ForesightVLAConfig]] = ForesightVLAConfig
+
+    def __init__(self, config: ForesightVLAConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.in_keys = default_in_keys()
+        self.out_keys = [K.ACTION_SAMPLES_KEY]
+        if c.cache_prefix:
+            self.out_keys.append(K.PREFIX_CACHE_KEY)
+        if c.write_foresight:
+            self.out_keys.append(K.FORESIGHT_KEY)
+        self.image_tokens = ImageTokenizer(
+            c.dim,
+            c.image_size,
+            c.encoder_channels,
+            c.patch_size,
+            c.num_keypoints,
+            c.keypoints_per_token,
+        )
+        self.state_encoder = StateEncoder(c.state_dim, c.dim)
+        self.gap_token = nn.Parameter(torch.randn(1, 1, c.dim) * 0.02)
+        self.image_queries = SlotQueries(c.num_image_queries, c.dim, c.num_slots, c.query_init_std)
+        self.action_queries = SlotQueries(
+            c.num_action_queries, c.dim, c.num_slots, c.query_init_std
+        )
+        self.query_norm = SlotAffine(c.dim, c.num_slots)
+        self.image_head = ForesightImageHead(
+            c.dim, c.image_size, c.context_size, c.decoder_channels
+        )
+        self.action_head = FlowMatchingActionHead(
+            c.num_action_queries,
+            c.dim,
+            c.chunk_size,
+            c.action_dim,
+            c.action_hidden,
+            c.action_depth,
+            c.flow_steps,
+            c.flow_repeats,
+        )
+        #: Optional generator for the action noise (None = torch's global RNG).
+        self.generator: torch.Generator | None = None
+
+    # ------------------------------------------------------------------ subclass hooks
+    @abc.abstractmethod
+    def _embed_instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Byte tokens ``[B, L]`` -> (instruction embeddings ``[B, Ti, D]``, validity ``[B, Ti]`` or None)."""
+
+    @abc.abstractmethod
+    def _trunk(
+        self,
+        x: torch.Tensor,
+        past: list[tuple[torch.Tensor, torch.Tensor]] | None,
+        mask: torch.Tensor,
+        offset: int,
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Run ``x [B, T, D]`` at positions ``offset..offset+T`` after ``past`` K/V under ``mask``
+        (bool ``[B|1, 1, T, Tpast + T]``); return (final-normed states, this chunk's per-layer K/V)."""
+
+    @abc.abstractmethod
+    def _kv_shape(self) -> tuple[int, int, int]:
+        """(num_layers, kv_heads, head_dim) of the trunk."""
+
+    @property
+    @abc.abstractmethod
+    def num_instruction_tokens(self) -> int:
+        """Ti, instruction positions in the prefix."""
+
+    bidirectional_prefix: bool = False
+
+    def _finish_init(self) -> None:
+        """Build the static attention pattern (call at the end of the subclass ``__init__``)."""
+        c = self.config
+        groups = (
+            [INSTR] * self.num_instruction_tokens
+            + [STATE, GAP]
+            + [IMG] * self.image_tokens.num_tokens
+            + [IQ] * c.num_image_queries
+            + [AQ] * c.num_action_queries
+        )
+        g = torch.tensor(groups)
+        n = len(groups)
+        i = torch.arange(n)
+        causal = i[None, :] <= i[:, None]
+        gi, gj = g[:, None], g[None, :]
+        pi = gi <= IMG
+        pj = gj <= IMG
+        if self.bidirectional_prefix:
+            pp = ~((gi != IMG) & (gj == IMG))
+        else:
+            pp = causal
+        allowed = torch.where(pi & pj, pp, torch.zeros_like(causal))
+        qp = torch.ones_like(causal)
+        if c.foresight_bottleneck:
+            qp = ~((gi == AQ) & (gj == IMG))
+        allowed = torch.where(~pi & pj, qp, allowed)
+        allowed = torch.where(~pi & ~pj, causal, allowed)
+        self.register_buffer("_allowed", allowed, persistent=False)
+        self.prefix_length = self.num_instruction_tokens + 2 + self.image_tokens.num_tokens
+
+    # ------------------------------------------------------------------ contract
+    @property
+    def num_slots(self) -> int:
+        return self.image_queries.num_slots
+
+    @property
+    def num_samples(self) -> int:
+        return self.config.num_samples
+
+    @num_samples.setter
+    def num_samples(self, value: int) -> None:
+        if value < 1:
+            raise ValueError(f"num_samples={value} must be >= 1")
+        self.config.num_samples = int(value)
+
+    @property
+    def adaptable_groups(self) -> Sequence[str]:
+        return ("image_queries", "action_queries", "query_norm")
+
+    def adapted_parameters(self, group: str = DEFAULT_GROUP) -> dict[str, nn.Parameter]:
+        """Parameters of ``group`` by their full names, each ``[num_slots, ...]``.
+
+        ``"image_queries"`` (default, as the paper), ``"action_queries"`` (the image
+        loss gives them zero gradient: they come after the image queries in causal
+        order; kept for ablations) and ``"query_norm"`` (per-slot affine on the
+        query states).
+        """
+        self.check_group(group)
+        module = getattr(self, group)
+        return {f"{group}.{name}": p for name, p in module.named_parameters()}
+
+    def set_num_slots(self, num_slots: int) -> None:
+        """Re-allocate ``num_slots`` slots from slot 0; rebuild optimizers afterwards (new Parameters)."""
+        for group in self.adaptable_groups:
+            getattr(self, group).set_num_slots(num_slots)
+        self.config.num_slots = int(num_slots)
+
+    @property
+    def pair_input_keys(self) -> list[NestedKey]:
+        """Keys of step t the pairing stores for :meth:`image_loss`.
+
+        With ``cache_prefix`` the detached prefix cache (which holds the K/V, the
+        key validity and the low-res context) and the slot; otherwise the raw
+        inputs. The raw image is added when ``change_weight > 0`` (the weights
+        need the full-resolution o_t; the head still sees only the context).
+        """
+        if self.config.cache_prefix:
+            keys = [K.PREFIX_CACHE_KEY, K.SLOT_KEY]
+            if self.config.change_weight > 0:
+                keys.insert(0, K.IMAGE_KEY)
+            return keys
+        return list(self.in_keys)
+
+    @property
+    def cache_size(self) -> int:
+        """Length of the flat prefix cache written at ``PREFIX_CACHE_KEY``."""
+        layers, heads, hd = self._kv_shape()
+        g = self.config.context_size
+        return 2 * layers * heads * self.prefix_length * hd + self.prefix_length + 3 * g * g
+
+    # ------------------------------------------------------------------ inputs
+    def _get(self, td: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
+        check_input_keys(td, [key], who)
+        return td.get(key)
+
+    def _read_inputs(
+        self, td: TensorDictBase, who: str, need_raw: bool = True, need_slot: bool = True
+    ) -> tuple[dict[str, torch.Tensor], torch.Size]:
+        """Validate and flatten the inputs to a batch ``[B]``; return them and the leading shape."""
+        c = self.config
+        out: dict[str, torch.Tensor] = {}
+        lead: torch.Size | None = None
+        src: NestedKey | None = None
+
+        def lead_of(key: NestedKey, t: torch.Tensor, trailing: int) -> None:
+            nonlocal lead, src
+            shape = t.shape[: t.ndim - trailing]
+            if lead is None:
+                lead, src = shape, key
+            elif shape != lead:
+                raise ValueError(
+                    f"{who}: key {key!r} has batch shape {tuple(shape)} but {src!r} has {tuple(lead)}"
+                )
+
+        if need_raw:
+            img = self._get(td, K.IMAGE_KEY, who)
+            if img.ndim < 3 or tuple(img.shape[-3:]) != (3, c.image_size, c.image_size):
+                raise ValueError(
+                    f"{who}: key {K.IMAGE_KEY!r} must be [*B, 3, {c.image_size}, {c.image_size}], got {tuple(img.shape)}"
+                )
+            if img.dtype != torch.uint8 and not img.is_floating_point():
+                raise TypeError(
+                    f"{who}: key {K.IMAGE_KEY!r} must be uint8 or float in [0, 1], got {img.dtype}"
+                )
+            lead_of(K.IMAGE_KEY, img, 3)
+            state = self._get(td, K.STATE_KEY, who)
+            if state.ndim < 1 or state.shape[-1] != c.state_dim or not state.is_floating_point():
+                raise ValueError(
+                    f"{who}: key {K.STATE_KEY!r} must be float [*B, {c.state_dim}], got {state.dtype} {tuple(state.shape)}"
+                )
+            lead_of(K.STATE_KEY, state, 1)
+            tok = self._get(td, K.INSTRUCTION_TOKENS_KEY, who)
+            if tok.ndim < 1 or tok.is_floating_point() or tok.dtype == torch.bool:
+                raise TypeError(
+                    f"{who}: key {K.INSTRUCTION_TOKENS_KEY!r} must be int64 [*B, L], got {tok.dtype} {tuple(tok.shape)}"
+                )
+            if not 1 <= tok.shape[-1] <= c.max_instruction_length:
+                raise ValueError(
+                    f"{who}: key {K.INSTRUCTION_TOKENS_KEY!r} has length {tok.shape[-1]}; expected 1..{c.max_instruction_length}"
+                )
+            lead_of(K.INSTRUCTION_TOKENS_KEY, tok, 1)
+            out["image"] = img.reshape(-1, *img.shape[-3:])
+            out["state"] = state.reshape(-1, c.state_dim).float()
+            out["tokens"] = tok.reshape(-1, tok.shape[-1]).long()
+        else:
+            cache = self._get(td, K.PREFIX_CACHE_KEY, who)
+            if (
+                cache.ndim < 1
+                or cache.shape[-1] != self.cache_size
+                or not cache.is_floating_point()
+            ):
+                raise ValueError(
+                    f"{who}: key {K.PREFIX_CACHE_KEY!r} must be float [*B, {self.cache_size}], got "
+                    f"{cache.dtype} {tuple(cache.shape)} (was it written by this model and config?)"
+                )
+            lead_of(K.PREFIX_CACHE_KEY, cache, 1)
+            out["cache"] = cache.reshape(-1, cache.shape[-1])
+        if need_slot:
+            slot = self._get(td, K.SLOT_KEY, who)
+            if slot.is_floating_point() or slot.dtype == torch.bool:
+                raise TypeError(f"{who}: key {K.SLOT_KEY!r} must be int64 [*B], got {slot.dtype}")
+            lead_of(K.SLOT_KEY, slot, 0)
+            out["slot"] = slot.reshape(-1).long()
+        assert lead is not None
+        return out, lead
+
+    # ------------------------------------------------------------------ model
+    def _prefix(self, image: torch.Tensor, state: torch.Tensor, tokens: torch.Tensor) -> Prefix:
+        b = image.shape[0]
+        inst, inst_valid = self._embed_instruction(tokens)
+        x = torch.cat(
+            [
+                inst,
+                self.state_encoder(state),
+                self.gap_token.expand(b, -1, -1),
+                self.image_tokens(image),
+            ],
+            dim=1,
+        )
+        tp = self.prefix_length
+        valid = None
+        mask = self._allowed[:tp, :tp][None, None]
+        if inst_valid is not None:
+            valid = torch.cat([inst_valid, inst_valid.new_ones(b, tp - inst_valid.shape[1])], dim=1)
+            mask = self._with_valid(mask, valid)
+        _, kv = self._trunk(x, None, mask, 0)
+        img = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        return Prefix(kv, valid, low_res_context(img, self.config.context_size))
+
+    @staticmethod
+    def _with_valid(mask: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Mask out invalid prefix keys but keep the diagonal (a fully masked row would give NaNs)."""
+        eye = torch.eye(mask.shape[-1], dtype=torch.bool, device=mask.device)
+        return (mask & valid[:, None, None, :]) | eye
+
+    def _query_states(
+        self, prefix: Prefix, slot: torch.Tensor, with_actions: bool = True
+    ) -> torch.Tensor:
+        """Final (per-slot normed) states of the image queries [and the action queries]."""
+        q = self.image_queries(slot)
+        if with_actions:
+            q = torch.cat([q, self.action_queries(slot)], dim=1)
+        tp = self.prefix_length
+        nq = q.shape[1]
+        mask = self._allowed[tp : tp + nq, : tp + nq][None, None]
+        if prefix.valid is not None:
+            valid = torch.cat([prefix.valid, prefix.valid.new_ones(q.shape[0], nq)], dim=1)
+            mask = mask & valid[:, None, None, :]
+        h, _ = self._trunk(q, prefix.kv, mask, tp)
+        return self.query_norm(h, slot)
+
+    def _pack(self, prefix: Prefix) -> torch.Tensor:
+        b = prefix.context.shape[0]
+        parts = [t.reshape(b, -1) for kv in prefix.kv for t in kv]
+        valid = (
+            prefix.valid
+            if prefix.valid is not None
+            else prefix.context.new_ones(b, self.prefix_length)
+        )
+        parts += [valid.to(prefix.context.dtype), prefix.context.reshape(b, -1)]
+        return torch.cat(parts, dim=1).detach()
+
+    def _unpack(self, flat: torch.Tensor) -> Prefix:
+        layers, heads, hd = self._kv_shape()
+        b, tp, g = flat.shape[0], self.prefix_length, self.config.context_size
+        n_kv = heads * tp * hd
+        sizes = [n_kv] * (2 * layers) + [tp, 3 * g * g]
+        parts = flat.split(sizes, dim=1)
+        kv = [
+            (parts[2 * i].reshape(b, heads, tp, hd), parts[2 * i + 1].reshape(b, heads, tp, hd))
+            for i in range(layers)
+        ]
+        return Prefix(kv, parts[-2] > 0.5, parts[-1].reshape(b, 3, g, g))
+
+    def _deterministic(self) -> bool:
+        it = interaction_type()
+        if it is None:
+            return self.config.default_interaction == "deterministic"
+        return it != InteractionType.RANDOM
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write K action samples (and the prefix cache / foresight when configured)."""
+        who = f"{type(self).__name__}.forward"
+        inp, lead = self._read_inputs(tensordict, who)
+        c = self.config
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        states = self._query_states(prefix, inp["slot"])
+        qi = c.num_image_queries
+        samples = self.action_head.sample(
+            states[:, qi:],
+            c.num_samples,
+            deterministic=self._deterministic(),
+            generator=self.generator,
+        )
+        tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, *samples.shape[1:]))
+        if c.cache_prefix:
+            flat = self._pack(prefix)
+            tensordict.set(K.PREFIX_CACHE_KEY, flat.reshape(*lead, flat.shape[-1]))
+        if c.write_foresight:
+            pred = self.image_head(states[:, :qi], prefix.context).clamp(0, 1)
+            tensordict.set(K.FORESIGHT_KEY, pred.reshape(*lead, *pred.shape[1:]))
+        return tensordict
+
+    @torch.no_grad()
+    def predict_foresight(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The predicted o_{t+n}, float ``[*B, 3, H, W]`` in [0, 1] (for visualisation)."""
+        inp, lead = self._read_inputs(tensordict, f"{type(self).__name__}.predict_foresight")
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        states = self._query_states(prefix, inp["slot"], with_actions=False)
+        pred = self.image_head(states, prefix.context).clamp(0, 1)
+        return pred.reshape(*lead, *pred.shape[1:])
+
+    # ------------------------------------------------------------------ losses
+    def _pixel_loss(
+        self, pred: torch.Tensor, target: torch.Tensor, current: torch.Tensor | None
+    ) -> torch.Tensor:
+        tgt = target.float() / 255.0 if target.dtype == torch.uint8 else target.float()
+        err = (pred - tgt).pow(2)
+        alpha = self.config.change_weight
+        if alpha > 0 and current is not None:
+            cur = current.float() / 255.0 if current.dtype == torch.uint8 else current.float()
+            d = (tgt - cur).abs().mean(1, keepdim=True)
+            w = 1 + alpha * d / (d.mean(dim=(2, 3), keepdim=True) + 1e-3)
+            err = err * w
+        return err.flatten(1).mean(1)
+
+    @contextlib.contextmanager
+    def _grad_only(self, group: str | None) -> Iterator[None]:
+        """Treat every parameter outside ``group`` as a constant (restored on exit)."""
+        if group is None:
+            yield
+            return
+        keep = {id(p) for p in self.adapted_parameters(group).values()}
+        frozen = [p for p in self.parameters() if p.requires_grad and id(p) not in keep]
+        for p in frozen:
+            p.requires_grad_(False)
+        try:
+            yield
+        finally:
+            for p in frozen:
+                p.requires_grad_(True)
+
+    def image_loss(
+        self,
+        inputs: TensorDictBase,
+        target_image: torch.Tensor,
+        group: str | None = DEFAULT_GROUP,
+        use_cache: bool | None = None,
+    ) -> torch.Tensor:
+        """Per-pair foresight loss ``[P]`` (the training L_img) of stored step-t inputs against o_{t+n}.
+
+        Only the query stage (image queries) and the image head run when the
+        inputs hold a prefix cache; otherwise the prefix is recomputed from the
+        raw inputs. Both give the same value and gradient.
+
+        Args:
+            inputs: tensordict ``[P]`` with :attr:`pair_input_keys` (or the raw ``in_keys``).
+            target_image: attained o_{t+n}, uint8 ``[P, 3, H, W]``.
+            group: gradient reaches only this parameter group (the others are used
+                as constants, which also skips their weight-gradient work);
+                ``None`` lets it reach every parameter.
+            use_cache: force (True) or forbid (False) the cached path; ``None`` uses the
+                cache when ``cache_prefix`` is on and the key is present.
+        """
+        who = f"{type(self).__name__}.image_loss"
+        if group is not None:
+            self.check_group(group)
+        has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
+        cached = self.config.cache_prefix and has_cache if use_cache is None else use_cache
+        with self._grad_only(group):
+            inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
+            if cached:
+                prefix = self._unpack(inp["cache"])
+            else:
+                prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+            current = None
+            if self.config.change_weight > 0:
+                current = self._get(inputs, K.IMAGE_KEY, who).reshape(
+                    -1, 3, *target_image.shape[-2:]
+                )
+            tgt = target_image.reshape(-1, *target_image.shape[-3:])
+            if (
+                tgt.shape[0] != prefix.context.shape[0]
+                or tgt.shape[-2:] != (self.config.image_size,) * 2
+            ):
+                raise ValueError(
+                    f"{who}: target_image has shape {tuple(target_image.shape)}; expected "
+                    f"[{', '.join(map(str, lead))}, 3, {self.config.image_size}, {self.config.image_size}]"
+                )
+            states = self._query_states(prefix, inp["slot"], with_actions=False)
+            pred = self.image_head(states, prefix.context)
+            return self._pixel_loss(pred, tgt, current).reshape(lead)
+
+    def training_loss(
+        self,
+        batch: TensorDictBase,
+        *,
+        action_key: NestedKey = K.ACTION_CHUNK_KEY,
+        target_image_key: NestedKey = FUTURE_IMAGE_KEY,
+        mask_key: NestedKey = CHUNK_MASK_KEY,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Behaviour-cloning loss ``w_img L_img + lambda L_act`` (paper Eq. 3) on a demo batch.
+
+        Args:
+            batch: tensordict ``[B]`` with the forward inputs (the slot is optional,
+                default 0), the expert chunk at ``action_key`` ``[B, chunk, A]`` and
+                o_{t+n} at ``target_image_key`` (uint8 ``[B, 3, H, W]``; may be
+                omitted when ``image_loss_weight == 0``); optional ``mask_key``
+                ``[B, chunk]`` marks valid chunk steps.
+
+        Returns:
+            ``(loss, info)`` where info holds detached ``loss``, ``loss_image`` and ``loss_action``.
+        """
+        who = f"{type(self).__name__}.training_loss"
+        c = self.config
+        has_slot = K.SLOT_KEY in batch.keys(include_nested=True)
+        inp, lead = self._read_inputs(batch, who, need_slot=has_slot)
+        b = inp["image"].shape[0]
+        slot = (
+            inp["slot"]
+            if has_slot
+            else torch.zeros(b, dtype=torch.long, device=inp["image"].device)
+        )
+        actions = self._get(batch, action_key, who)
+        if tuple(actions.shape[-2:]) != (c.chunk_size, c.action_dim):
+            raise ValueError(
+                f"{who}: key {action_key!r} must be [*B, {c.chunk_size}, {c.action_dim}], got {tuple(actions.shape)}"
+            )
+        actions = actions.reshape(b, c.chunk_size, c.action_dim).float()
+        mask = batch.get(mask_key, None)
+        mask = mask.reshape(b, c.chunk_size) if mask is not None else None
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        states = self._query_states(prefix, slot)
+        qi = c.num_image_queries
+        loss_act = self.action_head.loss(states[:, qi:], actions, mask).mean()
+        if c.image_loss_weight > 0:
+            target = self._get(batch, target_image_key, who).reshape(
+                b, 3, c.image_size, c.image_size
+            )
+            pred = self.image_head(states[:, :qi], prefix.context)
+            loss_img = self._pixel_loss(pred, target, inp["image"]).mean()
+        else:
+            loss_img = loss_act.new_zeros(())
+        loss = c.image_loss_weight * loss_img + c.action_loss_weight * loss_act
+        info = {
+            "loss": loss.detach(),
+            "loss_image": loss_img.detach(),
+            "loss_action": loss_act.detach(),
+        }
+        return loss, info
+
+    def parameter_groups(self, weight_decay: float = 0.01) -> list[dict[str, Any]]:
+        """AdamW parameter groups: matrices decay; biases, norms, embeddings, queries, tokens do not."""
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            is_token = any(
+                s in name
+                for s in ("queries", "query_norm", "pos", "gap_token", "kp_id", "embed_tokens")
+            )
+            (decay if p.ndim >= 2 and not is_token and "norm" not in name else no_decay).append(p)
+        return [
+            {"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
+
+    def extra_repr(self) -> str:
+        n = sum(p.numel() for p in self.parameters())
+        return f"params={n / 1e6:.2f}M, slots={self.num_slots}, K={self.num_samples}"

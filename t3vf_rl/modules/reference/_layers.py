@@ -1,0 +1,187 @@
+"""Input encoders shared by the backbones: image tokens, pooled instruction, state, per-slot affine."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["ImageTokenizer", "InstructionPooler", "StateEncoder", "SlotAffine", "coord_channels"]
+
+
+def coord_channels(b: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    """CoordConv channels: x and y in [-1, 1], ``[B, 2, H, W]``."""
+    ys = torch.linspace(-1, 1, h, device=like.device, dtype=like.dtype)
+    xs = torch.linspace(-1, 1, w, device=like.device, dtype=like.dtype)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy]).expand(b, -1, -1, -1)
+
+
+def _conv(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    # GroupNorm normalises within one sample: slots and envs never mix (no BatchNorm).
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1),
+        nn.GroupNorm(min(8, c_out), c_out),
+        nn.GELU(),
+    )
+
+
+class ImageTokenizer(nn.Module):
+    """Small strided CoordConv encoder -> patch tokens + spatial soft-argmax keypoint tokens.
+
+    ``o_t`` (uint8 or float in [0, 1]) gets two coordinate channels; a 4x4
+    space-to-depth + linear layer (a stride-4 conv, computed as one matmul:
+    full-resolution convolutions dominate the CPU backward) and two 3x3 convs
+    give a ``H/4 x W/4`` feature map, then:
+
+    * **patch tokens**: a ``patch x patch`` strided conv, plus a learned 2-D position embedding;
+    * **keypoint tokens**: a 1x1 conv to ``num_keypoints`` heat maps, spatial
+      soft-argmax (expected x, y in [-1, 1]), groups of ``keypoints_per_token``
+      coordinates linearly embedded into one token each. Explicit coordinates
+      make "where is the object relative to the gripper" easy to read out,
+      which the CPU probe (FACTS §7) lacked.
+
+    Examples:
+        >>> enc = ImageTokenizer(dim=32, image_size=32, channels=(8, 16, 16), patch=4, num_keypoints=8)
+        >>> enc(torch.randint(0, 255, (2, 3, 32, 32), dtype=torch.uint8)).shape
+        torch.Size([2, 6, 32])
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        image_size: int = 64,
+        channels: Sequence[int] = (64, 64, 64),
+        patch: int = 4,
+        num_keypoints: int = 16,
+        keypoints_per_token: int = 4,
+    ):
+        super().__init__()
+        c1, c2, c3 = channels
+        feat = image_size // 4
+        if image_size % 4 or feat % patch:
+            raise ValueError(f"image_size={image_size} must be divisible by 4 * patch={4 * patch}")
+        if num_keypoints % keypoints_per_token:
+            raise ValueError(
+                f"num_keypoints={num_keypoints} must be a multiple of keypoints_per_token={keypoints_per_token}"
+            )
+        self.stem = nn.Sequential(
+            nn.PixelUnshuffle(4),
+            nn.Conv2d(5 * 16, c1, 1),
+            nn.GroupNorm(min(8, c1), c1),
+            nn.GELU(),
+            _conv(c1, c2, 1),
+            _conv(c2, c3, 1),
+        )
+        self.patch = nn.Conv2d(c3, dim, patch, stride=patch)
+        self.num_patches = (feat // patch) ** 2
+        self.patch_pos = nn.Parameter(torch.randn(self.num_patches, dim) * 0.02)
+        self.num_keypoints = num_keypoints
+        self.keypoints_per_token = keypoints_per_token
+        self.num_kp_tokens = num_keypoints // keypoints_per_token if num_keypoints else 0
+        if num_keypoints:
+            self.heat = nn.Conv2d(c3, num_keypoints, 1)
+            self.log_temp = nn.Parameter(torch.zeros(()))
+            self.kp_embed = nn.Linear(2 * keypoints_per_token, dim)
+            self.kp_id = nn.Parameter(torch.randn(self.num_kp_tokens, dim) * 0.02)
+        self.norm = nn.LayerNorm(dim)
+
+    @property
+    def num_tokens(self) -> int:
+        return self.num_patches + self.num_kp_tokens
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``."""
+        x = image.float() / 255.0 if image.dtype == torch.uint8 else image
+        b, _, h, w = x.shape
+        x = torch.cat([(x - 0.5) / 0.25, coord_channels(b, h, w, x)], dim=1)
+        f = self.stem(x)
+        tokens = self.patch(f).flatten(2).transpose(1, 2) + self.patch_pos
+        if self.num_keypoints:
+            heat = self.heat(f) * self.log_temp.exp()
+            prob = heat.flatten(2).softmax(-1)  # [B, K, h*w]
+            coords = coord_channels(1, f.shape[-2], f.shape[-1], f).flatten(2)[0]  # [2, h*w]
+            kp = prob @ coords.T  # [B, K, 2]
+            kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
+            tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)
+        return self.norm(tokens)
+
+
+class InstructionPooler(nn.Module):
+    """Byte tokens ``[B, L]`` -> ``num_tokens`` instruction tokens.
+
+    Byte embedding + position, one residual 1-D conv (a few-byte receptive
+    field: sub-word features, robust to unseen words), then attention pooling
+    by ``num_tokens`` learned queries over the non-padding bytes.
+
+    Examples:
+        >>> pool = InstructionPooler(dim=16, max_length=8, num_tokens=2)
+        >>> pool(torch.tensor([[106, 107, 1, 0, 0, 0, 0, 0]])).shape
+        torch.Size([1, 2, 16])
+    """
+
+    def __init__(self, dim: int, max_length: int = 64, num_tokens: int = 4, vocab_size: int = 258):
+        super().__init__()
+        self.embed = nn.Embedding(vocab_size, dim, padding_idx=0)
+        self.pos = nn.Parameter(torch.randn(max_length, dim) * 0.02)
+        self.conv = nn.Conv1d(dim, dim, 5, padding=2)
+        self.norm = nn.LayerNorm(dim)
+        self.queries = nn.Parameter(torch.randn(num_tokens, dim) * 0.02)
+        self.out = nn.Sequential(
+            nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.LayerNorm(dim)
+        )
+        self.scale = dim**-0.5
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        pad = tokens == 0
+        pad[:, 0] = False  # keep one key so an all-padding row cannot produce NaNs
+        h = self.embed(tokens) + self.pos[: tokens.shape[1]]
+        h = h + F.gelu(self.conv(h.transpose(1, 2)).transpose(1, 2))
+        h = self.norm(h)
+        scores = torch.einsum("md,bld->bml", self.queries, h) * self.scale
+        scores = scores.masked_fill(pad[:, None, :], float("-inf"))
+        return self.out(scores.softmax(-1) @ h)
+
+
+class StateEncoder(nn.Module):
+    """Proprioceptive state ``[B, state_dim]`` -> one token ``[B, 1, dim]``."""
+
+    def __init__(self, state_dim: int, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(state_dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.LayerNorm(dim)
+        )
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.net(state).unsqueeze(1)
+
+
+class SlotAffine(nn.Module):
+    """A per-slot elementwise affine ``x * weight[slot] + bias[slot]`` (identity at init).
+
+    The "query_norm" parameter group: a small alternative to the queries for
+    adaptation ablations. Its parameters have a leading slot dimension like
+    :class:`~t3vf_rl.modules.queries.SlotQueries`.
+    """
+
+    def __init__(self, dim: int, num_slots: int = 1):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num_slots, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(num_slots, 1, dim))
+
+    @property
+    def num_slots(self) -> int:
+        return self.weight.shape[0]
+
+    def set_num_slots(self, num_slots: int) -> None:
+        if num_slots < 1:
+            raise ValueError(f"num_slots={num_slots} must be >= 1")
+        with torch.no_grad():
+            w, b = self.weight[:1].clone(), self.bias[:1].clone()
+        self.weight = nn.Parameter(w.expand(num_slots, -1, -1).clone())
+        self.bias = nn.Parameter(b.expand(num_slots, -1, -1).clone())
+
+    def forward(self, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        return x * self.weight[slot] + self.bias[slot]

@@ -1,0 +1,189 @@
+"""The CPU-sized Mantis-shaped reference VF-VLA: a small pre-LN transformer over the shared token layout."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from t3vf_rl.modules.reference._base import ForesightVLABase, ForesightVLAConfig
+from t3vf_rl.modules.reference._layers import InstructionPooler
+from t3vf_rl.modules.tokenizer import ByteTokenizer
+
+__all__ = ["ReferenceVFConfig", "ReferenceVF"]
+
+
+@dataclass
+class ReferenceVFConfig(ForesightVLAConfig):
+    """Configuration of :class:`ReferenceVF` (fields of :class:`ForesightVLAConfig` plus the trunk).
+
+    Attributes:
+        depth: transformer blocks.
+        num_heads: attention heads.
+        mlp_ratio: MLP width / D.
+        num_instruction_tokens: tokens the byte instruction is pooled into.
+        bidirectional_prefix: prefix tokens attend to each other both ways (image tokens see
+            all image tokens); False = strictly causal as a decoder-only VLM. Either way the
+            prefix never sees the queries, so the cache is exact.
+    """
+
+    depth: int = 4
+    num_heads: int = 4
+    mlp_ratio: float = 4.0
+    num_instruction_tokens: int = 4
+    bidirectional_prefix: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.dim % self.num_heads:
+            raise ValueError(f"dim={self.dim} must be divisible by num_heads={self.num_heads}")
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> ReferenceVFConfig:
+        """A few-thousand-parameter config for tests (32x32 images)."""
+        base: dict[str, Any] = dict(
+            image_size=32,
+            dim=32,
+            depth=2,
+            num_heads=2,
+            num_image_queries=2,
+            num_action_queries=2,
+            encoder_channels=(8, 16, 16),
+            num_keypoints=4,
+            keypoints_per_token=2,
+            context_size=8,
+            decoder_channels=(16, 8),
+            action_hidden=32,
+            action_depth=1,
+            flow_steps=3,
+            flow_repeats=2,
+            max_instruction_length=16,
+            num_instruction_tokens=2,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+class _Block(nn.Module):
+    """Pre-LN transformer block whose attention can extend cached keys/values."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        past: tuple[torch.Tensor, torch.Tensor] | None,
+        mask: torch.Tensor,
+        need_output: bool = True,
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        b, t, d = x.shape
+        q, k, v = (
+            self.qkv(self.norm1(x))
+            .view(b, t, 3, self.heads, d // self.heads)
+            .permute(2, 0, 3, 1, 4)
+        )
+        if not need_output:  # last layer of the prefix: only its K/V are ever read
+            return x, (k, v)
+        kk = k if past is None else torch.cat([past[0], k], dim=2)
+        vv = v if past is None else torch.cat([past[1], v], dim=2)
+        a = F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
+        x = x + self.mlp(self.norm2(x))
+        return x, (k, v)
+
+
+class ReferenceVF(ForesightVLABase):
+    """Mantis-shaped reference VF-VLA (~1.6 M parameters at the defaults).
+
+    Tokens ``[pooled byte instruction (4) | state | gap | 16 patch + 4 keypoint
+    image tokens] [8 image queries | 4 action queries]`` go through a 4-block
+    pre-LN transformer of width 128. The image head predicts o_{t+4} from the
+    image-query states and an 8x8 context; the flow-matching action head decodes
+    K chunks of 4 actions from the action-query states. See
+    :mod:`t3vf_rl.modules.reference._base` for the masks and the prefix cache.
+
+    Args:
+        config: the configuration (default :class:`ReferenceVFConfig`).
+        **overrides: config fields to override.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from t3vf_rl import keys
+        >>> model = ReferenceVF(ReferenceVFConfig.tiny())
+        >>> td = TensorDict({
+        ...     keys.IMAGE_KEY: torch.zeros(3, 3, 32, 32, dtype=torch.uint8),
+        ...     keys.STATE_KEY: torch.zeros(3, 4),
+        ...     keys.INSTRUCTION_TOKENS_KEY: ByteTokenizer(16)(["push the cube"] * 3),
+        ...     keys.SLOT_KEY: torch.zeros(3, dtype=torch.long),
+        ... }, batch_size=[3])
+        >>> model(td)[keys.ACTION_SAMPLES_KEY].shape
+        torch.Size([3, 5, 4, 4])
+        >>> model.image_loss(td.select(*model.pair_input_keys), td[keys.IMAGE_KEY]).shape
+        torch.Size([3])
+    """
+
+    config_class = ReferenceVFConfig
+
+    def __init__(self, config: ReferenceVFConfig | None = None, **overrides: Any):
+        config = config or ReferenceVFConfig()
+        if overrides:
+            config = ReferenceVFConfig(**{**config.to_dict(), **overrides})
+        if not isinstance(config, ReferenceVFConfig):
+            raise TypeError(f"config must be a ReferenceVFConfig, got {type(config).__name__}")
+        super().__init__(config)
+        self.bidirectional_prefix = config.bidirectional_prefix
+        self.instruction = InstructionPooler(
+            config.dim,
+            config.max_instruction_length,
+            config.num_instruction_tokens,
+            ByteTokenizer.vocab_size,
+        )
+        self.blocks = nn.ModuleList(
+            [_Block(config.dim, config.num_heads, config.mlp_ratio) for _ in range(config.depth)]
+        )
+        self.final_norm = nn.LayerNorm(config.dim)
+        self._finish_init()
+
+    @property
+    def num_instruction_tokens(self) -> int:
+        return self.config.num_instruction_tokens
+
+    def _kv_shape(self) -> tuple[int, int, int]:
+        c = self.config
+        return c.depth, c.num_heads, c.dim // c.num_heads
+
+    def _embed_instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return self.instruction(tokens), None
+
+    def _trunk(
+        self,
+        x: torch.Tensor,
+        past: list[tuple[torch.Tensor, torch.Tensor]] | None,
+        mask: torch.Tensor,
+        offset: int,
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        kv = []
+        is_prefix = past is None
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x, layer_kv = block(
+                x,
+                None if past is None else past[i],
+                mask,
+                need_output=not (is_prefix and i == last),
+            )
+            kv.append(layer_kv)
+        if is_prefix:  # prefix states are never read, only their K/V
+            return x, kv
+        return self.final_norm(x), kv
