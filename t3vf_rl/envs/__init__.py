@@ -1,0 +1,52 @@
+"""MuJoCo tabletop manipulation suite with language goals, scripted experts and
+LIBERO-Plus-style perturbations (7 dimensions x 5 levels, train/eval pools).
+
+Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
+See ``docs/envs.md``.
+"""
+
+import os
+
+# mujoco picks its GL backend at import; headless machines need EGL (see scene.ensure_gl_backend).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
+from t3vf_rl.envs.experts import ScriptedExpert, expert_action, expert_actions, find_sims  # noqa: E402
+from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs  # noqa: E402
+from t3vf_rl.envs.perturbations import (  # noqa: E402
+    DIMENSIONS,
+    LEVELS,
+    POOLS,
+    EpisodeConfig,
+    EpisodeSpec,
+    sample_episode,
+)
+from t3vf_rl.envs.tabletop import TabletopSim  # noqa: E402
+from t3vf_rl.envs.tasks import TASKS, SceneState, TaskDef, get_task  # noqa: E402
+from t3vf_rl.envs.torchrl_env import TabletopEnv  # noqa: E402
+
+register_envs()
+
+__all__ = [
+    "DIMENSIONS",
+    "LEVELS",
+    "POOLS",
+    "TASKS",
+    "EPISODE_SET_NAMES",
+    "EpisodeConfig",
+    "EpisodeSpec",
+    "SceneState",
+    "ScriptedExpert",
+    "TabletopEnv",
+    "TabletopGymEnv",
+    "TabletopSim",
+    "TaskDef",
+    "expert_action",
+    "expert_actions",
+    "find_sims",
+    "get_episode_set",
+    "get_task",
+    "register_envs",
+    "sample_episode",
+    "select_episodes",
+]

@@ -1,0 +1,143 @@
+"""Named, fixed episode sets: the benchmark definition.
+
+A set is a plain list of :class:`EpisodeSpec`; building it involves no
+randomness, so two runs of the same set evaluate exactly the same episodes
+(the episode seed fixes everything else, see :mod:`~t3vf_rl.envs.perturbations`).
+
+Seeds are disjoint between uses:
+
+============================ ============ =============================================
+set                          seeds        content
+============================ ============ =============================================
+``eval``                     0-19         7 dims x 8 tasks x 5 levels x 4 seeds = 1120
+                                          (160 per dimension), eval pool; level L uses
+                                          seeds 4(L-1)..4(L-1)+3
+``eval-<dim>``               0-19         the ``<dim>`` slice of ``eval``
+``clean``                    0-19         8 tasks x 20 seeds = 160: the clean episode
+                                          of every (task, seed) of ``eval`` (paired)
+``validation``               50000-50019  8 tasks x 20 clean seeds = 160
+``validation-perturbed``     50000-50039  7 dims x 8 tasks x 5 levels x 1 seed, *train*
+                                          pool (model selection never sees eval pools)
+``validation-<dim>``         50000-50039  the ``<dim>`` slice of ``validation-perturbed``
+``train-clean``              100000-      8 tasks x 1000 seeds = 8000 clean episodes
+``train-perturbed``          200000-      7 dims x 8 tasks x 5 levels x 25 seeds, train pool
+``train-<dim>``              200000-      the ``<dim>`` slice of ``train-perturbed``
+============================ ============ =============================================
+
+Examples:
+    >>> from t3vf_rl.envs import get_episode_set, select_episodes
+    >>> eval_set = get_episode_set("eval")
+    >>> len(select_episodes(eval_set, dimension="camera"))
+    160
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Sequence
+
+from t3vf_rl.envs.perturbations import DIMENSIONS, LEVELS, EpisodeSpec, validate_dimension
+from t3vf_rl.envs.tasks import TASKS, get_task
+
+__all__ = ["get_episode_set", "select_episodes", "EPISODE_SET_NAMES"]
+
+_EVAL_SEEDS_PER_LEVEL = 4
+_CLEAN_SEEDS = 20
+_VAL_BASE, _TRAIN_CLEAN_BASE, _TRAIN_PERT_BASE = 50_000, 100_000, 200_000
+_TRAIN_CLEAN_SEEDS, _TRAIN_PERT_SEEDS = 1000, 25
+
+
+def _perturbed(
+    dims: Sequence[str], seeds_per_level: int, base: int, pool: str | None
+) -> list[EpisodeSpec]:
+    return [
+        EpisodeSpec(task, dim, level, base + seeds_per_level * (level - 1) + s, pool)
+        for dim in dims
+        for task in TASKS
+        for level in LEVELS
+        for s in range(seeds_per_level)
+    ]
+
+
+def _clean(n_seeds: int, base: int) -> list[EpisodeSpec]:
+    return [EpisodeSpec(task, "clean", 0, base + s) for task in TASKS for s in range(n_seeds)]
+
+
+def _builders() -> dict[str, callable]:
+    b = {
+        "eval": lambda: _perturbed(DIMENSIONS, _EVAL_SEEDS_PER_LEVEL, 0, "eval"),
+        "clean": lambda: _clean(_CLEAN_SEEDS, 0),
+        "validation": lambda: _clean(_CLEAN_SEEDS, _VAL_BASE),
+        "validation-perturbed": lambda: _perturbed(DIMENSIONS, 1, _VAL_BASE, "train"),
+        "train-clean": lambda: _clean(_TRAIN_CLEAN_SEEDS, _TRAIN_CLEAN_BASE),
+        "train-perturbed": lambda: _perturbed(
+            DIMENSIONS, _TRAIN_PERT_SEEDS, _TRAIN_PERT_BASE, "train"
+        ),
+    }
+    for d in DIMENSIONS:
+        b[f"eval-{d}"] = lambda d=d: _perturbed((d,), _EVAL_SEEDS_PER_LEVEL, 0, "eval")
+        b[f"validation-{d}"] = lambda d=d: _perturbed((d,), 1, _VAL_BASE, "train")
+        b[f"train-{d}"] = lambda d=d: _perturbed((d,), _TRAIN_PERT_SEEDS, _TRAIN_PERT_BASE, "train")
+    return b
+
+
+_BUILDERS = _builders()
+#: Every valid set name.
+EPISODE_SET_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def get_episode_set(name: str) -> list[EpisodeSpec]:
+    """The named fixed episode list (a fresh list each call).
+
+    Raises:
+        ValueError: for an unknown name, with did-you-mean suggestions.
+    """
+    try:
+        builder = _BUILDERS[name]
+    except (KeyError, TypeError):
+        close = difflib.get_close_matches(str(name), EPISODE_SET_NAMES, n=3)
+        hint = f" Did you mean {close}?" if close else ""
+        raise ValueError(
+            f"Unknown episode set {name!r}.{hint} Expected one of {list(EPISODE_SET_NAMES)}."
+        ) from None
+    return builder()
+
+
+def select_episodes(
+    episodes: Sequence[EpisodeSpec],
+    *,
+    dimension: str | Sequence[str] | None = None,
+    level: int | Sequence[int] | None = None,
+    task: str | Sequence[str] | None = None,
+    n: int | None = None,
+) -> list[EpisodeSpec]:
+    """Filter an episode list (order kept), then keep the first ``n``.
+
+    Examples:
+        >>> from t3vf_rl.envs import get_episode_set
+        >>> sub = select_episodes(get_episode_set("eval"), dimension="light", level=3, n=5)
+        >>> [(e.dimension, e.level) for e in sub][:2]
+        [('light', 3), ('light', 3)]
+    """
+
+    def as_set(v):
+        return None if v is None else ({v} if isinstance(v, (str, int)) else set(v))
+
+    dims, levels, tasks = as_set(dimension), as_set(level), as_set(task)
+    for d in dims or ():
+        validate_dimension(d)
+    for t in tasks or ():
+        get_task(t)
+    for lv in levels or ():
+        if lv not in (0, *LEVELS):
+            raise ValueError(f"level must be in 0-5, got {lv!r}.")
+    if n is not None and (not isinstance(n, int) or n < 0):
+        raise ValueError(f"n must be a non-negative int, got {n!r}.")
+    out = [
+        e
+        for e in episodes
+        if (dims is None or e.dimension in dims)
+        and (levels is None or e.level in levels)
+        and (tasks is None or e.task in tasks)
+    ]
+    return out if n is None else out[:n]
