@@ -32,8 +32,8 @@ background wall changes at L>=1, floor at L>=2, table at L>=3; a changed
            surface is tinted (blend 0.2 m) below its texture level (wall 2,
            floor 3, table 4) and textured from the pool at or above it
 noise      one kind per episode, redrawn every step; severity m: Gaussian noise
-           sigma 6 m, Gaussian blur sigma 0.35 m px, motion blur 1+1.2 m px,
-           fog 0.13 m, zoom blur 1.2 m % (eval); speckle, box blur, motion blur
+           sigma 6 m, Gaussian blur sigma 0.45 m px, motion blur 1+1.2 m px,
+           fog 0.13 m, zoom blur 4 m % (eval); speckle, box blur, motion blur
            at other angles, haze (train)
 layout     L distractor objects, and every object/target region shifted by
            1.2 cm*m in its own direction (L5: 5 distractors, ~6 cm shifts)
@@ -89,8 +89,8 @@ POOLS: tuple[str, ...] = ("train", "eval")
 
 # Workspace the objects live in (xy, metres) -- all of it is in view of the main camera.
 _X_LIM, _Y_LIM = (-0.19, 0.19), (-0.12, 0.14)
-_CAM_LOOKAT = np.array([0.0, 0.02, 0.0])
-_CAM_DIST, _CAM_ELEV, _CAM_FOVY = 0.651, 47.5, 50.0
+_CAM_LOOKAT = np.array([0.0, 0.05, 0.0])
+_CAM_DIST, _CAM_ELEV, _CAM_FOVY = 0.62, 50.0, 42.0
 
 
 def _crc(s: str) -> int:
@@ -420,7 +420,7 @@ def apply_noise(
     elif kind == "speckle":
         x = x * (1.0 + rng.normal(0.0, 0.05 * s, (h, w, 1)).astype(np.float32))
     elif kind in ("gaussian_blur", "box_blur"):
-        sigma = 0.35 * s * float(rng.uniform(0.9, 1.1))
+        sigma = 0.45 * s * float(rng.uniform(0.9, 1.1))
         if kind == "gaussian_blur":
             r = max(1, math.ceil(2.5 * sigma))
             k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
@@ -460,7 +460,7 @@ def apply_noise(
         t = min(0.9, 0.11 * s * float(rng.uniform(0.9, 1.1)))
         x = x * (1 - t) + t * np.array([235.0, 225.0, 205.0], np.float32)
     elif kind == "zoom_blur":
-        zmax = 0.012 * s * float(rng.uniform(0.9, 1.1))
+        zmax = 0.04 * s * float(rng.uniform(0.9, 1.1))
         ys, xs = np.arange(h) - (h - 1) / 2, np.arange(w) - (w - 1) / 2
         acc = x.copy()
         zooms = np.linspace(0.0, zmax, 5)[1:]
@@ -534,13 +534,19 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _layout(
-    spec: EpisodeSpec, task: TaskDef, pool: str, pos: dict[str, np.ndarray], grip: np.ndarray
+    spec: EpisodeSpec,
+    task: TaskDef,
+    pool: str,
+    m: float,
+    pos: dict[str, np.ndarray],
+    grip: np.ndarray,
 ) -> list[tuple[int, tuple[float, ...], np.ndarray]]:
-    rng = _rng(spec, "layout", spec.level, pool)
-    m = _magnitude(spec.level, pool, rng)
+    # One generator per item, independent of the level: a higher level shifts the same
+    # items in the same directions, further, and adds distractors to the same ones.
     shift = 0.012 * m
     lo, hi = np.array([_X_LIM[0], _Y_LIM[0]]), np.array([_X_LIM[1], _Y_LIM[1]])
     for name in ("plate", "zone", *BLOCK_NAMES):
+        rng = _rng(spec, "layout", name, pool)
         for _ in range(24):
             a = rng.uniform(0, 2 * math.pi)
             cand = np.clip(pos[name] + shift * np.array([math.cos(a), math.sin(a)]), lo, hi)
@@ -553,6 +559,7 @@ def _layout(
     palette = _DISTRACTOR_RGBA[pool]
     out: list[tuple[int, tuple[float, ...], np.ndarray]] = []
     taken = dict(pos)
+    rng = _rng(spec, "layout", "distractors", pool)
     for i in range(spec.level):
         rgba = palette[int(rng.integers(len(palette)))]
         for _ in range(60):
@@ -563,7 +570,7 @@ def _layout(
                 and _seg_dist(cand, grip[:2], start) > 0.05
             ):
                 taken[f"d{i}"] = cand
-                out.append((i, rgba, cand))
+                out.append((len(out), rgba, cand))
                 break
     return out
 
@@ -599,26 +606,29 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
     noise_seed = 0
     distractors: list = []
 
+    def draws(dim: str) -> tuple[np.random.Generator, float]:
+        # choices (signs, directions, textures, kinds) do not depend on the level, only the
+        # magnitude does: the same seed at a higher level is the same change, only larger
+        choice = _rng(spec, dim, pool)
+        return choice, _magnitude(L, pool, _rng(spec, dim, "magnitude", L, pool))
+
     if "camera" in dims:
-        r = _rng(spec, "camera", L, pool)
-        m = _magnitude(L, pool, r)
+        r, m = draws("camera")
         cam = camera_pose(
             _sign(r) * 12.0 * m, _sign(r) * 2.5 * m, 1.0 + 0.07 * m, _sign(r) * 2.0 * m
         )
     if "robot" in dims:
-        r = _rng(spec, "robot", L, pool)
-        m = _magnitude(L, pool, r)
+        r, m = draws("robot")
         d = r.normal(size=3)
         d /= np.linalg.norm(d)
         grip = grip + 0.022 * m * d
-        grip = np.clip(grip, [-0.2, -0.17, 0.06], [0.2, 0.15, 0.24])
+        grip = np.clip(grip, [-0.2, -0.12, 0.05], [0.2, 0.13, 0.17])  # stays in view
         opening = float(np.clip(1.0 - 0.09 * m, 0.0, 1.0))
     if "language" in dims:
-        r = _rng(spec, "language", L, pool)
+        r, _ = draws("language")
         instruction = paraphrase(task, L, pool, r)
     if "light" in dims:
-        r = _rng(spec, "light", L, pool)
-        m = _magnitude(L, pool, r)
+        r, m = draws("light")
         tint = np.asarray(_LIGHT_TINTS[pool][int(r.integers(2))])
         scale = max(0.3, 1.0 + _sign(r) * 0.13 * m)
         col = (1 - 0.15 * m) * np.ones(3) + 0.15 * m * tint
@@ -637,8 +647,7 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
             light["active"][order[1]] = True
             light["diffuse"][order[1]] = 0.06 * m * col
     if "background" in dims:
-        r = _rng(spec, "background", L, pool)
-        m = _magnitude(L, pool, r)
+        r, m = draws("background")
         textures = BACKGROUND_TEXTURES[pool]
         for surf, change_at, tex_at in (("wall", 1, 2), ("floor", 2, 3), ("table", 3, 4)):
             idx = int(r.integers(len(textures)))
@@ -648,8 +657,7 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
                 rgb = np.asarray(textures[idx][2])
                 surfaces[surf] = ("tint", idx, (*np.clip(rgb, 0, 1), 0.2 * m))
     if "noise" in dims:
-        r = _rng(spec, "noise", L, pool)
-        m = _magnitude(L, pool, r)
+        r, m = draws("noise")
         kinds = _NOISE_KINDS[pool]
         kind = kinds[int(r.integers(len(kinds)))]
         if pool == "train" and kind == "motion_blur":
@@ -657,7 +665,8 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
         noise = (kind, m)
         noise_seed = int(r.integers(2**31))
     if "layout" in dims:
-        distractors = _layout(spec, task, pool, pos, grip)
+        _, m = draws("layout")
+        distractors = _layout(spec, task, pool, m, pos, grip)
 
     return EpisodeConfig(
         spec=spec,

@@ -178,6 +178,17 @@ def build_scene(
     root.visual.headlight.diffuse = (0.25, 0.25, 0.25)
     root.visual.headlight.specular = (0.0, 0.0, 0.0)
 
+    # A plain skybox so extreme camera orbits never see black void.
+    root.asset.add(
+        "texture",
+        name="sky",
+        type="skybox",
+        builtin="gradient",
+        rgb1=(0.62, 0.64, 0.68),
+        rgb2=(0.45, 0.46, 0.50),
+        width=32,
+        height=32,
+    )
     # Materials: one clean flat material per surface, plus every pool texture.
     for surface, rgba in _CLEAN_SURFACE_RGBA.items():
         root.asset.add("material", name=f"clean_{surface}", rgba=rgba, reflectance=0.0)

@@ -63,7 +63,7 @@ WORKSPACE_HIGH = np.array([0.26, 0.22, 0.26])
 SUBSTEPS: int = 20
 _INTERP_CHUNKS: int = 4  # mocap waypoints per control step (SUBSTEPS / chunks physics steps each)
 _MAX_LAG: float = 0.05  # the mocap target never runs further than this ahead of the hand
-_MAX_CACHED_STRUCTURES: int = 4
+_MAX_CACHED_STRUCTURES: int = 12  # 5 layout structures per pool + clean
 
 
 class _Structure:

@@ -37,7 +37,7 @@ NOMINAL_LAYOUT: dict[str, tuple[float, float]] = {
 #: Half-width of the uniform initial-position jitter of clean episodes.
 JITTER: float = 0.02
 #: Clean initial gripper position (hand frame origin) and opening in [0, 1].
-GRIPPER_START: tuple[float, float, float] = (0.0, -0.13, 0.14)
+GRIPPER_START: tuple[float, float, float] = (0.0, 0.1, 0.1)
 
 
 @dataclass
