@@ -95,8 +95,9 @@ class ForesightImageHead(nn.Module):
             ]
         )
         self.out = nn.Conv2d(channels[-1], 3 * self.shuffle**2, 1)
-        # Start as "no change": the first prediction is the blurred current frame.
-        nn.init.zeros_(self.out.weight)
+        # Start near "no change" (the blurred current frame) but not exactly: a zero
+        # layer would cut every gradient to the queries of an untrained model.
+        nn.init.normal_(self.out.weight, std=1e-2)
         nn.init.zeros_(self.out.bias)
 
     def forward(self, states: torch.Tensor, context: torch.Tensor) -> torch.Tensor:

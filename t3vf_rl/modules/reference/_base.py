@@ -41,6 +41,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, interaction_type
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import TensorSpec, Unbounded
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone, check_input_keys, default_in_keys
@@ -232,9 +233,11 @@ class ForesightVLABase(VFBackbone):
         past: list[tuple[torch.Tensor, torch.Tensor]] | None,
         mask: torch.Tensor,
         offset: int,
+        prefix_only: bool = False,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         """Run ``x [B, T, D]`` at positions ``offset..offset+T`` after ``past`` K/V under ``mask``
-        (bool ``[B|1, 1, T, Tpast + T]``); return (final-normed states, this chunk's per-layer K/V)."""
+        (bool ``[B|1, 1, T, Tpast + T]``); return (final-normed states, this chunk's per-layer K/V).
+        ``prefix_only``: the states will not be read, only the K/V (a trunk may skip work)."""
 
     @abc.abstractmethod
     def _kv_shape(self) -> tuple[int, int, int]:
@@ -329,6 +332,12 @@ class ForesightVLABase(VFBackbone):
                 keys.insert(0, K.IMAGE_KEY)
             return keys
         return list(self.in_keys)
+
+    def pair_input_specs(self) -> dict[NestedKey, TensorSpec]:
+        """Unbatched spec of the policy-written prefix cache (the env has no spec for it)."""
+        if not self.config.cache_prefix:
+            return {}
+        return {K.PREFIX_CACHE_KEY: Unbounded((self.cache_size,), dtype=torch.float32)}
 
     @property
     def cache_size(self) -> int:
@@ -432,7 +441,7 @@ class ForesightVLABase(VFBackbone):
         if inst_valid is not None:
             valid = torch.cat([inst_valid, inst_valid.new_ones(b, tp - inst_valid.shape[1])], dim=1)
             mask = self._with_valid(mask, valid)
-        _, kv = self._trunk(x, None, mask, 0)
+        _, kv = self._trunk(x, None, mask, 0, prefix_only=True)
         img = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
         return Prefix(kv, valid, low_res_context(img, self.config.context_size))
 
@@ -457,6 +466,31 @@ class ForesightVLABase(VFBackbone):
             mask = mask & valid[:, None, None, :]
         h, _ = self._trunk(q, prefix.kv, mask, tp)
         return self.query_norm(h, slot)
+
+    def _joint_query_states(self, inp: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Prefix and queries in ONE pass under the full mask (the reference the two-stage path must match)."""
+        image, slot = inp["image"], inp["slot"]
+        b = image.shape[0]
+        inst, inst_valid = self._embed_instruction(inp["tokens"])
+        x = torch.cat(
+            [
+                inst,
+                self.state_encoder(inp["state"]),
+                self.gap_token.expand(b, -1, -1),
+                self.image_tokens(image),
+                self.image_queries(slot),
+                self.action_queries(slot),
+            ],
+            dim=1,
+        )
+        mask = self._allowed[None, None]
+        if inst_valid is not None:
+            valid = torch.cat(
+                [inst_valid, inst_valid.new_ones(b, x.shape[1] - inst_valid.shape[1])], 1
+            )
+            mask = self._with_valid(mask, valid)
+        h, _ = self._trunk(x, None, mask, 0)
+        return self.query_norm(h[:, self.prefix_length :], slot)
 
     def _pack(self, prefix: Prefix) -> torch.Tensor:
         b = prefix.context.shape[0]
@@ -598,7 +632,12 @@ class ForesightVLABase(VFBackbone):
                 )
             states = self._query_states(prefix, inp["slot"], with_actions=False)
             pred = self.image_head(states, prefix.context)
-            return self._pixel_loss(pred, tgt, current).reshape(lead)
+            loss = self._pixel_loss(pred, tgt, current)
+            if group is not None and torch.is_grad_enabled() and not loss.requires_grad:
+                # e.g. "action_queries": causally after the image queries, so the image loss
+                # does not depend on them; return an explicit zero gradient, not an error.
+                loss = loss + sum(p.sum() for p in self.adapted_parameters(group).values()) * 0.0
+            return loss.reshape(lead)
 
     def training_loss(
         self,

@@ -172,18 +172,13 @@ class ReferenceVF(ForesightVLABase):
         past: list[tuple[torch.Tensor, torch.Tensor]] | None,
         mask: torch.Tensor,
         offset: int,
+        prefix_only: bool = False,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         kv = []
-        is_prefix = past is None
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x, layer_kv = block(
-                x,
-                None if past is None else past[i],
-                mask,
-                need_output=not (is_prefix and i == last),
-            )
+            layer_past = None if past is None else past[i]
+            # The prefix's last-layer states are never read, only its K/V: skip that layer's rest.
+            x, layer_kv = block(x, layer_past, mask, need_output=not (prefix_only and i == last))
             kv.append(layer_kv)
-        if is_prefix:  # prefix states are never read, only their K/V
-            return x, kv
-        return self.final_norm(x), kv
+        return (x if prefix_only else self.final_norm(x)), kv
