@@ -8,6 +8,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from t3vf_rl import keys as K
+from t3vf_rl.data._index import RowStore
 from t3vf_rl.transforms._utils import check_positive_int
 
 __all__ = ["PairBuffer"]
@@ -32,7 +33,7 @@ class PairBuffer:
     Args:
         num_slots: S, the number of adaptation slots.
         batch_size: B, pairs per update. Defaults to 4.
-        capacity: pairs a slot may hold before it must be popped. Defaults to 64.
+        capacity: pairs a slot may hold before it must be popped. Defaults to 16.
         slot_key: the slot of a pair (inside the pair's inputs).
         device: storage device.
 
@@ -51,7 +52,7 @@ class PairBuffer:
         num_slots: int,
         *,
         batch_size: int = 4,
-        capacity: int = 64,
+        capacity: int = 16,
         slot_key: NestedKey = ("inputs",) + tuple(K.SLOT_KEY),
         device: torch.device | str = "cpu",
     ):
@@ -78,21 +79,29 @@ class PairBuffer:
     def storage(self) -> LazyTensorStorage:
         return self.rb.storage
 
-    def extend(self, pairs: TensorDictBase) -> None:
-        """Add pairs ``[P]`` (already filtered to valid ones), routed by their slot."""
+    def extend(self, pairs: TensorDictBase, valid: torch.Tensor | None = None) -> None:
+        """Add pairs ``[P]``, routed by their slot; only those flagged in ``valid`` (``bool [P]``) if given.
+
+        Keys of ``pairs`` that the storage does not hold (e.g. ``valid``) are ignored
+        once the storage exists; the first call defines the stored keys.
+        """
         if pairs.batch_dims != 1:
             pairs = pairs.reshape(-1)
-        num = pairs.shape[0]
+        select = None if valid is None else valid.reshape(-1).nonzero().squeeze(-1)
+        num = pairs.shape[0] if select is None else select.numel()
         if num == 0:
             return  # an uninitialised LazyTensorStorage raises on empty writes
         slots = pairs.get(self.slot_key, None)
         if slots is None:
             raise KeyError(f"PairBuffer.extend: pairs have no slot key {self.slot_key!r}")
         slots = slots.reshape(-1).long().cpu()
-        if int(slots.min()) < 0 or int(slots.max()) >= self.num_slots:
+        if select is not None:
+            slots = slots.index_select(0, select.cpu())
+        lo, hi = (int(v) for v in torch.aminmax(slots))
+        if lo < 0 or hi >= self.num_slots:
             raise ValueError(
-                f"PairBuffer.extend: slot values in [{int(slots.min())}, {int(slots.max())}] "
-                f"outside [0, {self.num_slots - 1}] (num_slots={self.num_slots})"
+                f"PairBuffer.extend: slot values in [{lo}, {hi}] outside [0, {self.num_slots - 1}] "
+                f"(num_slots={self.num_slots})"
             )
         added = torch.bincount(slots, minlength=self.num_slots)
         over = self.counts + added > self.capacity
@@ -102,19 +111,26 @@ class PairBuffer:
                 f"PairBuffer: slot {s} would hold {int(self.counts[s] + added[s])} pairs > "
                 f"capacity={self.capacity}; pop_ready() more often or raise capacity (nothing was written)"
             )
-        # Rank of each pair among the new pairs of its slot, keeping arrival order (stable sort).
-        order = torch.sort(slots, stable=True).indices
-        sorted_slots = slots[order]
-        first = torch.searchsorted(sorted_slots, sorted_slots, right=False)
-        rank = torch.empty_like(slots)
-        rank[order] = torch.arange(num) - first
+        if int(added.max()) <= 1:
+            rank = torch.zeros_like(slots)  # the common case: at most one new pair per slot
+        else:
+            # Rank of each pair among the new pairs of its slot, keeping arrival order (stable sort).
+            order = torch.sort(slots, stable=True).indices
+            sorted_slots = slots[order]
+            first = torch.searchsorted(sorted_slots, sorted_slots, right=False)
+            rank = torch.empty_like(slots)
+            rank[order] = torch.arange(num) - first
         rows = slots * self.capacity + (self.head[slots] + self.counts[slots] + rank) % self.capacity
-        pairs = pairs.to(self.device)
+        if pairs.device != self.device:
+            pairs = pairs.to(self.device)
         if not self.storage.initialized:
-            # Materialise all rows once (the lazy storage counts written rows as its length).
+            # Materialise all rows once (the lazy storage counts written rows as its length),
+            # then keep a view of them to write and read rows with the fast kernels.
             total = self.num_slots * self.capacity
-            self.storage.set(torch.arange(total, device=self.device), pairs[:1].expand(total).clone())
-        self.storage.set(rows.to(self.device), pairs)
+            first = pairs[:1] if select is None else pairs[select[:1]]
+            self.storage.set(torch.arange(total, device=self.device), first.expand(total).clone())
+            self._rows = RowStore(self.storage.get(slice(None)))
+        self._rows.put_(rows.to(self.device), pairs, select)
         self.counts += added
 
     def ready_slots(self) -> torch.Tensor:
@@ -128,7 +144,7 @@ class PairBuffer:
             return slots, None
         offsets = torch.arange(self.batch_size)
         rows = slots.unsqueeze(1) * self.capacity + (self.head[slots].unsqueeze(1) + offsets) % self.capacity
-        batch = self.storage.get(rows.reshape(-1).to(self.device)).clone()
+        batch = self._rows.take(rows.reshape(-1))
         self.head[slots] = (self.head[slots] + self.batch_size) % self.capacity
         self.counts[slots] -= self.batch_size
         return slots, batch.reshape(slots.numel(), self.batch_size)
@@ -150,3 +166,5 @@ class PairBuffer:
         self.head.copy_(state["head"])
         self.counts.copy_(state["counts"])
         self.rb.load_state_dict(state["rb"])
+        if self.storage.initialized:
+            self._rows = RowStore(self.storage.get(slice(None)))

@@ -34,7 +34,11 @@ class SlotQueries(nn.Module):
         super().__init__()
         if num_queries < 1:
             raise ValueError(f"num_queries={num_queries} must be >= 1")
-        self.weight = nn.Parameter(torch.randn(num_slots, num_queries, dim) * init_std)
+        if num_slots < 1:
+            raise ValueError(f"num_slots={num_slots} must be >= 1")
+        # every slot starts from the same values (the checkpoint's q)
+        base = torch.randn(1, num_queries, dim) * init_std
+        self.weight = nn.Parameter(base.expand(num_slots, num_queries, dim).clone())
 
     @property
     def num_slots(self) -> int:

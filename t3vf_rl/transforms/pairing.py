@@ -197,7 +197,7 @@ class DelayedPairing(Transform):
         pair = TensorDict(
             {
                 "inputs": inputs,
-                "target_image": target.clone(),
+                "target_image": target,
                 "valid": (complete & self.accepted[:, oldest]).reshape(batch),
                 "age": age.reshape(batch),
             },

@@ -11,7 +11,12 @@ from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from t3vf_rl.modules.action_variance import ActionVariance
 from t3vf_rl.modules.contract import VFBackbone
-from t3vf_rl.transforms import AdaptationSlot, DelayedPairing, RollingQuantileGate, TokenizeInstruction
+from t3vf_rl.transforms import (
+    AdaptationSlot,
+    DelayedPairing,
+    RollingQuantileGate,
+    TokenizeInstruction,
+)
 from t3vf_rl.ttt.trainer import TTTConfig
 
 __all__ = ["GateConfig", "METHODS", "Method", "make_t3vf_env", "make_policy", "method_preset"]

@@ -42,8 +42,8 @@ class TTTConfig:
     """Adapted parameter group (the paper: the image queries)."""
     reset_policy: Literal["episode", "never"] = "episode"
     """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual."""
-    capacity: int = 256
-    """Pairs a slot may hold before an update must drain it."""
+    capacity: int = 16
+    """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 
     def __post_init__(self) -> None:
         check_positive_int("batch_size", self.batch_size)
@@ -139,10 +139,8 @@ class TTTTrainer:
         pairs = pairs.reshape(-1)
         if valid is None:
             valid = pairs.get("valid", None)
-        if valid is not None:
-            pairs = pairs[valid.reshape(-1).bool()]
-        self.buffer.extend(pairs.exclude("valid", "age"))
-        return pairs.shape[0]
+        self.buffer.extend(pairs.exclude("valid", "age"), valid)
+        return pairs.shape[0] if valid is None else int(valid.sum())
 
     # -- the update --------------------------------------------------------------------------
     def _slot_losses(self, batch: TensorDictBase, num_ready: int) -> torch.Tensor:

@@ -1,0 +1,101 @@
+"""TTTTrainer: batched == sequential, only q moves, reset and NaN safety."""
+
+import copy
+
+import pytest
+import torch
+from mocks import TinyBackbone
+
+from t3vf_rl import keys as K
+from t3vf_rl.ttt import TTTConfig, TTTTrainer
+
+
+def q_of(backbone):
+    return backbone.image_queries.weight.detach().clone()
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "sgd"])
+def test_batched_equals_sequential(optimizer):
+    n, rounds = 3, 4
+    cfg = TTTConfig(batch_size=2, lr=0.05, optimizer=optimizer, grad_steps=2)
+    batched = TinyBackbone(num_slots=n)
+    trainer = TTTTrainer(batched, cfg)
+    singles = [TinyBackbone(num_slots=1) for _ in range(n)]
+    single_trainers = [TTTTrainer(b, cfg) for b in singles]
+    traj_b, traj_s = [], [[] for _ in range(n)]
+    for r in range(rounds):
+        slots = [0, 1, 2, 2, 1, 0] if r % 2 == 0 else [2, 1, 0, 1, 2, 0]
+        pairs = TinyBackbone.random_pairs(6, slots=slots, seed=r)
+        trainer.observe(pairs)
+        assert trainer.update().slots.tolist() == [0, 1, 2]
+        traj_b.append(q_of(batched))
+        for s in range(n):
+            mine = pairs[pairs["inputs", "t3vf", "slot"] == s].clone()
+            mine["inputs", "t3vf", "slot"].zero_()
+            single_trainers[s].observe(mine)
+            single_trainers[s].update()
+            traj_s[s].append(q_of(singles[s])[0])
+    for r in range(rounds):
+        for s in range(n):
+            torch.testing.assert_close(traj_b[r][s], traj_s[s][r], atol=1e-6, rtol=0)
+    assert not torch.equal(traj_b[-1], traj_b[0])
+
+
+def test_only_q_changes_and_reset_restores():
+    backbone = TinyBackbone(num_slots=2)
+    frozen = {k: v.clone() for k, v in backbone.state_dict().items() if "image_queries" not in k}
+    q0 = q_of(backbone)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.1))
+    for seed in range(3):
+        trainer.observe(TinyBackbone.random_pairs(4, slots=[0, 1, 0, 1], seed=seed))
+        trainer.update()
+    for k, v in backbone.state_dict().items():
+        if k in frozen:
+            assert torch.equal(v, frozen[k]), k
+    assert not torch.equal(q_of(backbone), q0)
+    assert all(p.grad is None for p in backbone.parameters())
+    trainer.end_episodes(torch.tensor([1]))
+    assert torch.equal(q_of(backbone)[1], q0[1]) and not torch.equal(q_of(backbone)[0], q0[0])
+    assert trainer.buffer.counts[1] == 0
+
+
+def test_never_reset_policy_keeps_q():
+    backbone = TinyBackbone(num_slots=1)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, reset_policy="never"))
+    trainer.observe(TinyBackbone.random_pairs(2, slots=[0, 0]))
+    trainer.update()
+    q = q_of(backbone)
+    trainer.end_episodes(torch.tensor([0]))
+    assert torch.equal(q_of(backbone), q)
+
+
+def test_nan_loss_leaves_q_untouched(monkeypatch):
+    backbone = TinyBackbone(num_slots=2)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.1))
+    q0 = q_of(backbone)
+    original = backbone.image_loss
+
+    def poisoned(inputs, target):
+        loss = original(inputs, target)
+        return loss + torch.where(inputs.get(K.SLOT_KEY) == 1, float("nan"), 0.0)
+
+    monkeypatch.setattr(backbone, "image_loss", poisoned)
+    trainer.observe(TinyBackbone.random_pairs(4, slots=[0, 1, 0, 1]))
+    result = trainer.update()
+    assert result.slots.tolist() == [0] and result.skipped.tolist() == [1]
+    assert torch.equal(q_of(backbone)[1], q0[1]) and not torch.equal(q_of(backbone)[0], q0[0])
+    assert trainer.num_skipped == 1 and trainer.optimizer.steps.tolist() == [1, 0]
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="batch_size=0"):
+        TTTConfig(batch_size=0)
+    with pytest.raises(ValueError, match="reset_policy='sometimes'"):
+        TTTConfig(reset_policy="sometimes")
+    with pytest.raises(ValueError, match="group='norm'"):
+        TTTTrainer(TinyBackbone(), TTTConfig(group="norm"))
+    trainer = TTTTrainer(copy.deepcopy(TinyBackbone()), TTTConfig(batch_size=1))
+    bad = TinyBackbone.random_pairs(1, slots=[0]).exclude(("inputs", "observation", "state"))
+    trainer.observe(bad)
+    with pytest.raises(KeyError, match="state"):
+        trainer.update()
