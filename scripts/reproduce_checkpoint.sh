@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Reproduce a shipped checkpoint from scratch: collect demonstrations, behaviour-clone, install.
+#
+#   scripts/reproduce_checkpoint.sh tabletop-clean       # clean demos only ("w/o perturbed train")
+#   scripts/reproduce_checkpoint.sh tabletop-perturbed   # + train-pool perturbations ("w/ perturbed train")
+#
+# Env vars: WORK (default runs/reproduce) holds the dataset and the run; INSTALL=1 copies the
+# final model into t3vf_rl/checkpoints/<name>/ (default 0: leave the shipped one alone).
+# Budget on a 2-core CPU machine: ~4 min collection + ~60-75 min training + ~1 min evaluation.
+set -euo pipefail
+name="${1:?usage: $0 tabletop-clean|tabletop-perturbed}"
+work="${WORK:-runs/reproduce}"
+case "$name" in
+  tabletop-clean)     pool=none;  seed=0 ;;
+  tabletop-perturbed) pool=train; seed=0 ;;
+  *) echo "unknown checkpoint $name (expected tabletop-clean or tabletop-perturbed)" >&2; exit 2 ;;
+esac
+data="$work/$name/demos"
+run="$work/$name/run"
+mkdir -p "$work/$name"
+start=$(date +%s)
+if [ ! -f "$data/meta.json" ]; then
+  t3vf-rl collect --output "$data" --pool "$pool" --episodes-per-task 200 --clean-fraction 0.25 \
+    --seed "$seed" --num-envs 8 --noise-std 0.2 --noise-fraction 0.5
+fi
+collected=$(date +%s)
+t3vf-rl train --dataset "$data" --output "$run" --steps 8000 --batch-size 32 --lr 5e-4 \
+  --warmup-steps 300 --min-lr-ratio 0.05 --weight-decay 0.01 --action-weight 1.0 --image-weight 1.0 \
+  --seed "$seed" --held-out 0.05 --checkpoint-every 1000 --eval-episodes 10 --eval-mode random
+end=$(date +%s)
+echo "{\"collect_s\": $((collected - start)), \"train_and_eval_s\": $((end - collected)), \"total_s\": $((end - start))}" \
+  | tee "$work/$name/wall_time.json"
+if [ "${INSTALL:-0}" = "1" ]; then
+  dest="t3vf_rl/checkpoints/$name"
+  mkdir -p "$dest"
+  cp "$run/model/model.safetensors" "$run/model/config.json" "$dest/"
+  cp "$run/train_config.json" "$dest/train_config.json"
+  cp "$data/meta.json" "$dest/dataset_meta.json"
+  echo "installed $dest"
+fi

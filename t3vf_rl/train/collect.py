@@ -1,0 +1,487 @@
+"""Scripted demonstrations -> an on-disk, memory-mapped demonstration dataset.
+
+:func:`rollout_episodes` steps a batched env (a ``SerialEnv`` or a single env)
+with a policy and yields every finished episode as one TensorDict of ``T + 1``
+rows: rows ``0..T-1`` hold ``o_t`` and the action taken, row ``T`` the final
+observation (``has_action`` False). Keeping the last frame lets the dataset
+pair any step with ``o_{t+n}`` up to the episode's very end.
+
+:func:`write_dataset` streams those episodes into a TensorDict memmap under a
+temporary directory and renames it into place only when every file is written,
+so a killed run never leaves a half-written dataset at ``output`` (atomic
+finalisation). Only successful episodes are kept: a failed expert episode
+would teach the policy to fail.
+
+On-disk layout (``<output>/``)::
+
+    meta.json        format version, counts, config, field list
+    episodes.jsonl   one line per kept episode: start row, length, task, dimension, level, seed, instruction
+    steps/           TensorDict memmap, one row per frame (see :data:`STEP_FIELDS`)
+
+Examples:
+    >>> import sys, tempfile; sys.path.insert(0, "tests")
+    >>> from mocks import CountingVLAEnv
+    >>> from torchrl.envs import SerialEnv
+    >>> env = SerialEnv(2, lambda: CountingVLAEnv(lengths=(3,)))
+    >>> eps = list(rollout_episodes(env, None, num_episodes=[2, 2]))
+    >>> [ep.batch_size[0] for _, ep in eps]  # 3 actions + the final frame
+    [4, 4, 4, 4]
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules.tokenizer import ByteTokenizer
+
+__all__ = [
+    "FORMAT_VERSION",
+    "STEP_FIELDS",
+    "EpisodeInfo",
+    "rollout_episodes",
+    "write_dataset",
+    "CollectConfig",
+    "NoisyExpert",
+    "episode_specs",
+    "collect",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Bumped whenever the on-disk layout changes.
+FORMAT_VERSION: int = 1
+
+#: Per-row fields of ``steps/`` (besides image/state/tokens/action under their VLA keys).
+STEP_FIELDS: tuple[str, ...] = (
+    "episode",  # int64: index of the episode in episodes.jsonl
+    "step",  # int64: t within the episode (0..T)
+    "has_action",  # bool: False on the final frame of an episode
+    "success",  # bool: the env reported success after this row's action
+    "task",  # int64: index into meta["tasks"]
+    "dimension",  # int64: index into meta["dimensions"] (0 = clean)
+    "level",  # int64: perturbation level (0 = clean)
+)
+
+
+@dataclass
+class EpisodeInfo:
+    """Metadata of one episode to collect (what ``episodes.jsonl`` records).
+
+    Attributes:
+        task: task name.
+        dimension: perturbation dimension (``"none"`` for clean).
+        level: perturbation level (0 for clean).
+        seed: episode seed.
+        extra: free-form JSON-able metadata.
+    """
+
+    task: str
+    dimension: str = "none"
+    level: int = 0
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _text_of(td: TensorDictBase, i: int, key=K.INSTRUCTION_KEY) -> str:
+    if key not in td.keys(include_nested=True):
+        return ""
+    value = td[key]
+    if isinstance(value, str):
+        return value
+    value = value.tolist() if hasattr(value, "tolist") else list(value)
+    return str(value[i]) if isinstance(value, (list, tuple)) else str(value)
+
+
+def rollout_episodes(
+    env: EnvBase,
+    policy: TensorDictModuleBase | Callable[[TensorDictBase], TensorDictBase] | None,
+    num_episodes: Sequence[int],
+    *,
+    max_steps: int = 10_000,
+    tokenizer: ByteTokenizer | None = None,
+    on_step: Callable[[], None] | None = None,
+    label_key=K.ACTION_KEY,
+) -> Iterator[tuple[tuple[int, int, str], TensorDict]]:
+    """Step ``env`` until sub-env ``i`` has finished ``num_episodes[i]`` episodes.
+
+    Args:
+        env: a batched env ``[N]`` (or an unbatched one, N = 1) that resets its
+            finished sub-envs itself (``step_and_maybe_reset``).
+        policy: writes ``"action"``; ``None`` draws random actions from the spec.
+        num_episodes: episodes to take from each sub-env (later ones are ignored).
+        max_steps: safety bound on batched steps.
+        tokenizer: instruction tokenizer (default ``ByteTokenizer()``, L = 64).
+        on_step: called once per batched step (progress bars).
+        label_key: the action recorded as the demonstration label (e.g. the
+            clean expert action when a noisy one is executed).
+
+    Yields:
+        ``((env_index, episode_index_in_env, instruction), episode)`` with
+        ``episode`` a TensorDict ``[T + 1]`` holding image, state, tokens,
+        action, ``step``, ``has_action`` and ``success``.
+    """
+    tokenizer = tokenizer or ByteTokenizer()
+    n = max(1, env.batch_size.numel())
+    if len(num_episodes) != n:
+        raise ValueError(f"num_episodes has {len(num_episodes)} entries for a batch of {n} envs")
+    done_count = [0] * n
+    rows: list[list[TensorDict]] = [[] for _ in range(n)]
+    texts: list[str] = [""] * n
+    td = env.reset()
+
+    def flat(x: TensorDictBase) -> TensorDictBase:
+        return x.reshape(n) if x.batch_dims else x.unsqueeze(0)
+
+    def obs_row(src: TensorDictBase, i: int) -> TensorDict:
+        return TensorDict(
+            {
+                K.IMAGE_KEY: src[K.IMAGE_KEY][i].clone(),
+                K.STATE_KEY: src[K.STATE_KEY][i].float().clone(),
+            },
+            batch_size=[],
+        )
+
+    ft = flat(td)
+    for i in range(n):
+        texts[i] = _text_of(ft, i)
+    for _ in range(max_steps):
+        if all(done_count[i] >= num_episodes[i] for i in range(n)):
+            return
+        if policy is None:
+            td.update(env.full_action_spec.rand())
+        else:
+            td = policy(td)
+        td, next_root = env.step_and_maybe_reset(td)
+        if on_step is not None:
+            on_step()
+        ft, nxt = flat(td), flat(td.get("next"))
+        done = nxt["done"].reshape(n)
+        success = nxt.get(K.SUCCESS_KEY, torch.zeros(n, 1, dtype=torch.bool)).reshape(n)
+        action = ft[label_key].reshape(n, -1)
+        for i in range(n):
+            if done_count[i] >= num_episodes[i]:
+                continue
+            row = obs_row(ft, i)
+            row["action"] = action[i].float().clone()
+            row["success"] = success[i].clone()
+            rows[i].append(row)
+            if not bool(done[i]):
+                continue
+            last = obs_row(nxt, i)
+            last["action"] = torch.zeros_like(action[i], dtype=torch.float32)
+            last["success"] = success[i].clone()
+            ep_rows = rows[i] + [last]
+            episode = torch.stack(ep_rows)
+            t = episode.batch_size[0]
+            episode["step"] = torch.arange(t)
+            has_action = torch.ones(t, dtype=torch.bool)
+            has_action[-1] = False
+            episode["has_action"] = has_action
+            tokens = tokenizer([texts[i]])[0]
+            episode[K.INSTRUCTION_TOKENS_KEY] = tokens.expand(t, -1).clone()
+            yield (i, done_count[i], texts[i]), episode
+            done_count[i] += 1
+            rows[i] = []
+        td = next_root
+        ft = flat(td)
+        for i in range(n):
+            if bool(done[i]):  # the sub-env was reset: read its new instruction
+                texts[i] = _text_of(ft, i)
+    raise RuntimeError(f"rollout_episodes: max_steps={max_steps} reached with episodes {done_count} of {list(num_episodes)}")
+
+
+def write_dataset(
+    output: str | os.PathLike,
+    episodes: Iterable[tuple[EpisodeInfo, str, TensorDict]],
+    *,
+    capacity: int,
+    tasks: Sequence[str],
+    dimensions: Sequence[str],
+    config: dict[str, Any] | None = None,
+    keep_failures: bool = False,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Stream ``(info, instruction, episode)`` triples into a dataset at ``output``, atomically.
+
+    Everything is written under ``<output>.tmp-<uuid>`` (same filesystem) and
+    renamed to ``output`` at the end; an interrupted run leaves only that temp
+    directory, never a partial ``output``.
+
+    Args:
+        output: final dataset directory (must not exist unless ``overwrite``).
+        episodes: episodes as yielded by :func:`rollout_episodes`, with their info.
+        capacity: upper bound on the total rows (pre-allocated, sparse on disk).
+        tasks: task vocabulary (row ``task`` is an index into it).
+        dimensions: dimension vocabulary; ``dimensions[0]`` should be ``"none"``.
+        config: JSON-able collection config, stored in ``meta.json``.
+        keep_failures: also keep episodes without success (default: drop them).
+        overwrite: replace an existing ``output``.
+
+    Returns:
+        the ``meta.json`` content.
+    """
+    output = Path(output)
+    if output.exists() and not overwrite:
+        raise FileExistsError(f"output={str(output)!r} exists; pass overwrite=True (--overwrite) to replace it")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.parent / f".{output.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    task_index = {t: i for i, t in enumerate(tasks)}
+    dim_index = {d: i for i, d in enumerate(dimensions)}
+    buffer: TensorDictBase | None = None
+    cursor = 0
+    kept = dropped = 0
+    lines: list[dict[str, Any]] = []
+    start_time = time.time()
+    try:
+        for info, text, ep in episodes:
+            ok = bool(ep["success"].any())
+            if not ok and not keep_failures:
+                dropped += 1
+                continue
+            t = ep.batch_size[0]
+            ep = ep.clone()
+            ep["episode"] = torch.full((t,), kept, dtype=torch.long)
+            ep["task"] = torch.full((t,), task_index[info.task], dtype=torch.long)
+            ep["dimension"] = torch.full((t,), dim_index[info.dimension], dtype=torch.long)
+            ep["level"] = torch.full((t,), int(info.level), dtype=torch.long)
+            if buffer is None:
+                # Lay the buffer out like the first episode: memmap files sized for
+                # `capacity` rows, written in place, trimmed at the end.
+                buffer = ep[0].expand(capacity).memmap_like(tmp / "buffer")
+            if cursor + t > capacity:
+                raise ValueError(f"capacity={capacity} rows is too small (episode {kept} ends at {cursor + t})")
+            buffer[cursor : cursor + t] = ep
+            lines.append(
+                {
+                    "episode": kept,
+                    "start": cursor,
+                    "length": t - 1,
+                    "success": ok,
+                    "task": info.task,
+                    "dimension": info.dimension,
+                    "level": int(info.level),
+                    "seed": int(info.seed),
+                    "instruction": text,
+                    **info.extra,
+                }
+            )
+            cursor += t
+            kept += 1
+        if buffer is None:
+            raise RuntimeError("write_dataset: no episode was kept (every expert episode failed?)")
+        buffer[:cursor].memmap(tmp / "steps", copy_existing=True)
+        del buffer
+        shutil.rmtree(tmp / "buffer")
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "num_episodes": kept,
+            "num_dropped": dropped,
+            "num_rows": cursor,
+            "num_transitions": cursor - kept,
+            "tasks": list(tasks),
+            "dimensions": list(dimensions),
+            "fields": STEP_FIELDS,
+            "wall_time_s": round(time.time() - start_time, 1),
+            "config": config or {},
+        }
+        with open(tmp / "episodes.jsonl", "w") as f:
+            for line in lines:
+                f.write(json.dumps(line) + "\n")
+        with open(tmp / "meta.json", "w") as f:
+            json.dump(meta, f, indent=2)
+        if output.exists():
+            shutil.rmtree(output)
+        os.replace(tmp, output)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    logger.info("wrote %d episodes (%d rows, %d dropped) to %s", kept, cursor, dropped, output)
+    return meta
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(asdict(obj) if hasattr(obj, "__dataclass_fields__") else obj, default=str))
+
+
+# ---------------------------------------------------------------------- the tabletop recipe
+@dataclass
+class CollectConfig:
+    """Scripted-demonstration collection on the tabletop suite (every field is a ``t3vf-rl collect`` option)."""
+
+    output: str = "demos/clean"
+    """Dataset directory to create (written atomically)."""
+    tasks: list[str] = field(default_factory=lambda: ["all"])
+    """Task names, or ``all``."""
+    episodes_per_task: int = 150
+    """Expert episodes attempted per task (failed ones are dropped)."""
+    pool: str = "none"
+    """``none`` (clean scenes) or ``train`` (the train pools of all seven perturbation dimensions)."""
+    clean_fraction: float = 0.25
+    """With ``pool=train``: fraction of each task's episodes left clean."""
+    seed: int = 0
+    """Offset of the episode seeds (clean: 100000 + seed + i; perturbed: 200000 + seed + i)."""
+    num_envs: int = 8
+    """Envs stepped together (a SerialEnv in this process: the expert reads the simulators)."""
+    image_size: int = 64
+    """Image side."""
+    noise_std: float = 0.2
+    """Std of Gaussian noise added to the *executed* xyz actions (DART-style); labels stay the clean expert action."""
+    noise_fraction: float = 0.5
+    """Fraction of episodes collected with executed-action noise (the rest noise-free)."""
+    overwrite: bool = False
+    """Replace an existing dataset at ``output``."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+#: ``label`` written by :class:`NoisyExpert` next to the executed action.
+EXPERT_ACTION_KEY = (K.T3VF_KEY, "expert_action")
+
+
+class NoisyExpert(TensorDictModuleBase):
+    """Executes the scripted expert's action plus Gaussian xyz noise; records the clean action as the label.
+
+    Executing perturbed actions while labelling with the expert's clean action
+    (DART, Laskey et al. 2017) shows the learner how to recover from its own
+    drift; the experts are stateless so the label is valid in any state.
+
+    Args:
+        env: the (batched) tabletop env the expert reads.
+        noise_std: per-env noise std ``[N]`` (0 for noise-free envs), in action units.
+        seed: seed of the noise.
+
+    Examples:
+        >>> from t3vf_rl.envs import TabletopEnv
+        >>> env = TabletopEnv("lift_red", seed=0)
+        >>> td = NoisyExpert(env, torch.tensor([0.2]))(env.reset())
+        >>> td["action"].shape, td["t3vf", "expert_action"].shape
+        (torch.Size([4]), torch.Size([4]))
+    """
+
+    def __init__(self, env: EnvBase, noise_std: torch.Tensor, seed: int = 0):
+        super().__init__()
+        self.env = [env]  # not a submodule
+        self.noise_std = torch.as_tensor(noise_std, dtype=torch.float32).reshape(-1)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.in_keys = []
+        self.out_keys = [K.ACTION_KEY, EXPERT_ACTION_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from t3vf_rl.envs import expert_actions
+
+        clean = expert_actions(self.env[0])
+        noise = torch.randn(clean.shape, generator=self.generator) * self.noise_std[:, None]
+        noise[:, 3] = 0  # gripper commands stay clean: noise there only drops blocks
+        executed = (clean + noise).clamp(-1, 1)
+        shape = (*tensordict.batch_size, clean.shape[-1])
+        tensordict.set(K.ACTION_KEY, executed.reshape(shape))
+        tensordict.set(EXPERT_ACTION_KEY, clean.reshape(shape))
+        return tensordict
+
+
+def episode_specs(cfg: CollectConfig) -> list:
+    """The :class:`~t3vf_rl.envs.EpisodeSpec` list ``cfg`` collects (task-major, deterministic).
+
+    Seeds come from the training ranges of :mod:`t3vf_rl.envs.benchmark_sets`
+    (disjoint from every evaluation and validation seed).
+    """
+    from t3vf_rl.envs import DIMENSIONS, LEVELS, TASKS, EpisodeSpec, get_task
+
+    tasks = list(TASKS) if cfg.tasks in (["all"], "all") else [get_task(t).name for t in cfg.tasks]
+    if cfg.pool not in ("none", "train"):
+        raise ValueError(f"pool={cfg.pool!r}; expected 'none' or 'train'")
+    specs = []
+    for task in tasks:
+        n_clean = cfg.episodes_per_task if cfg.pool == "none" else int(round(cfg.clean_fraction * cfg.episodes_per_task))
+        for j in range(cfg.episodes_per_task):
+            if j < n_clean:
+                specs.append(EpisodeSpec(task, "clean", 0, 100_000 + cfg.seed + j))
+            else:
+                k = j - n_clean
+                dim = DIMENSIONS[k % len(DIMENSIONS)]
+                level = LEVELS[(k // len(DIMENSIONS)) % len(LEVELS)]
+                specs.append(EpisodeSpec(task, dim, level, 200_000 + cfg.seed + j, "train"))
+    return specs
+
+
+def collect(cfg: CollectConfig) -> dict[str, Any]:
+    """Collect ``cfg``'s expert episodes into a dataset at ``cfg.output``; return its meta."""
+    from functools import partial
+
+    from torchrl.envs import SerialEnv
+
+    from t3vf_rl.envs import DIMENSIONS, TASKS, TabletopEnv
+
+    torch.set_num_threads(1)
+    specs = episode_specs(cfg)
+    n = max(1, min(cfg.num_envs, len(specs)))
+    # Interleave tasks over envs so every env finishes at about the same time.
+    order = sorted(range(len(specs)), key=lambda i: (i % cfg.episodes_per_task, i))
+    per_env = [[specs[i] for i in order[e::n]] for e in range(n)]
+    env = SerialEnv(
+        n,
+        [partial(TabletopEnv, image_size=cfg.image_size, pool="train", episodes=per_env[e]) for e in range(n)],
+    )
+    g = torch.Generator().manual_seed(cfg.seed)
+    # episode-level noise switch: env e's k-th episode is noisy iff flags[e][k]
+    flags = [(torch.rand(len(p), generator=g) < cfg.noise_fraction).tolist() for p in per_env]
+    policy = NoisyExpert(env, torch.zeros(n), seed=cfg.seed)
+    counts = [0] * n
+
+    def set_noise() -> None:
+        policy.noise_std = torch.tensor(
+            [cfg.noise_std if counts[e] < len(flags[e]) and flags[e][counts[e]] else 0.0 for e in range(n)]
+        )
+
+    from tqdm.auto import tqdm
+
+    horizon = max(TASKS[s.task].horizon for s in specs)
+    bar = tqdm(total=len(specs), desc="collect", disable=not cfg.progress, dynamic_ncols=True)
+    kept = 0
+
+    def episodes() -> Iterator[tuple[EpisodeInfo, str, TensorDict]]:
+        nonlocal kept
+        set_noise()
+        for (e, k, text), ep in rollout_episodes(
+            env, policy, [len(p) for p in per_env], max_steps=horizon * (max(map(len, per_env)) + 2),
+            label_key=EXPERT_ACTION_KEY,
+        ):
+            spec = per_env[e][k]
+            counts[e] += 1
+            set_noise()
+            ok = bool(ep["success"].any())
+            kept += ok
+            bar.update(1)
+            bar.set_postfix(kept=kept)
+            info = EpisodeInfo(
+                spec.task, "none" if spec.dimension == "clean" else spec.dimension, spec.level, spec.seed,
+                extra={"noisy": bool(flags[e][k]), "pool": spec.pool or "train"},
+            )
+            yield info, text, ep
+
+    capacity = sum(TASKS[s.task].horizon + 1 for s in specs)
+    try:
+        meta = write_dataset(
+            cfg.output, episodes(), capacity=capacity, tasks=list(TASKS), dimensions=["none", *DIMENSIONS],
+            config=_jsonable(cfg), overwrite=cfg.overwrite,
+        )
+    finally:
+        bar.close()
+        env.close()
+    return meta

@@ -1,0 +1,167 @@
+"""A small success evaluation of a trained backbone (base policy, no test-time training).
+
+Used at the end of ``t3vf-rl train`` and for the model cards. The policy is
+:func:`t3vf_rl.ttt.recipe.make_policy`: one backbone pass draws K action
+chunks, the executed action is the first step of their mean (receding
+horizon, re-planned every step). ``mode="random"`` samples the K chunks
+(the rule every T3VF method executes); ``mode="deterministic"`` collapses
+them to the flow's deterministic decode.
+
+Examples:
+    >>> from t3vf_rl.modules.checkpoint import load_checkpoint  # doctest: +SKIP
+    >>> res = evaluate_episodes(load_checkpoint("tabletop-clean"), get_episode_set("clean")[:8])  # doctest: +SKIP
+    >>> res["success_rate"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from collections.abc import Sequence
+from functools import partial
+from typing import Any
+
+import torch
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.envs import Compose, SerialEnv, TransformedEnv
+
+from t3vf_rl.modules.contract import VFBackbone
+
+__all__ = ["evaluate_episodes", "evaluate_clean", "summarize"]
+
+logger = logging.getLogger(__name__)
+
+
+def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate overall and per task / dimension / level from per-episode results."""
+
+    def rate(rows: list[dict[str, Any]]) -> float:
+        return sum(r["success"] for r in rows) / max(1, len(rows))
+
+    groups: dict[str, dict[str, list]] = {"task": defaultdict(list), "dimension": defaultdict(list), "level": defaultdict(list)}
+    for r in results:
+        for g in groups:
+            groups[g][str(r[g])].append(r)
+    return {
+        "episodes": len(results),
+        "success_rate": rate(list(results)),
+        **{f"by_{g}": {k: rate(v) for k, v in sorted(rows.items())} for g, rows in groups.items()},
+    }
+
+
+@torch.no_grad()
+def evaluate_episodes(
+    backbone: VFBackbone,
+    episodes: Sequence[Any],
+    *,
+    num_envs: int = 8,
+    mode: str = "random",
+    seed: int = 0,
+    image_size: int = 64,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Run ``backbone``'s base policy on the given :class:`~t3vf_rl.envs.EpisodeSpec` list.
+
+    Args:
+        backbone: the trained model (its slot count is set to 1).
+        episodes: the episodes to run (each exactly once).
+        num_envs: envs stepped together.
+        mode: ``"random"`` (mean of K sampled chunks) or ``"deterministic"``.
+        seed: seed of the action-sampling noise.
+        image_size: env image side.
+        progress: show a progress bar.
+
+    Returns:
+        :func:`summarize` of the per-episode results, plus ``per_episode``.
+    """
+    from t3vf_rl.envs import TabletopEnv
+    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
+    from t3vf_rl.ttt.recipe import make_policy
+
+    if mode not in ("random", "deterministic"):
+        raise ValueError(f"mode={mode!r}; expected 'random' or 'deterministic'")
+    episodes = list(episodes)
+    n = max(1, min(num_envs, len(episodes)))
+    per_env = [episodes[e::n] for e in range(n)]
+    if backbone.num_slots != 1:
+        backbone.set_num_slots(1)
+    backbone.eval()
+    max_len = getattr(backbone.config, "max_instruction_length", 64)
+    from t3vf_rl.modules.tokenizer import ByteTokenizer
+
+    env = TransformedEnv(
+        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, episodes=per_env[e]) for e in range(n)]),
+        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_len)), AdaptationSlot(n, shared=True)),
+    )
+    policy = make_policy(backbone)
+    old_gen = getattr(backbone, "generator", None)
+    backbone.generator = torch.Generator().manual_seed(seed)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(episodes), desc=f"eval[{mode}]", disable=not progress, dynamic_ncols=True)
+    results: list[dict[str, Any]] = []
+    counts = [0] * n
+    steps = [0] * n
+    it = InteractionType.RANDOM if mode == "random" else InteractionType.DETERMINISTIC
+    try:
+        with set_interaction_type(it):
+            td = env.reset()
+            while any(counts[e] < len(per_env[e]) for e in range(n)):
+                td = policy(td)
+                td, root = env.step_and_maybe_reset(td)
+                nxt = td["next"]
+                done = nxt["done"].reshape(n).tolist()
+                success = nxt["success"].reshape(n).tolist()
+                for e in range(n):
+                    if counts[e] >= len(per_env[e]):
+                        continue
+                    steps[e] += 1
+                    if done[e]:
+                        spec = per_env[e][counts[e]]
+                        results.append(
+                            {
+                                "task": spec.task, "dimension": spec.dimension, "level": spec.level,
+                                "seed": spec.seed, "success": bool(success[e]), "length": steps[e],
+                            }
+                        )
+                        counts[e] += 1
+                        steps[e] = 0
+                        bar.update(1)
+                        bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.2f}")
+                td = root
+    finally:
+        bar.close()
+        env.close()
+        backbone.generator = old_gen
+    out = summarize(results)
+    out["mode"] = mode
+    out["per_episode"] = results
+    return out
+
+
+def evaluate_clean(
+    backbone: VFBackbone,
+    *,
+    episodes_per_task: int = 5,
+    num_envs: int = 8,
+    mode: str = "random",
+    seed: int = 0,
+    set_name: str = "validation",
+    progress: bool = False,
+) -> dict[str, Any]:
+    """In-distribution check: the first ``episodes_per_task`` clean episodes per task of ``set_name``.
+
+    ``validation`` (clean seeds 50000+) is disjoint from both the training seeds
+    and the benchmark's ``clean`` set, so training-time checks never touch the
+    benchmark.
+    """
+    from t3vf_rl.envs import get_episode_set
+
+    chosen: dict[str, list] = defaultdict(list)
+    for spec in get_episode_set(set_name):
+        if len(chosen[spec.task]) < episodes_per_task:
+            chosen[spec.task].append(spec)
+    specs = [s for task in chosen for s in chosen[task]]
+    out = evaluate_episodes(backbone, specs, num_envs=num_envs, mode=mode, seed=seed, progress=progress)
+    out["set"] = set_name
+    return out

@@ -1,0 +1,66 @@
+"""Tiny end-to-end run (collect -> train -> save -> load -> act) and exact resume after interruption."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from t3vf_rl.modules.checkpoint import load_checkpoint
+from t3vf_rl.train.bc import TrainConfig, cosine_with_warmup, latest_checkpoint, train
+from t3vf_rl.train.collect import CollectConfig, collect
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "lift"
+    meta = collect(CollectConfig(output=str(out), tasks=["lift_red"], episodes_per_task=2, num_envs=2, progress=False))
+    assert meta["num_episodes"] == 2 and meta["num_transitions"] > 10
+    return out
+
+
+def _cfg(demos, out, **kw) -> TrainConfig:
+    base = dict(
+        dataset=str(demos), output=str(out), preset="tiny", steps=6, batch_size=4, warmup_steps=2,
+        checkpoint_every=3, log_every=1, held_out=0.0, eval_episodes=0, tensorboard=False, progress=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_end_to_end_collect_train_save_load_act(demos, tmp_path):
+    from t3vf_rl.envs import EpisodeSpec
+    from t3vf_rl.train.evaluate import evaluate_episodes
+
+    summary = train(_cfg(demos, tmp_path / "run", steps=4))
+    assert summary["steps"] == 4 and (tmp_path / "run" / "metrics.csv").exists()
+    model = load_checkpoint(tmp_path / "run" / "model")
+    res = evaluate_episodes(model, [EpisodeSpec("lift_red", "clean", 0, 7)], num_envs=1)
+    assert res["episodes"] == 1 and res["per_episode"][0]["length"] >= 1
+    meta = json.loads((tmp_path / "run" / "model" / "config.json").read_text())["metadata"]
+    assert meta["steps"] == 4 and meta["train_config"]["preset"] == "tiny"
+
+
+def test_resume_after_interruption_equals_uninterrupted(demos, tmp_path):
+    train(_cfg(demos, tmp_path / "straight"))
+    interrupted = _cfg(demos, tmp_path / "resumed", stop_after=3)
+    summary = train(interrupted)
+    assert summary["stopped_early"] and latest_checkpoint(tmp_path / "resumed").name == "step_0000003"
+    train(_cfg(demos, tmp_path / "resumed"))  # resumes at step 3
+    a = load_checkpoint(tmp_path / "straight" / "model").state_dict()
+    b = load_checkpoint(tmp_path / "resumed" / "model").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+    def losses(run):
+        with open(tmp_path / run / "metrics.csv") as f:
+            return [(r["step"], r["loss"]) for r in csv.DictReader(f)]
+
+    assert losses("straight") == losses("resumed") and len(losses("straight")) == 6
+
+
+def test_cosine_schedule_shape():
+    lrs = [cosine_with_warmup(s, total=100, warmup=10, min_ratio=0.1) for s in range(101)]
+    assert lrs[0] == pytest.approx(0.1) and max(lrs) == pytest.approx(1.0)
+    assert lrs[-1] == pytest.approx(0.1) and all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))
