@@ -130,8 +130,8 @@ class ForesightVLAConfig:
     decoder_channels: tuple[int, ...] = (64, 32)
     change_weight: float = 0.0
     action_hidden: int = 256
-    action_depth: int = 3
-    flow_steps: int = 10
+    action_depth: int = 2
+    flow_steps: int = 5
     flow_repeats: int = 4
     image_loss_weight: float = 1.0
     action_loss_weight: float = 1.0

@@ -104,14 +104,17 @@ class _Block(nn.Module):
 
 
 class ReferenceVF(ForesightVLABase):
-    """Mantis-shaped reference VF-VLA (~1.6 M parameters at the defaults).
+    """Mantis-shaped reference VF-VLA (~1.8 M parameters at the defaults).
 
     Tokens ``[pooled byte instruction (4) | state | gap | 16 patch + 4 keypoint
     image tokens] [8 image queries | 4 action queries]`` go through a 4-block
-    pre-LN transformer of width 128. The image head predicts o_{t+4} from the
-    image-query states and an 8x8 context; the flow-matching action head decodes
-    K chunks of 4 actions from the action-query states. See
-    :mod:`t3vf_rl.modules.reference._base` for the masks and the prefix cache.
+    pre-LN transformer of width 128 (bidirectional inside the prefix, causal
+    after it). The image head predicts o_{t+4} from the image-query states and
+    an 8x8 context of o_t; the flow-matching action head decodes K chunks of 4
+    actions from the action-query states in one batched call (5 Euler steps).
+    With the foresight bottleneck (default) the action queries read the image
+    queries, the instruction, state and gap tokens, never the image tokens.
+    See :mod:`t3vf_rl.modules.reference._base` for the masks and the prefix cache.
 
     Args:
         config: the configuration (default :class:`ReferenceVFConfig`).

@@ -1,0 +1,173 @@
+"""Speed of the VF backbones on CPU: act-time forward and prefix-cached vs full TTT updates.
+
+Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
+
+* ``forward_ms``: one batched policy forward for ``--envs`` envs with K samples
+  (no grad, RANDOM exploration), including writing the prefix cache;
+* ``update_cached_ms`` / ``update_full_ms``: one TTT update on ``--pairs`` pairs,
+  i.e. ``image_loss`` + ``autograd.grad`` w.r.t. the image queries, from the
+  stored prefix cache or recomputing the prefix from the raw inputs, and their ratio;
+* ``train_step_ms``: one behaviour-cloning AdamW step on a batch of ``--train-batch``.
+
+Timings are medians over ``--repeats`` runs after warm-up, as wall time and as
+this thread's CPU time (``*_cpu_ms``; steadier when other jobs share the cores;
+the cached/full ratio uses it). Run::
+
+    python benchmarks/bench_modules.py                 # reference model
+    python benchmarks/bench_modules.py --backbone hf   # Qwen2 backbone (needs the hf extra)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY, ReferenceVF
+from t3vf_rl.modules.tokenizer import ByteTokenizer
+
+logger = logging.getLogger("bench_modules")
+
+
+@dataclass
+class Args:
+    """Benchmark arguments."""
+
+    backbone: str = "reference"
+    """``reference`` or ``hf``."""
+    envs: int = 8
+    """Batched envs of the act-time forward."""
+    samples: int = 5
+    """K, action samples per forward."""
+    pairs: int = 4
+    """B, pairs per TTT update."""
+    train_batch: int = 64
+    """Batch of the behaviour-cloning step (0 skips it)."""
+    repeats: int = 30
+    """Timed repetitions (median reported)."""
+    threads: int = 1
+    """torch threads."""
+
+
+def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> tuple[float, float]:
+    """(wall, thread-CPU) medians in ms; on a shared machine the CPU time is the steadier figure."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.thread_time()
+        fn()
+        cpu.append(time.thread_time() - c)
+        wall.append(time.perf_counter() - w)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+
+
+def make_backbone(name: str, samples: int):
+    if name == "reference":
+        return ReferenceVF(num_samples=samples)
+    if name == "hf":
+        from t3vf_rl.modules.hf_backbone import HFVFBackbone
+
+        return HFVFBackbone(num_samples=samples)
+    raise ValueError(f"backbone={name!r}; expected 'reference' or 'hf'")
+
+
+def make_inputs(model, n: int) -> TensorDict:
+    c = model.config
+    g = torch.Generator().manual_seed(0)
+    s = c.image_size
+    return TensorDict(
+        {
+            K.IMAGE_KEY: torch.randint(0, 256, (n, 3, s, s), dtype=torch.uint8, generator=g),
+            K.STATE_KEY: torch.randn(n, c.state_dim, generator=g),
+            K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(c.max_instruction_length)(
+                ["put the red block on the plate"] * n
+            ),
+            K.SLOT_KEY: torch.arange(n) % model.num_slots,
+        },
+        batch_size=[n],
+    )
+
+
+def run(args: Args) -> dict[str, float]:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = make_backbone(args.backbone, args.samples).eval()
+    model.set_num_slots(args.envs)
+    td = make_inputs(model, args.envs)
+    out: dict[str, float] = {"params_M": sum(p.numel() for p in model.parameters()) / 1e6}
+
+    def forward() -> None:
+        with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
+            model(td.clone(False))
+
+    out["forward_ms"], out["forward_cpu_ms"] = _median_ms(forward, args.repeats)
+
+    with torch.no_grad():
+        acted = model(td.clone())
+    pairs = acted[: args.pairs]
+    target = make_inputs(model, args.pairs)[K.IMAGE_KEY]
+    q = model.image_queries.weight
+    cached_in = pairs.select(*model.pair_input_keys)
+    full_in = pairs.select(*model.in_keys)
+
+    def update(inputs: TensorDict, use_cache: bool) -> None:
+        loss = model.image_loss(inputs, target, use_cache=use_cache)
+        torch.autograd.grad(loss.mean(), [q])
+
+    out["update_cached_ms"], out["update_cached_cpu_ms"] = _median_ms(
+        lambda: update(cached_in, True), args.repeats
+    )
+    out["update_full_ms"], out["update_full_cpu_ms"] = _median_ms(
+        lambda: update(full_in, False), args.repeats
+    )
+    out["update_ratio_cached_over_full"] = out["update_cached_cpu_ms"] / out["update_full_cpu_ms"]
+
+    if args.train_batch:
+        model.set_num_slots(1)
+        model.train()
+        batch = make_inputs(model, args.train_batch)
+        c = model.config
+        batch[K.ACTION_CHUNK_KEY] = torch.rand(args.train_batch, c.chunk_size, c.action_dim) * 2 - 1
+        batch[FUTURE_IMAGE_KEY] = batch[K.IMAGE_KEY]
+        opt = torch.optim.AdamW(model.parameter_groups(0.01), lr=1e-4)
+
+        def step() -> None:
+            loss, _ = model.training_loss(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        out["train_step_ms"], out["train_step_cpu_ms"] = _median_ms(
+            step, max(3, args.repeats // 5), warmup=2
+        )
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    for name, field in Args.__dataclass_fields__.items():
+        parser.add_argument(
+            f"--{name.replace('_', '-')}", type=type(field.default), default=field.default
+        )
+    args = Args(**vars(parser.parse_args()))
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = run(args)
+    logger.info(
+        json.dumps({"args": vars(args), **{k: round(v, 3) for k, v in result.items()}}, indent=2)
+    )
+
+
+if __name__ == "__main__":
+    main()
