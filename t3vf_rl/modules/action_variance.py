@@ -37,6 +37,7 @@ class ActionVariance(TensorDictModuleBase):
         has_chunk: whether the samples carry a chunk dimension.
 
     Examples:
+        >>> import torch
         >>> from tensordict import TensorDict
         >>> samples = torch.tensor([[[[0.0, 0.0]]], [[[2.0, 0.0]]]]).transpose(0, 1)  # [1, K=2, 1, 2]
         >>> td = TensorDict({("t3vf", "action_samples"): samples}, batch_size=[1])

@@ -95,7 +95,8 @@ class TTTTrainer:
         >>> backbone = TinyBackbone(num_slots=2)
         >>> trainer = TTTTrainer(backbone, TTTConfig(batch_size=2))
         >>> pairs = TinyBackbone.random_pairs(4, slots=[0, 0, 1, 0])
-        >>> trainer.observe(pairs)
+        >>> trainer.observe(pairs)  # returns how many pairs were valid
+        4
         >>> trainer.update().slots.tolist()
         [0]
     """

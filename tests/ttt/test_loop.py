@@ -23,6 +23,8 @@ def run(n, trainer_cfg, gate, frames_per_batch=None, episodes=6, seed=0):
 
 
 def test_full_ttt_episodes_update_and_reset():
+    torch.manual_seed(0)
+    frozen = {k: v.clone() for k, v in TinyBackbone(num_slots=2).state_dict().items() if "image_queries" not in k}
     backbone, trainer, records = run(2, TTTConfig(batch_size=2, lr=0.1), GateConfig(mode="rolling", window=3, rho=0.5))
     assert len(records) == 6
     assert {r.env for r in records} == {0, 1}
@@ -32,8 +34,12 @@ def test_full_ttt_episodes_update_and_reset():
     assert all(r.accept_rate <= (r.steps - 3) / r.steps + 1e-9 for r in records)
     with_updates = [r for r in records if r.updates]
     assert all(r.ttt_loss == r.ttt_loss and r.update_time > 0 for r in with_updates)
-    # after the episode the env's slot is back at the checkpoint's q (reset policy "episode")
-    assert int(trainer.optimizer.steps.sum()) <= 2 * 20
+    # every non-q parameter is bit-identical after the TTT episodes
+    for k, v in backbone.state_dict().items():
+        if k in frozen:
+            assert torch.equal(v, frozen[k]), k
+    # the step counts never exceed one episode's worth: the reset policy cleared them at episode ends
+    assert int(trainer.optimizer.steps.max()) <= 20 // 2
 
 
 def test_base_run_has_no_updates_and_same_steps():
