@@ -100,7 +100,7 @@ class DelayedPairing(Transform):
         self.pair_key = pair_key
         self.register_buffer("filled", torch.zeros(num_envs, dtype=torch.long))
         self.register_buffer("position", torch.zeros((), dtype=torch.long))
-        self.register_buffer("accepted", torch.zeros(num_envs, gap, dtype=torch.bool))
+        self.register_buffer("accepted", torch.zeros(gap, num_envs, dtype=torch.bool))
         self._allocated = False
         if all(k in self.input_specs for k in input_keys) and image_key in self.input_specs:
             self._allocate(self.input_specs)
@@ -111,12 +111,12 @@ class DelayedPairing(Transform):
         return f"ring_{i}"
 
     def _allocate(self, specs: Mapping[NestedKey, TensorSpec]) -> None:
-        """Allocate one ``[N, gap, *shape]`` ring per input key."""
+        """Allocate one ``[gap, N, *shape]`` ring per input key (a step's entry is contiguous)."""
         for i, key in enumerate(self.input_keys):
             spec = specs[key]
             self.register_buffer(
                 self._name(i),
-                torch.zeros((self.num_envs, self.gap, *spec.shape), dtype=spec.dtype, device=spec.device),
+                torch.zeros((self.gap, self.num_envs, *spec.shape), dtype=spec.dtype, device=spec.device),
             )
         self._allocated = True
 
@@ -152,7 +152,7 @@ class DelayedPairing(Transform):
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)  # noqa: E501
 
     def ring(self, key: NestedKey) -> torch.Tensor:
-        """The ``[N, gap, *shape]`` ring of ``key``."""
+        """The ``[gap, N, *shape]`` ring of ``key``."""
         self._ensure_allocated()
         return getattr(self, self._name(self.input_keys.index(key if isinstance(key, str) else tuple(key))))
 
@@ -168,9 +168,9 @@ class DelayedPairing(Transform):
             ring = getattr(self, self._name(i))
             value = tensordict.get(key, None)
             if value is None:
-                ring[:, pos].zero_()
+                ring[pos].zero_()
             else:
-                ring[:, pos] = value.reshape(n, *ring.shape[2:]).to(ring)
+                ring[pos] = value.reshape(ring.shape[1:])
         if self.accept_key is None:
             accepted = torch.ones(n, dtype=torch.bool, device=self.accepted.device)
         else:
@@ -180,7 +180,7 @@ class DelayedPairing(Transform):
                 if acc is None
                 else acc.reshape(n).to(self.accepted.device, torch.bool)
             )
-        self.accepted[:, pos] = accepted
+        self.accepted[pos] = accepted
         self.filled.add_(1)
         # 2. the oldest entry (step t+1-n) meets o_{t+1}: that is the pair (inputs_{t'}, o_{t'+n}).
         oldest = (pos + 1) % self.gap
@@ -190,7 +190,7 @@ class DelayedPairing(Transform):
         inputs = TensorDict({}, batch_size=batch, device=next_tensordict.device)
         for i, key in enumerate(self.input_keys):
             ring = getattr(self, self._name(i))
-            inputs.set(key, ring[:, oldest].clone().reshape((*batch, *ring.shape[2:])))
+            inputs.set(key, ring[oldest].clone().reshape((*batch, *ring.shape[2:])))
         target = next_tensordict.get(self.image_key, None)
         if target is None:
             raise KeyError(f"DelayedPairing: the next observation has no {self.image_key!r}")
@@ -198,7 +198,7 @@ class DelayedPairing(Transform):
             {
                 "inputs": inputs,
                 "target_image": target,
-                "valid": (complete & self.accepted[:, oldest]).reshape(batch),
+                "valid": (complete & self.accepted[oldest]).reshape(batch),
                 "age": age.reshape(batch),
             },
             batch_size=batch,
@@ -210,7 +210,7 @@ class DelayedPairing(Transform):
         """Empty the rings of the envs in ``mask`` (``bool [N]``): pairs never cross resets."""
         mask = mask.to(self.filled.device)
         self.filled.masked_fill_(mask, 0)
-        self.accepted.masked_fill_(mask.unsqueeze(1), False)
+        self.accepted.masked_fill_(mask.unsqueeze(0), False)
 
     def _empty_pair(self, batch: torch.Size, device) -> TensorDict:
         specs = self._unbatched_specs() if self.parent is not None else None
