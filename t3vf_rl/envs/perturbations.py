@@ -29,8 +29,9 @@ light      key-light intensity x(1 +- 0.13 m), colour tint 0.15 m, direction
            tilt 9 deg*m, specular 0.06 m, ambient x(1 +- 0.1 m); extra lights
            on at L>=3 (one) and L=5 (two)
 background wall changes at L>=1, floor at L>=2, table at L>=3; a changed
-           surface is tinted (blend 0.2 m) below its texture level (wall 2,
-           floor 3, table 4) and textured from the pool at or above it
+           surface is tinted towards a pool colour (blend 0.2 m for wall and
+           floor, 0.06 m for the table) below its texture level (wall 2,
+           floor 4, table 5) and textured from the pool at or above it
 noise      one kind per episode, redrawn every step; severity m: Gaussian noise
            sigma 6 m, Gaussian blur sigma 0.45 m px, motion blur 1+1.2 m px,
            fog 0.13 m, zoom blur 4 m % (eval); speckle, box blur, motion blur
@@ -649,13 +650,15 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
     if "background" in dims:
         r, m = draws("background")
         textures = BACKGROUND_TEXTURES[pool]
-        for surf, change_at, tex_at in (("wall", 1, 2), ("floor", 2, 3), ("table", 3, 4)):
+        # (surface, changed from level, textured from level, tint blend per unit magnitude)
+        plan = (("wall", 1, 2, 0.2), ("floor", 2, 4, 0.2), ("table", 3, 5, 0.06))
+        for surf, change_at, tex_at, blend in plan:
             idx = int(r.integers(len(textures)))
             if L >= tex_at:
                 surfaces[surf] = ("texture", idx, (1.0, 1.0, 1.0, 1.0))
             elif L >= change_at:
                 rgb = np.asarray(textures[idx][2])
-                surfaces[surf] = ("tint", idx, (*np.clip(rgb, 0, 1), 0.2 * m))
+                surfaces[surf] = ("tint", idx, (*np.clip(rgb, 0, 1), blend * m))
     if "noise" in dims:
         r, m = draws("noise")
         kinds = _NOISE_KINDS[pool]
