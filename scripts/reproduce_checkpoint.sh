@@ -6,7 +6,7 @@
 #
 # Env vars: WORK (default runs/reproduce) holds the dataset and the run; INSTALL=1 copies the
 # final model into t3vf_rl/checkpoints/<name>/ (default 0: leave the shipped one alone).
-# Budget on a 2-core CPU machine: ~4 min collection + ~60-75 min training + ~1 min evaluation.
+# Budget on a 2-core CPU machine: ~3 min collection + <= 80 min training (--max-minutes guard) + ~1 min evaluation.
 set -euo pipefail
 name="${1:?usage: $0 tabletop-clean|tabletop-perturbed}"
 work="${WORK:-runs/reproduce}"
@@ -24,9 +24,9 @@ if [ ! -f "$data/meta.json" ]; then
     --seed "$seed" --num-envs 8 --noise-std 0.2 --noise-fraction 0.5
 fi
 collected=$(date +%s)
-t3vf-rl train --dataset "$data" --output "$run" --steps 8000 --batch-size 32 --lr 5e-4 \
+t3vf-rl train --dataset "$data" --output "$run" --steps "${STEPS:-5000}" --batch-size 32 --lr 5e-4 \
   --warmup-steps 300 --min-lr-ratio 0.05 --weight-decay 0.01 --action-weight 1.0 --image-weight 1.0 \
-  --seed "$seed" --held-out 0.05 --checkpoint-every 1000 --eval-episodes 10 --eval-mode random
+  --seed "$seed" --held-out 0.05 --checkpoint-every 1000 --eval-episodes 10 --eval-mode random --max-minutes "${MAX_MINUTES:-80}"
 end=$(date +%s)
 echo "{\"collect_s\": $((collected - start)), \"train_and_eval_s\": $((end - collected)), \"total_s\": $((end - start))}" \
   | tee "$work/$name/wall_time.json"

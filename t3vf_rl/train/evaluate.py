@@ -27,7 +27,7 @@ from torchrl.envs import Compose, SerialEnv, TransformedEnv
 
 from t3vf_rl.modules.contract import VFBackbone
 
-__all__ = ["evaluate_episodes", "evaluate_clean", "summarize"]
+__all__ = ["evaluate_episodes", "evaluate_clean", "summarize", "level_slice"]
 
 logger = logging.getLogger(__name__)
 
@@ -165,3 +165,80 @@ def evaluate_clean(
     out = evaluate_episodes(backbone, specs, num_envs=num_envs, mode=mode, seed=seed, progress=progress)
     out["set"] = set_name
     return out
+
+
+def level_slice(set_name: str = "eval", level: int = 3) -> list:
+    """The episodes of ``set_name`` at perturbation ``level`` (all dimensions)."""
+    from t3vf_rl.envs import get_episode_set
+
+    return [s for s in get_episode_set(set_name) if s.level == level]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m t3vf_rl.train.evaluate CHECKPOINT [--level 3] [--out FILE]``: the model-card numbers.
+
+    Runs the base policy on the benchmark's ``clean`` set (160 episodes) and on
+    the ``eval`` set at one level (7 dims x 8 tasks x 4 seeds = 224), and
+    reports the held-out foresight MSE against the copy baseline when
+    ``--dataset`` is given.
+    """
+    import argparse
+    import json
+    import sys
+    import time
+
+    from t3vf_rl.envs import get_episode_set
+    from t3vf_rl.modules.checkpoint import load_checkpoint
+
+    p = argparse.ArgumentParser(prog="python -m t3vf_rl.train.evaluate", description=main.__doc__)
+    p.add_argument("checkpoint", help="checkpoint directory or packaged name")
+    p.add_argument("--level", type=int, default=3, help="perturbation level of the OOD slice")
+    p.add_argument("--mode", default="random", choices=["random", "deterministic"])
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dataset", default="", help="dataset for the held-out foresight report")
+    p.add_argument("--train-config", default="", help="train_config.json (held-out split seed/fraction)")
+    p.add_argument("--skip-ood", action="store_true")
+    p.add_argument("--out", default="", help="write the JSON report here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    model = load_checkpoint(args.checkpoint)
+    report: dict[str, Any] = {"checkpoint": args.checkpoint, "mode": args.mode}
+    t0 = time.time()
+    clean = evaluate_episodes(model, get_episode_set("clean"), num_envs=args.num_envs, mode=args.mode, seed=args.seed,
+                              progress=sys.stderr.isatty())
+    report["clean"] = {k: v for k, v in clean.items() if k != "per_episode"}
+    report["clean_wall_s"] = round(time.time() - t0, 1)
+    print(f"clean: {clean['success_rate']:.3f} ({clean['episodes']} episodes)", flush=True)
+    if not args.skip_ood:
+        t0 = time.time()
+        ood = evaluate_episodes(model, level_slice("eval", args.level), num_envs=args.num_envs, mode=args.mode,
+                                seed=args.seed, progress=sys.stderr.isatty())
+        report[f"level{args.level}"] = {k: v for k, v in ood.items() if k != "per_episode"}
+        report[f"level{args.level}_wall_s"] = round(time.time() - t0, 1)
+        dims = ood["by_dimension"]
+        report["seven_dim_average"] = sum(dims.values()) / len(dims)
+        print(f"level {args.level}: {json.dumps(dims)}; 7-dim average {report['seven_dim_average']:.3f}", flush=True)
+    if args.dataset:
+        from t3vf_rl.train.bc import foresight_loss_report
+        from t3vf_rl.train.dataset import DemoDataset, split_episodes
+
+        held_out, split_seed = 0.05, 0
+        if args.train_config:
+            tc = json.loads(open(args.train_config).read())
+            held_out, split_seed = tc["held_out"], tc["seed"]
+        full = DemoDataset(args.dataset)
+        _, held = split_episodes(full, held_out, seed=split_seed)
+        report["held_out_foresight"] = foresight_loss_report(
+            model, DemoDataset(args.dataset, episodes=held), gap=model.config.foresight_gap
+        )
+        print(f"held-out foresight: {report['held_out_foresight']}", flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
