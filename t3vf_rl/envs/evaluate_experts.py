@@ -1,6 +1,6 @@
 """Measure scripted-expert success per task: clean and at one level of every dimension.
 
-Run ``python -m t3vf_rl.envs.evaluate_experts --out docs/expert_success.md``.
+Run ``python -m t3vf_rl.envs.evaluate_experts --out expert_success.md``.
 Episodes are ``EpisodeSpec(task, dim, level, seed)`` for ``seed`` in
 ``range(seed0, seed0 + n)`` (eval pool); the table is printed and written as markdown.
 """

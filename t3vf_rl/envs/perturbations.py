@@ -24,7 +24,8 @@ camera     orbit yaw +-12 deg*m, elevation +-2.5 deg*m, distance x(1+0.07 m),
            roll +-2 deg*m (L5: ~60 deg yaw, 1.35x distance, 10 deg roll)
 robot      start offset 2.2 cm*m in a random 3-D direction, opening 1-0.09 m
 language   L1 verb synonym; L2 + noun synonyms; L3 + colour/target synonyms and
-           reordering; L4 verbose/indirect phrasing; L5 + distractor clause
+           reordering; L4 indirect goal-state phrasing in a verbose request;
+           L5 + a distractor clause
 light      key-light intensity x(1 +- 0.13 m), colour tint 0.15 m, direction
            tilt 9 deg*m, specular 0.06 m, ambient x(1 +- 0.1 m); extra lights
            on at L>=3 (one) and L=5 (two)
@@ -242,7 +243,7 @@ def camera_pose(
 
     Examples:
         >>> camera_pose().pos.round(2).tolist()
-        [0.0, -0.42, 0.48]
+        [0.0, -0.35, 0.47]
     """
     yaw, elev = math.radians(yaw_deg), math.radians(_CAM_ELEV + elev_delta_deg)
     d = _CAM_DIST * dist_scale
@@ -280,24 +281,26 @@ _VOCAB: dict[str, dict[str, tuple[str, ...]]] = {
         "blue": ("azure",),
     },
 }
+# Level >= 4 describes the goal state indirectly ("... should end up ..."), wrapped in a
+# verbose request; the wrappers differ between pools.
 _VERBOSE: dict[str, tuple[str, ...]] = {
     "train": (
-        "please {core}, thanks",
-        "your job is to {core}",
-        "i would like you to {core} now",
+        "please make sure that {core}, thanks",
+        "your job: {core}",
+        "i would like it if {core}",
     ),
     "eval": (
-        "could you {core} for me?",
-        "the goal here: {core}, carefully",
-        "go ahead and {core}, if you can",
+        "could you see to it that {core}?",
+        "the goal here is that {core}",
+        "when you are done, {core}",
     ),
 }
 _DISTRACT: dict[str, tuple[str, ...]] = {
-    "train": ("the table is a bit messy, but", "without hurrying,", "while the lights are on,"),
+    "train": ("the table is a bit messy.", "no need to hurry.", "the lights are on."),
     "eval": (
-        "ignore everything else on the table and",
-        "before anything else,",
-        "although the room is quiet,",
+        "there are other things on the table; ignore them.",
+        "take your time.",
+        "the room is quiet today.",
     ),
 }
 
@@ -327,7 +330,7 @@ def paraphrase(task: TaskDef, level: int, pool: str, rng: np.random.Generator) -
         >>> import numpy as np
         >>> from t3vf_rl.envs import TASKS
         >>> paraphrase(TASKS["lift_red"], 2, "eval", np.random.default_rng(0))
-        'hoist the red box'
+        'hoist the red square piece'
     """
     vocab = _VOCAB[pool]
 
@@ -366,8 +369,15 @@ def paraphrase(task: TaskDef, level: int, pool: str, rng: np.random.Generator) -
         if level >= 3:  # reorder: target first
             core = f"{prep} the {tgt_w}, {verb_w} the {obj_w}"
     if level >= 4:
+        if task.kind == "lift":
+            goal = f"the {obj_w} ends up held above the table"
+        else:
+            end = "on top of" if task.kind == "stack" else prep if prep != "into" else "inside"
+            goal = f"the {obj_w} ends up {end} the {tgt_w}"
+        if task.kind == "push":
+            goal += f" (just {verb_w} it there)"
         tmpl = _VERBOSE[pool][int(rng.integers(len(_VERBOSE[pool])))]
-        core = tmpl.format(core=core)
+        core = tmpl.format(core=goal)
     if level >= 5:
         clause = _DISTRACT[pool][int(rng.integers(len(_DISTRACT[pool])))]
         core = f"{clause} {core}"
