@@ -170,7 +170,7 @@ class TinyBackbone(VFBackbone):
         tensordict.set(K.FORESIGHT_KEY, self._foresight(h, nq).reshape(*batch, 3, 4, 4))
         return tensordict
 
-    def image_loss(self, inputs: TensorDictBase, target_image: torch.Tensor) -> torch.Tensor:
+    def image_loss(self, inputs: TensorDictBase, target_image: torch.Tensor, group: str | None = DEFAULT_GROUP) -> torch.Tensor:
         check_input_keys(inputs, self.in_keys, f"{type(self).__name__}.image_loss")
         image = inputs.get(K.IMAGE_KEY)
         h, nq = self._hidden(image, inputs.get(K.STATE_KEY), inputs.get(K.SLOT_KEY))

@@ -94,8 +94,15 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
         """Allocate ``num_slots`` slots, each initialised from slot 0's (checkpoint) values."""
 
     @abc.abstractmethod
-    def image_loss(self, inputs: TensorDictBase, target_image: torch.Tensor) -> torch.Tensor:
-        """Per-pair image loss ``[P]`` of the foresight made from ``inputs`` against ``target_image``."""
+    def image_loss(
+        self, inputs: TensorDictBase, target_image: torch.Tensor, group: str | None = DEFAULT_GROUP
+    ) -> torch.Tensor:
+        """Per-pair image loss ``[P]`` of the foresight made from ``inputs`` against ``target_image``.
+
+        ``group`` names the parameter group being adapted: a backbone may treat
+        every other parameter as a constant (skipping their weight-gradient work);
+        ``None`` lets gradient reach everything.
+        """
 
     def check_group(self, group: str) -> None:
         """Raise a clear error for an unknown parameter group."""

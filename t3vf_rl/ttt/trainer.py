@@ -146,7 +146,9 @@ class TTTTrainer:
     # -- the update --------------------------------------------------------------------------
     def _slot_losses(self, batch: TensorDictBase, num_ready: int) -> torch.Tensor:
         flat = batch.reshape(-1)
-        losses = self.backbone.image_loss(flat.get(self.pair_inputs_key), flat.get(self.pair_target_key))
+        losses = self.backbone.image_loss(
+            flat.get(self.pair_inputs_key), flat.get(self.pair_target_key), group=self.config.group
+        )
         if losses.shape != (flat.shape[0],):
             raise ValueError(
                 f"{type(self.backbone).__name__}.image_loss returned shape {tuple(losses.shape)}; "

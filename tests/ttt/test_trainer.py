@@ -75,8 +75,8 @@ def test_nan_loss_leaves_q_untouched(monkeypatch):
     q0 = q_of(backbone)
     original = backbone.image_loss
 
-    def poisoned(inputs, target):
-        loss = original(inputs, target)
+    def poisoned(inputs, target, group=None):
+        loss = original(inputs, target, group)
         return loss + torch.where(inputs.get(K.SLOT_KEY) == 1, float("nan"), 0.0)
 
     monkeypatch.setattr(backbone, "image_loss", poisoned)
@@ -99,3 +99,33 @@ def test_errors():
     trainer.observe(bad)
     with pytest.raises(KeyError, match="state"):
         trainer.update()
+
+
+def test_trainer_adapts_the_configured_group_of_the_reference_model():
+    from t3vf_rl.modules import ReferenceVF, ReferenceVFConfig
+
+    torch.manual_seed(0)
+    model = ReferenceVF(ReferenceVFConfig.tiny())
+    model.set_num_slots(2)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    trainer = TTTTrainer(model, TTTConfig(batch_size=2, lr=0.1, group="query_norm"))
+    size = model.config.image_size
+    from tensordict import TensorDict
+
+    inputs = TensorDict(
+        {
+            K.IMAGE_KEY: torch.randint(0, 256, (4, 3, size, size), dtype=torch.uint8),
+            K.STATE_KEY: torch.rand(4, 4),
+            K.INSTRUCTION_TOKENS_KEY: torch.randint(2, 100, (4, model.config.max_instruction_length)),
+            K.SLOT_KEY: torch.tensor([0, 0, 1, 1]),
+        },
+        [4],
+    )
+    model.eval()
+    inputs = model(inputs.clone()).select(*model.pair_input_keys)
+    pairs = TensorDict({"inputs": inputs, "target_image": torch.randint(0, 256, (4, 3, size, size), dtype=torch.uint8),
+                        "valid": torch.ones(4, dtype=torch.bool)}, [4])
+    trainer.observe(pairs)
+    assert trainer.update().slots.tolist() == [0, 1]
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("query_norm.") for k in changed), changed
