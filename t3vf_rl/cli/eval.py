@@ -1,0 +1,54 @@
+"""``t3vf-rl eval``: base vs T3VF (and the ablations) on the tabletop suite, one run directory per run.
+
+With no arguments it evaluates the shipped perturbed-train checkpoint on a
+small default subset of the eval set (4 episodes per dimension) and prints the
+per-dimension success table. ``--help`` lists every option (from
+:class:`~t3vf_rl.eval.config.EvalConfig`).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from t3vf_rl.eval.config import ConfigError, EvalConfig, config_from_args
+
+PROG = "t3vf-rl eval"
+
+
+def parse(argv: list[str], prog: str = PROG) -> EvalConfig | int:
+    """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
+    try:
+        return config_from_args(argv, EvalConfig, prog=prog)
+    except ConfigError as err:
+        print(f"{prog}: error: {err}\n(see '{prog} --help')", file=sys.stderr)
+        return 2
+    except SystemExit as exit_:  # --help
+        return int(exit_.code or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``t3vf-rl eval``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    config = parse(argv)
+    if isinstance(config, int):
+        return config
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from t3vf_rl.eval.session import run_evaluation
+
+    try:
+        result = run_evaluation(config)
+    except ConfigError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    n_eps = len({r["key"] for r in result.records})
+    print(f"\n{config.checkpoint}: {n_eps} episodes x {len(config.methods)} methods "
+          f"({result.new_records} run now), split {config.split!r}\n")
+    print(result.table)
+    print("\nsuccess % [95% Wilson CI]; Δ in points vs base, p = exact McNemar (paired episodes)")
+    print(f"run directory: {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
