@@ -241,8 +241,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser(cls: type = EvalConfig, *, prog: str = "t3vf-rl eval", description: str | None = None,
-                 defaults: Any = None) -> argparse.ArgumentParser:
-    """An argument parser with one ``--kebab-case`` option per dataclass field, help from the field docs."""
+                 defaults: Any = None, exclude: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """An argument parser with one ``--kebab-case`` option per dataclass field, help from the field docs.
+
+    Fields in ``exclude`` get no option (they keep their defaults).
+    """
     docs = field_docs(cls)
     parser = _Parser(
         prog=prog,
@@ -252,6 +255,8 @@ def build_parser(cls: type = EvalConfig, *, prog: str = "t3vf-rl eval", descript
     hints = typing.get_type_hints(cls)
     base = defaults if defaults is not None else cls()
     for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
         tp, optional = _unwrap_optional(hints[f.name])
         opt = "--" + f.name.replace("_", "-")
         default = getattr(base, f.name)
@@ -304,6 +309,8 @@ def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **parser_kwarg
     ns = parser.parse_args(list(argv))
     values = {}
     for f in dataclasses.fields(cls):
+        if not hasattr(ns, f.name):  # excluded
+            continue
         v = getattr(ns, f.name)
         if isinstance(v, list):  # nargs="*" of comma lists -> flat tuple
             v = tuple(x for part in v for x in (part if isinstance(part, list) else [part]))

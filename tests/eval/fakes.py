@@ -145,3 +145,8 @@ class SeededTinyBackbone(TinyBackbone):
 def tiny_backbone() -> SeededTinyBackbone:
     """The ``--checkpoint`` factory of the tests."""
     return SeededTinyBackbone(num_slots=1, num_samples=5, seed=0)
+
+
+def tiny_backbone_b() -> SeededTinyBackbone:
+    """A second "checkpoint" (other init) for the reproduce test's two settings."""
+    return SeededTinyBackbone(num_slots=1, num_samples=5, seed=1)

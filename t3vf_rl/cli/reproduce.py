@@ -1,0 +1,236 @@
+"""``t3vf-rl reproduce``: re-measure the paper's Table 1, Table 2 and efficiency comparison on the tabletop suite.
+
+* Table 1: both shipped checkpoints (w/ and w/o perturbed training) x {base, T3VF}
+  x seven dimensions + Avg, with a Δ row (exact McNemar p per cell);
+* Table 2: the Robot dimension with the perturbed-train checkpoint: base, TTT
+  (unfiltered), + fixed-threshold filter, + adaptive buffer (= T3VF);
+* efficiency: time per episode of base, unfiltered TTT and T3VF as ratios to
+  base, from the same interleaved run as Table 2.
+
+Each checkpoint gets its own resumable run directory under ``--output-dir``;
+the tables are written beside them as markdown, JSON and CSV
+(``reproduce.md`` collects everything with the command and the run time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice, config_from_args
+
+PROG = "t3vf-rl reproduce"
+TABLES: tuple[str, ...] = ("table1", "table2", "efficiency")
+#: Paper setting names of the shipped checkpoints.
+SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train"}
+#: TTT fields a sweep's ``best.json`` may set.
+HPARAM_FIELDS: tuple[str, ...] = ("lr", "optimizer", "weight_decay", "grad_steps", "group", "reset_policy",
+                                  "gate_mode", "rho", "window", "batch_size", "warmup")
+
+
+@dataclass
+class ReproduceConfig(EvalConfig):
+    """Re-measure Table 1, Table 2 and the efficiency comparison (every rate with a 95% CI)."""
+
+    checkpoints: tuple[str, ...] = ("tabletop-perturbed", "tabletop-clean")
+    """Checkpoints of Table 1 (the paper's w/ and w/o perturbed train settings)."""
+    ablation_checkpoint: str = "tabletop-perturbed"
+    """Checkpoint of Table 2 and the efficiency comparison."""
+    ablation_dimension: str = "robot"
+    """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
+    tables: tuple[str, ...] = TABLES
+    """Which outputs to produce: table1, table2, efficiency (a subset runs only what it needs)."""
+    hparams: str = ""
+    """JSON of chosen TTT hyperparameters (e.g. benchmarks/sweep_ttt.py's best.json); overrides the options."""
+    episodes: int = 0
+    """Episodes per dimension (0: the whole eval set, 160 per dimension)."""
+    num_envs: int = 8
+    """Envs stepped together in one SerialEnv (one adaptation slot each)."""
+    output_dir: str = "runs/reproduce"
+    """Directory of the per-checkpoint run directories and the tables."""
+
+    def validate(self) -> ReproduceConfig:
+        super().validate()
+        for t in self.tables:
+            check_choice("--tables", t, TABLES)
+        if not self.tables:
+            raise ConfigError("--tables: needs at least one of " + ", ".join(TABLES))
+        if "table1" in self.tables and not self.checkpoints:
+            raise ConfigError("--checkpoints: table1 needs at least one checkpoint")
+        if self.hparams and not Path(self.hparams).is_file():
+            raise ConfigError(f"--hparams: no such file {self.hparams!r}")
+        return self
+
+
+def _apply_hparams(config: ReproduceConfig) -> dict[str, Any]:
+    if not config.hparams:
+        return {}
+    data = json.loads(Path(config.hparams).read_text())
+    chosen = data.get("hparams", data)
+    unknown = sorted(set(chosen) - set(HPARAM_FIELDS))
+    if unknown:
+        raise ConfigError(f"--hparams: {config.hparams} sets unknown fields {unknown}; expected {list(HPARAM_FIELDS)}")
+    for k, v in chosen.items():
+        setattr(config, k, v)
+    config.validate()
+    return chosen
+
+
+def _label(checkpoint: str) -> str:
+    return SETTINGS.get(checkpoint, Path(checkpoint).name or checkpoint)
+
+
+def _run_name(checkpoint: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in (Path(checkpoint).name or checkpoint))
+
+
+def plan(config: ReproduceConfig) -> list[tuple[str, tuple[str, ...], bool]]:
+    """``(checkpoint, methods, with_ablation_rows)`` per run directory.
+
+    The ablation checkpoint's run also holds ``ttt`` and ``ttt-fixed`` on the
+    ablation dimension only, interleaved with base and T3VF, so Table 2 and the
+    efficiency ratios come from one run.
+
+    Examples:
+        >>> plan(ReproduceConfig(tables=("table2",)))
+        [('tabletop-perturbed', ('base', 'ttt', 'ttt-fixed', 't3vf'), True)]
+    """
+    ablation = bool({"table2", "efficiency"} & set(config.tables))
+    ckpts = list(config.checkpoints) if "table1" in config.tables else []
+    if ablation and config.ablation_checkpoint not in ckpts:
+        ckpts.insert(0, config.ablation_checkpoint)
+    out = []
+    for ckpt in ckpts:
+        if ckpt == config.ablation_checkpoint and ablation:
+            methods = ("base", "ttt", "t3vf") if "table2" not in config.tables else ("base", "ttt", "ttt-fixed", "t3vf")
+            out.append((ckpt, methods, True))
+        else:
+            out.append((ckpt, ("base", "t3vf"), False))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``t3vf-rl reproduce``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        config = config_from_args(argv, ReproduceConfig, prog=PROG, defaults=ReproduceConfig(),
+                                  exclude=("methods", "checkpoint"))
+        chosen = _apply_hparams(config)
+    except ConfigError as err:
+        print(f"{PROG}: error: {err}\n(see '{PROG} --help')", file=sys.stderr)
+        return 2
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return _reproduce(config, argv, chosen)
+    except ConfigError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any]) -> int:
+    from t3vf_rl.eval.report import (
+        ablation_table,
+        efficiency,
+        efficiency_table,
+        rows_to_csv,
+        success_table,
+        summarize,
+        summary_rows,
+    )
+    from t3vf_rl.eval.runner import load_suite, select_episodes
+    from t3vf_rl.eval.session import run_evaluation
+
+    out = Path(config.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    suite = load_suite(config.suite)
+    episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions, levels=config.levels,
+                               tasks=config.tasks, per_dimension=config.episodes)
+    ad = config.ablation_dimension
+    # the ablation dimension first: its episodes of every method then run interleaved (efficiency)
+    episodes = [e for e in episodes if e.dimension == ad] + [e for e in episodes if e.dimension != ad]
+    ablation_eps = [e for e in episodes if e.dimension == ad]
+    eval_fields = {f.name for f in dataclasses.fields(EvalConfig)}
+    results: dict[str, Any] = {}
+    for ckpt, methods, with_ablation in plan(config):
+        if with_ablation and not ablation_eps:
+            raise ConfigError(f"--ablation-dimension: no {ad!r} episode in the selection")
+        values = {k: v for k, v in dataclasses.asdict(config).items() if k in eval_fields}
+        values.update(checkpoint=ckpt, methods=methods, output_dir=str(out / _run_name(ckpt)))
+        ecfg = EvalConfig(**values).validate()
+        in_table1 = "table1" in config.tables and ckpt in config.checkpoints
+        eps = episodes if in_table1 else ablation_eps
+        per_method = {m: ablation_eps for m in ("ttt", "ttt-fixed")} if with_ablation else None
+        print(f"[{PROG}] {ckpt}: {', '.join(methods)} on {len(eps)} episodes -> {ecfg.output_dir}", flush=True)
+        results[ckpt] = run_evaluation(ecfg, episodes=eps, method_episodes=per_method)
+
+    elapsed = time.perf_counter() - start
+    command = "t3vf-rl reproduce " + " ".join(shlex.quote(a) for a in argv)
+    sections = [f"# Reproduction on the {getattr(suite, 'name', config.suite)} suite\n\nCommand: `{command.strip()}`  \n"
+                f"Run time of this invocation: {elapsed / 60:.1f} min (resumed runs count only the new part).\n"]
+    if chosen:
+        sections.append(f"TTT hyperparameters from `{config.hparams}`: `{json.dumps(chosen)}`\n")
+    payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen}
+
+    if "table1" in config.tables:
+        blocks, rows, js = [], [], {}
+        for ckpt in config.checkpoints:
+            recs = [r for r in results[ckpt].records if r["method"] in ("base", "t3vf")]
+            s = summarize(recs)
+            js[ckpt] = s
+            blocks.append(success_table(s, setting=_label(ckpt)))
+            rows += summary_rows(s, checkpoint=ckpt, setting=_label(ckpt))
+        md = ("## Table 1: success rate (%) by perturbation dimension\n\n"
+              "95% Wilson intervals in brackets; Δ = T3VF − base in points, p = exact McNemar on the paired "
+              "episodes.\n\n" + "\n\n".join(blocks) + "\n")
+        (out / "table1.md").write_text(md)
+        (out / "table1.json").write_text(json.dumps(js, indent=1))
+        (out / "table1.csv").write_text(rows_to_csv(rows))
+        sections.append(md)
+        payload["table1"] = js
+    if with_any(config, "table2"):
+        recs = results[config.ablation_checkpoint].records
+        md2, rows2 = ablation_table(recs, dimension=ad)
+        md = (f"## Table 2: ablation on the {ad.capitalize()} dimension ({_label(config.ablation_checkpoint)})\n\n"
+              + md2 + "\n")
+        (out / "table2.md").write_text(md)
+        (out / "table2.json").write_text(json.dumps(rows2, indent=1))
+        (out / "table2.csv").write_text(rows_to_csv([
+            {"method": r["method"], "ttt": r["ttt"], "var_filter": r["var_filter"],
+             "adaptive_buffer": r["adaptive_buffer"], **{f"success_{k}": v for k, v in r["success"].items()},
+             "delta_vs_base": (r["delta_vs_base"] or {}).get("delta", ""),
+             "p_mcnemar": (r["delta_vs_base"] or {}).get("p_value", "")} for r in rows2]))
+        sections.append(md)
+        payload["table2"] = rows2
+    if with_any(config, "efficiency"):
+        recs = results[config.ablation_checkpoint].records
+        eff = efficiency(recs, dimension=ad)
+        md = (f"## Efficiency: time per episode on the {ad.capitalize()} dimension, interleaved in one run "
+              f"({config.num_envs} envs)\n\n" + efficiency_table(eff) + "\n")
+        (out / "efficiency.md").write_text(md)
+        (out / "efficiency.json").write_text(json.dumps(eff, indent=1))
+        (out / "efficiency.csv").write_text(rows_to_csv([{"method": m, **e} for m, e in eff.items()]))
+        sections.append(md)
+        payload["efficiency"] = eff
+    (out / "reproduce.md").write_text("\n".join(sections))
+    (out / "reproduce.json").write_text(json.dumps(payload, indent=1, default=str))
+    print("\n".join(sections))
+    print(f"written: {out}/reproduce.md (+ table*.md/json/csv, efficiency.*, per-checkpoint run directories)")
+    return 0
+
+
+def with_any(config: ReproduceConfig, table: str) -> bool:
+    return table in config.tables
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
