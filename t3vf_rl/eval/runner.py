@@ -23,6 +23,7 @@ keys are skipped and every env's list keeps its order minus the done episodes.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import importlib
 import json
@@ -374,6 +375,10 @@ def _image_size(backbone: nn.Module, default: int = 64) -> int:
     return int(getattr(config, "image_size", default))
 
 
+def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):
+    return suite.make_env(episodes, image_size=image_size)
+
+
 class PausableTracker(EpisodeTracker):
     """An :class:`~t3vf_rl.ttt.loop.EpisodeTracker` whose episode clocks stop while its method waits its turn.
 
@@ -424,9 +429,11 @@ class MethodRun:
         self.backbone = copy.deepcopy(backbone)
         _set_num_samples(self.backbone, config.num_samples)
         image_size = _image_size(self.backbone)
-        make_fns = [lambda lst=lst: suite.make_env(lst, image_size=image_size) for lst in self.lists]
-        self.env = make_t3vf_env(SerialEnv(n, make_fns), self.backbone, num_envs=n, gap=config.gap,
-                                 gate=method.gate)
+        # one factory + per-env kwargs: SerialEnv then builds a single extra env for its metadata
+        # instead of one per worker (each tabletop env costs ~0.2 s to build).
+        base_env = SerialEnv(n, functools.partial(_make_env, suite, image_size),
+                             create_env_kwargs=[{"episodes": lst} for lst in self.lists])
+        self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)
         self.env.append_transform(StepCounter())  # the per-episode step t of the noise key
         longest = max(len(lst) for lst in self.lists)
         seeds = torch.zeros(n, longest, dtype=torch.long)
