@@ -5,10 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 from mocks import IMG, CountingVLAEnv
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import SerialEnv
 
+from t3vf_rl import keys as K
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
+from t3vf_rl.modules.tokenizer import ByteTokenizer
 from t3vf_rl.ttt import TTTConfig, TTTTrainer, run_ttt
 from t3vf_rl.ttt.recipe import GateConfig, make_policy, make_t3vf_env
 
@@ -62,3 +65,39 @@ def test_full_ttt_episodes(name, cache_prefix):
     # only the queries moved (then the reset policy may restore them)
     assert all(torch.equal(v, backbone.state_dict()[k]) for k, v in frozen.items())
     assert backbone.image_queries.weight.shape == q0.shape
+
+
+@pytest.mark.parametrize("group", ["image_queries", "query_norm"])
+@pytest.mark.parametrize("name", ["reference", "hf"])
+def test_trainer_updates_only_its_group(name, group):
+    backbone = make(name)
+    backbone.set_num_slots(2)
+    with torch.no_grad():
+        backbone.image_head.out.weight.normal_(0, 0.3)
+    c = backbone.config
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict(
+        {
+            K.IMAGE_KEY: torch.randint(0, 256, (4, 3, IMG, IMG), dtype=torch.uint8, generator=g),
+            K.STATE_KEY: torch.randn(4, c.state_dim, generator=g),
+            K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(64)(["count"] * 4),
+            K.SLOT_KEY: torch.tensor([0, 0, 1, 1]),
+        },
+        batch_size=[4],
+    )
+    with torch.no_grad():
+        backbone(td)
+    pairs = TensorDict(
+        {
+            "inputs": td.select(*backbone.pair_input_keys),
+            "target_image": torch.randint(0, 256, (4, 3, IMG, IMG), dtype=torch.uint8, generator=g),
+        },
+        batch_size=[4],
+    )
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.05, group=group))
+    before = {k: v.clone() for k, v in backbone.state_dict().items()}
+    trainer.observe(pairs)
+    assert sorted(trainer.update().slots.tolist()) == [0, 1]
+    after = backbone.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed == set(backbone.adapted_parameters(group))

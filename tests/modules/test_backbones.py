@@ -147,6 +147,19 @@ class TestSlotsAndGroups:
         else:
             assert norm > 0
 
+    def test_default_group_is_every_adaptable_group(self, name):
+        model = make(name)
+        sharpen(model)
+        td = model(inputs(model, 2))
+        model.image_loss(td.select(*model.pair_input_keys), targets(model, 2)).sum().backward()
+        got = {n for n, p in model.named_parameters() if p.grad is not None}
+        # action queries sit after the image queries: no path from the image loss
+        expected = {
+            *model.adapted_parameters("image_queries"),
+            *model.adapted_parameters("query_norm"),
+        }
+        assert got == expected
+
     def test_adapted_parameters_have_slot_dim(self, name):
         model = make(name)
         model.set_num_slots(3)

@@ -1,6 +1,7 @@
 """The Mantis-shaped reference VF-VLA and the machinery shared with the other backbones."""
 
 from t3vf_rl.modules.reference._base import (
+    ADAPTABLE,
     CHUNK_MASK_KEY,
     FUTURE_IMAGE_KEY,
     ForesightVLABase,
@@ -15,4 +16,5 @@ __all__ = [
     "ForesightVLAConfig",
     "FUTURE_IMAGE_KEY",
     "CHUNK_MASK_KEY",
+    "ADAPTABLE",
 ]

@@ -54,6 +54,7 @@ __all__ = [
     "ForesightVLABase",
     "FUTURE_IMAGE_KEY",
     "CHUNK_MASK_KEY",
+    "ADAPTABLE",
 ]
 
 logger = logging.getLogger(__name__)
@@ -62,6 +63,9 @@ logger = logging.getLogger(__name__)
 FUTURE_IMAGE_KEY: NestedKey = (K.T3VF_KEY, "future_image")
 #: Optional validity of each step of the target chunk (``[B, chunk]`` bool), e.g. past an episode's end.
 CHUNK_MASK_KEY: NestedKey = (K.T3VF_KEY, "chunk_mask")
+
+#: ``image_loss(group=ADAPTABLE)``: differentiable in every adaptable group, constant elsewhere.
+ADAPTABLE = "adaptable"
 
 # Token groups (for the attention masks).
 INSTR, STATE, GAP, IMG, IQ, AQ = range(6)
@@ -567,13 +571,20 @@ class ForesightVLABase(VFBackbone):
             err = err * w
         return err.flatten(1).mean(1)
 
+    def _group_params(self, group: str) -> dict[str, nn.Parameter]:
+        if group == ADAPTABLE:
+            return {
+                n: p for g in self.adaptable_groups for n, p in self.adapted_parameters(g).items()
+            }
+        return self.adapted_parameters(group)
+
     @contextlib.contextmanager
     def _grad_only(self, group: str | None) -> Iterator[None]:
         """Treat every parameter outside ``group`` as a constant (restored on exit)."""
         if group is None:
             yield
             return
-        keep = {id(p) for p in self.adapted_parameters(group).values()}
+        keep = {id(p) for p in self._group_params(group).values()}
         frozen = [p for p in self.parameters() if p.requires_grad and id(p) not in keep]
         for p in frozen:
             p.requires_grad_(False)
@@ -587,7 +598,7 @@ class ForesightVLABase(VFBackbone):
         self,
         inputs: TensorDictBase,
         target_image: torch.Tensor,
-        group: str | None = DEFAULT_GROUP,
+        group: str | None = ADAPTABLE,
         use_cache: bool | None = None,
     ) -> torch.Tensor:
         """Per-pair foresight loss ``[P]`` (the training L_img) of stored step-t inputs against o_{t+n}.
@@ -599,14 +610,18 @@ class ForesightVLABase(VFBackbone):
         Args:
             inputs: tensordict ``[P]`` with :attr:`pair_input_keys` (or the raw ``in_keys``).
             target_image: attained o_{t+n}, uint8 ``[P, 3, H, W]``.
-            group: gradient reaches only this parameter group (the others are used
-                as constants, which also skips their weight-gradient work);
-                ``None`` lets it reach every parameter.
+            group: which parameters the loss is differentiable in; all others are
+                used as constants for this call (their ``requires_grad`` is switched
+                off and restored), which also skips their weight-gradient work.
+                A group name (e.g. ``"image_queries"``); ``"adaptable"`` (default)
+                = every adaptable group, so whichever group a trainer adapts gets
+                its gradient and the frozen backbone gets none; ``None`` = every
+                parameter.
             use_cache: force (True) or forbid (False) the cached path; ``None`` uses the
                 cache when ``cache_prefix`` is on and the key is present.
         """
         who = f"{type(self).__name__}.image_loss"
-        if group is not None:
+        if group not in (None, ADAPTABLE):
             self.check_group(group)
         has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
         cached = self.config.cache_prefix and has_cache if use_cache is None else use_cache
@@ -636,7 +651,7 @@ class ForesightVLABase(VFBackbone):
             if group is not None and torch.is_grad_enabled() and not loss.requires_grad:
                 # e.g. "action_queries": causally after the image queries, so the image loss
                 # does not depend on them; return an explicit zero gradient, not an error.
-                loss = loss + sum(p.sum() for p in self.adapted_parameters(group).values()) * 0.0
+                loss = loss + sum(p.sum() for p in self._group_params(group).values()) * 0.0
             return loss.reshape(lead)
 
     def training_loss(
