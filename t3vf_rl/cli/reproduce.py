@@ -53,7 +53,7 @@ class ReproduceConfig(EvalConfig):
     """Episodes per dimension (0: the whole eval set, 160 per dimension)."""
     num_envs: int = 8
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
-    output_dir: str = "runs/reproduce"
+    output_dir: str = "runs/reproduce-eval"
     """Directory of the per-checkpoint run directories and the tables."""
 
     def validate(self) -> ReproduceConfig:
