@@ -1,0 +1,138 @@
+"""Render a shipped checkpoint's ``MODEL_CARD.md`` from the run's measured JSON reports.
+
+``python -m t3vf_rl.train.model_card NAME RUN_DIR BENCHMARK_JSON [WALL_TIME_JSON]`` copies
+the final model, training config and dataset meta of ``RUN_DIR`` into
+``t3vf_rl/checkpoints/NAME/`` and writes the card: data, steps, wall time and
+the success table, every number read from the files (nothing typed by hand).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from t3vf_rl.modules.checkpoint import PACKAGED_DIR
+
+__all__ = ["render_card", "install"]
+
+_DESCRIPTIONS = {
+    "tabletop-clean": (
+        "Trained on clean demonstrations only: the paper's *w/o perturbed train* setting. "
+        "Every perturbation at evaluation is out of distribution."
+    ),
+    "tabletop-perturbed": (
+        "Trained on demonstrations where 75% of each task's episodes carry one perturbation from the "
+        "*train* pools of the seven dimensions (levels 1-5) and 25% are clean: the paper's "
+        "*w/ perturbed train* setting. Evaluation uses the disjoint *eval* pools."
+    ),
+}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta: dict[str, Any],
+                train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str) -> str:
+    """The markdown of the model card."""
+    lvl_key = next((k for k in bench if k.startswith("level") and not k.endswith("_s")), None)
+    lines = [
+        f"# `{name}`",
+        "",
+        _DESCRIPTIONS.get(name, ""),
+        "",
+        "Reference VF-VLA (`ReferenceVF`, default config: ~1.9 M parameters, foresight bottleneck, "
+        "flow-matching action chunks of 4, foresight gap n = 4) behaviour-cloned with "
+        f"L_img + λ L_act (λ = {train_cfg['action_weight']}, image weight {train_cfg['image_weight']}).",
+        "",
+        "```python",
+        "from t3vf_rl.modules.checkpoint import load_checkpoint",
+        f'model = load_checkpoint("{name}")',
+        "```",
+        "",
+        "## Data",
+        "",
+        f"- {meta['num_episodes']} successful scripted-expert episodes ({meta['num_transitions']} transitions), "
+        f"{meta['num_dropped']} failed expert episodes dropped; 8 tasks x "
+        f"{meta['config']['episodes_per_task']} episodes, pool `{meta['config']['pool']}`"
+        + (f", clean fraction {meta['config']['clean_fraction']}" if meta["config"]["pool"] == "train" else "")
+        + ".",
+        f"- DART-style noise: {int(100 * meta['config']['noise_fraction'])}% of episodes executed with "
+        f"xyz action noise std {meta['config']['noise_std']} (labels: the clean expert action).",
+        f"- Seeds from the training ranges (clean 100000+, perturbed 200000+), disjoint from every "
+        f"evaluation set. Held out for the foresight report: {summary['held_out_episodes']} episodes.",
+        "",
+        "## Training",
+        "",
+        f"- {summary['steps']} AdamW steps (target {summary['target_steps']}), batch {train_cfg['batch_size']}, "
+        f"peak lr {train_cfg['lr']}, {train_cfg['warmup_steps']} warmup steps then cosine to "
+        f"{train_cfg['min_lr_ratio']}x, weight decay {train_cfg['weight_decay']}, seed {train_cfg['seed']}.",
+        f"- Wall time on the shared 2-core CPU machine (other jobs running beside it): collection "
+        f"{meta['wall_time_s'] / 60:.1f} min, training {summary['train_wall_s'] / 60:.1f} min"
+        + (f", script total {wall['total_s'] / 60:.1f} min" if wall and wall.get("collect_s", 0) > 0 else "")
+        + ".",
+        f"- Reproduce: `{command}` (config in `train_config.json`, dataset meta in `dataset_meta.json`).",
+        "",
+        "## Results",
+        "",
+        f"Base policy (no TTT), `{bench['mode']}` mode: mean of K = 5 sampled chunks, first step executed, "
+        "re-planned every step. Command: "
+        f"`python -m t3vf_rl.train.evaluate {name}` (sets `clean` and `eval` at level 3 of "
+        "`t3vf_rl.envs.get_episode_set`).",
+        "",
+        "| set | episodes | success % |",
+        "| --- | ---: | ---: |",
+        f"| clean (in distribution) | {bench['clean']['episodes']} | {_pct(bench['clean']['success_rate'])} |",
+    ]
+    if lvl_key:
+        ood = bench[lvl_key]
+        for dim, rate in ood["by_dimension"].items():
+            n = ood["episodes"] // max(1, len(ood["by_dimension"]))
+            lines.append(f"| {dim} ({lvl_key.replace('level', 'level ')}) | {n} | {_pct(rate)} |")
+        lines.append(f"| **7-dim average, level {lvl_key[5:]}** | {ood['episodes']} | **{_pct(bench['seven_dim_average'])}** |")
+    lines += ["", "Clean success per task:", "", "| task | success % |", "| --- | ---: |"]
+    lines += [f"| {t} | {_pct(r)} |" for t, r in bench["clean"]["by_task"].items()]
+    fs = bench.get("held_out_foresight") or summary.get("held_out_foresight")
+    if fs:
+        lines += [
+            "",
+            "Foresight on held-out episodes (per-pixel MSE in [0, 1] units, exact o_{t+4} targets, "
+            f"{fs['rows']} pairs): model **{fs['image_mse']:.5f}** vs copy-the-current-frame baseline "
+            f"{fs['copy_baseline_mse']:.5f} (ratio {fs['ratio']:.2f}).",
+        ]
+    lines += [
+        "",
+        "## Limitations",
+        "",
+        "A CPU-sized model trained for about an hour on one simulated tabletop suite; "
+        "numbers are from one training seed and one evaluation seed.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def install(name: str, run_dir: str, bench_json: str, wall_json: str | None = None) -> Path:
+    """Copy the run's final model into ``t3vf_rl/checkpoints/<name>/`` and write its card."""
+    run = Path(run_dir)
+    dest = PACKAGED_DIR / name
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in ("model.safetensors", "config.json"):
+        shutil.copy(run / "model" / f, dest / f)
+    shutil.copy(run / "train_config.json", dest / "train_config.json")
+    summary = json.loads((run / "summary.json").read_text())
+    train_cfg = json.loads((run / "train_config.json").read_text())
+    meta = json.loads((Path(train_cfg["dataset"]) / "meta.json").read_text())
+    (dest / "dataset_meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    bench = json.loads(Path(bench_json).read_text())
+    shutil.copy(bench_json, dest / "benchmark.json")
+    wall = json.loads(Path(wall_json).read_text()) if wall_json else None
+    command = f"scripts/reproduce_checkpoint.sh {name}"
+    (dest / "MODEL_CARD.md").write_text(render_card(name, summary, bench, meta, train_cfg, wall, command))
+    return dest
+
+
+if __name__ == "__main__":
+    print(install(*sys.argv[1:]))
