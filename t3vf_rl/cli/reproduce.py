@@ -219,6 +219,10 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
         (out / "efficiency.md").write_text(md)
         (out / "efficiency.json").write_text(json.dumps(eff, indent=1))
         (out / "efficiency.csv").write_text(rows_to_csv([{"method": m, **e} for m, e in eff.items()]))
+        if config.plots:
+            from t3vf_rl.eval.plots import plot_efficiency
+
+            plot_efficiency(eff, out / "efficiency.png")
         sections.append(md)
         payload["efficiency"] = eff
     (out / "reproduce.md").write_text("\n".join(sections))

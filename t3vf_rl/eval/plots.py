@@ -9,7 +9,7 @@ from typing import Any
 
 from t3vf_rl.eval.report import METHOD_LABELS, summarize
 
-__all__ = ["plot_success_by_dimension", "plot_adaptation", "write_plots"]
+__all__ = ["plot_success_by_dimension", "plot_adaptation", "plot_efficiency", "write_plots"]
 
 logger = logging.getLogger(__name__)
 
@@ -84,3 +84,26 @@ def write_plots(records: Sequence[Mapping[str, Any]], directory: str | Path) -> 
     out = [plot_success_by_dimension(records, directory / "success_by_dimension.png"),
            plot_adaptation(records, directory / "adaptation.png")]
     return [p for p in out if p is not None]
+
+
+def plot_efficiency(eff: Mapping[str, Mapping[str, float]], path: str | Path) -> Path | None:
+    """Bars of time per episode relative to base (the paper's efficiency figure)."""
+    plt = _pyplot()
+    if plt is None:
+        return None
+    methods = list(eff)
+    ratios = [eff[m].get("ratio", float("nan")) for m in methods]
+    fig, ax = plt.subplots(figsize=(1.5 + 1.1 * len(methods), 3.2))
+    bars = ax.bar([METHOD_LABELS.get(m, m) for m in methods], ratios, color=["#888888", "#d98c3f", "#3f7fd9"][: len(methods)])
+    for b, r, m in zip(bars, ratios, methods, strict=True):
+        ax.text(b.get_x() + b.get_width() / 2, r, f"{r:.2f}×\n{eff[m]['time_per_episode']:.2f} s", ha="center",
+                va="bottom", fontsize=8)
+    ax.axhline(1.0, color="k", lw=0.5)
+    ax.set_ylabel("time per episode / base")
+    ax.set_ylim(0, max(r for r in ratios if r == r) * 1.3 if any(r == r for r in ratios) else 2)
+    ax.set_title("Efficiency (interleaved, same episodes)")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
