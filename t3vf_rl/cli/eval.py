@@ -1,7 +1,7 @@
 """``t3vf-rl eval``: base vs T3VF (and the ablations) on the tabletop suite, one run directory per run.
 
 With no arguments it evaluates the shipped perturbed-train checkpoint on a
-small default subset of the eval set (4 episodes per dimension) and prints the
+small default subset of the eval set (8 episodes per dimension, one per task) and prints the
 per-dimension success table. ``--help`` lists every option (from
 :class:`~t3vf_rl.eval.config.EvalConfig`).
 """

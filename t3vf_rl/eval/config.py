@@ -79,9 +79,9 @@ class EvalConfig:
     """Difficulty levels 1-5 to run (empty: all)."""
     tasks: tuple[str, ...] = ()
     """Tasks to run (empty: all)."""
-    episodes: int = 4
+    episodes: int = 8
     """Episodes per dimension, balanced over tasks and levels (0: every episode of the split)."""
-    num_envs: int = 4
+    num_envs: int = 8
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
     seed: int = 0
     """Run seed, mixed into every episode's policy-noise seed (same for all methods)."""

@@ -200,15 +200,15 @@ def select_episodes(
 ) -> list[EvalEpisode]:
     """Filter, then keep ``per_dimension`` episodes of each dimension balanced over (task, level).
 
-    Within a dimension the groups (task, level) are visited round-robin in
-    their order of appearance, so a small subset still covers every task and
-    level. ``per_dimension = 0`` keeps everything. The result is grouped by
+    Within a dimension the groups (task, level) are visited round-robin along
+    diagonals (task i with level i, i+1, ...), so a small subset covers as many
+    tasks *and* levels as it can. ``per_dimension = 0`` keeps everything. The result is grouped by
     dimension (in order of appearance) and is deterministic.
 
     Examples:
-        >>> eps = [EvalEpisode(t, "light", lv, s, 0) for t in "ab" for lv in (1, 2) for s in range(3)]
+        >>> eps = [EvalEpisode(t, "light", lv, s, 0) for t in "abc" for lv in (1, 2, 3) for s in range(3)]
         >>> [(e.task, e.level) for e in select_episodes(eps, per_dimension=4)]
-        [('a', 1), ('a', 2), ('b', 1), ('b', 2)]
+        [('a', 1), ('b', 2), ('c', 3), ('a', 2)]
     """
     known = {
         "dimension": sorted({e.dimension for e in episodes}),
@@ -230,7 +230,16 @@ def select_episodes(
         by_dim.setdefault(e.dimension, {}).setdefault((e.task, e.level), []).append(e)
     out: list[EvalEpisode] = []
     for groups in by_dim.values():
-        queues = [list(g) for g in groups.values()]
+        tasks_seen = list(dict.fromkeys(t for t, _ in groups))
+        levels_seen = list(dict.fromkeys(lv for _, lv in groups))
+        n_lv = len(levels_seen)
+
+        def diagonal(group: tuple[str, int]) -> tuple[int, int]:
+            # visit (task, level) along diagonals: the first picks differ in task *and* level
+            ti, li = tasks_seen.index(group[0]), levels_seen.index(group[1])
+            return ((li - ti) % n_lv, ti)
+
+        queues = [list(groups[g]) for g in sorted(groups, key=diagonal)]
         total = sum(len(q) for q in queues)
         want = total if per_dimension == 0 else min(per_dimension, total)
         taken = 0
