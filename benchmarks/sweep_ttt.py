@@ -29,9 +29,10 @@ from t3vf_rl.eval.session import run_evaluation
 from t3vf_rl.eval.stats import paired_test, rate
 
 #: The paper's defaults and the values tried for each factor.
-DEFAULTS = {"lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode"}
-GRID = {"lr": [1e-2, 5e-2, 2e-1], "grad_steps": [1, 3], "gate_mode": ["rolling", "history"],
-        "reset_policy": ["episode", "never"]}
+DEFAULTS = {"lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode",
+            "group": "image_queries"}
+GRID = {"lr": [1e-2, 5e-2, 2e-1, 5e-1], "grad_steps": [1, 3], "gate_mode": ["rolling", "history"],
+        "reset_policy": ["episode", "never"], "group": ["image_queries", "query_norm"]}
 
 
 def variants(full: bool) -> list[dict]:
