@@ -232,14 +232,10 @@ def select_episodes(
     for groups in by_dim.values():
         tasks_seen = list(dict.fromkeys(t for t, _ in groups))
         levels_seen = list(dict.fromkeys(lv for _, lv in groups))
-        n_lv = len(levels_seen)
-
-        def diagonal(group: tuple[str, int]) -> tuple[int, int]:
-            # visit (task, level) along diagonals: the first picks differ in task *and* level
-            ti, li = tasks_seen.index(group[0]), levels_seen.index(group[1])
-            return ((li - ti) % n_lv, ti)
-
-        queues = [list(groups[g]) for g in sorted(groups, key=diagonal)]
+        # visit (task, level) along diagonals: the first picks differ in task *and* level
+        diagonal = {g: ((levels_seen.index(g[1]) - tasks_seen.index(g[0])) % len(levels_seen),
+                        tasks_seen.index(g[0])) for g in groups}
+        queues = [list(groups[g]) for g in sorted(groups, key=diagonal.__getitem__)]
         total = sum(len(q) for q in queues)
         want = total if per_dimension == 0 else min(per_dimension, total)
         taken = 0
@@ -417,6 +413,16 @@ class MethodRun:
         suite: the env suite.
         config: the :class:`EvalConfig` (TTT hyperparameters, seed).
         video_targets: episode keys to record frames of.
+
+    Examples:
+        >>> import sys; sys.path.insert(0, "tests")
+        >>> from eval.fakes import FakeSuite, tiny_backbone
+        >>> suite, cfg = FakeSuite(), EvalConfig(batch_size=2)
+        >>> eps = suite.episodes("eval")[:3]
+        >>> run = MethodRun("t3vf", method_for("t3vf", cfg), assign_episodes(eps, 2), tiny_backbone(), suite, cfg)
+        >>> sorted(ep.key for ep, stats, _ in run.take(3)) == sorted(e.key for e in eps), run.done
+        (True, True)
+        >>> run.close()
     """
 
     def __init__(self, name: str, method, lists: Sequence[Sequence[EvalEpisode]], backbone: nn.Module,
@@ -458,8 +464,12 @@ class MethodRun:
             self.recorder = FrameRecorder(policy, self.backbone, n, longest, targets,
                                           reference=backbone if method.adapt else None)
             policy = self.recorder
+        devices = {}
+        if torch.device(config.device).type != "cpu":
+            # the envs stay on CPU; the policy and the stored pairs (TTT data) live on the model's device
+            devices = {"policy_device": config.device, "storing_device": config.device}
         self.collector = Collector(self.env, policy, frames_per_batch=n, total_frames=-1,
-                                   auto_register_policy_transforms=False)
+                                   auto_register_policy_transforms=False, **devices)
         self.trainer = None
         if method.adapt:
             self.trainer = TTTTrainer(self.backbone, TTTConfig(
