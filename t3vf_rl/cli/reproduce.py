@@ -84,11 +84,16 @@ def _apply_hparams(config: ReproduceConfig) -> dict[str, Any]:
 
 
 def _label(checkpoint: str) -> str:
-    return SETTINGS.get(checkpoint, Path(checkpoint).name or checkpoint)
+    """The paper's setting name for a shipped checkpoint (or a directory holding one in its path)."""
+    for name, label in SETTINGS.items():
+        if checkpoint == name or name in Path(checkpoint).parts:
+            return label
+    return checkpoint
 
 
 def _run_name(checkpoint: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in (Path(checkpoint).name or checkpoint))
+    """A directory name unique per checkpoint (the whole path, sanitised)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in checkpoint.strip("/")) or "checkpoint"
 
 
 def plan(config: ReproduceConfig) -> list[tuple[str, tuple[str, ...], bool]]:
