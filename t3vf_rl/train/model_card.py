@@ -72,8 +72,11 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         f"{train_cfg['min_lr_ratio']}x, weight decay {train_cfg['weight_decay']}, seed {train_cfg['seed']}.",
         f"- Wall time on the shared 2-core CPU machine (other jobs running beside it): collection "
         f"{meta['wall_time_s'] / 60:.1f} min, training {summary['train_wall_s'] / 60:.1f} min"
-        + (f", script total {wall['total_s'] / 60:.1f} min" if wall and wall.get("collect_s", 0) > 0 else "")
-        + ".",
+        + (
+            f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
+            if wall else ""
+        )
+        + ". Step time varied 0.3-0.9 s with the load of the other jobs.",
         f"- Reproduce: `{command}` (config in `train_config.json`, dataset meta in `dataset_meta.json`).",
         "",
         "## Results",
@@ -107,8 +110,9 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         "",
         "## Limitations",
         "",
-        "A CPU-sized model trained for about an hour on one simulated tabletop suite; "
-        "numbers are from one training seed and one evaluation seed.",
+        f"A CPU-sized model trained for {summary['train_wall_s'] / 60:.0f} minutes on one simulated tabletop "
+        "suite; numbers are from one training seed and one evaluation seed (32 episodes per dimension "
+        "at level 3: a 95% interval is about +-15 points per dimension, +-6 points on the average).",
         "",
     ]
     return "\n".join(lines)

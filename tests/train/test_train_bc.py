@@ -64,3 +64,31 @@ def test_cosine_schedule_shape():
     lrs = [cosine_with_warmup(s, total=100, warmup=10, min_ratio=0.1) for s in range(101)]
     assert lrs[0] == pytest.approx(0.1) and max(lrs) == pytest.approx(1.0)
     assert lrs[-1] == pytest.approx(0.1) and all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))
+
+
+@pytest.mark.parametrize("name", ["tabletop-clean", "tabletop-perturbed"])
+def test_shipped_checkpoints_load_by_name_and_act(name):
+    from tensordict import TensorDict
+
+    from t3vf_rl import keys as K
+    from t3vf_rl.modules.checkpoint import PACKAGED_DIR
+    from t3vf_rl.modules.tokenizer import ByteTokenizer
+    from t3vf_rl.ttt.recipe import make_policy
+
+    folder = PACKAGED_DIR / name
+    assert sum(f.stat().st_size for f in folder.iterdir()) < 10 * 2**20
+    for f in ("model.safetensors", "config.json", "train_config.json", "MODEL_CARD.md"):
+        assert (folder / f).is_file()
+    model = load_checkpoint(name)
+    td = TensorDict(
+        {
+            K.IMAGE_KEY: torch.zeros(2, 3, 64, 64, dtype=torch.uint8),
+            K.STATE_KEY: torch.zeros(2, 4),
+            K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(64)(["pick up the red block"] * 2),
+            K.SLOT_KEY: torch.zeros(2, dtype=torch.long),
+        },
+        batch_size=[2],
+    )
+    with torch.no_grad():
+        action = make_policy(model)(td)[K.ACTION_KEY]
+    assert action.shape == (2, 4) and bool(action.abs().le(1.5).all())
