@@ -98,3 +98,16 @@ def test_killed_run_resumes_without_loss_or_double_count(tmp_path):
     assert f"({108 - partial} run now)" in done.stdout
     records = [json.loads(x) for x in jsonl.read_text().splitlines()]
     assert len(records) == 108 == len({(r["method"], r["key"]) for r in records})
+
+
+@pytest.mark.slow
+def test_shipped_checkpoint_on_the_tabletop_suite(tmp_path, capsys):
+    """The real thing, one Robot episode per method (opt-in: ``pytest -m slow``)."""
+    out = tmp_path / "run"
+    rc = cli_eval.main(["--episodes", "1", "--dimensions", "robot", "--num-envs", "1", "--videos", "1",
+                        "--output-dir", str(out)])
+    assert rc == 0
+    records = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["method"] for r in records] == ["base", "t3vf"]
+    assert records[0]["key"] == records[1]["key"]
+    assert sorted(p.parent.name for p in (out / "videos").rglob("*.mp4")) == ["base", "t3vf"]
