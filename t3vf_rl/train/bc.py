@@ -37,7 +37,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from torch import nn
 
 from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
@@ -62,7 +61,7 @@ logger = logging.getLogger(__name__)
 class TrainConfig:
     """Behaviour-cloning run configuration (every field is a ``t3vf-rl train`` option)."""
 
-    dataset: str = "demos/clean"
+    dataset: str = "runs/demos/clean"
     """Dataset directory written by ``t3vf-rl collect``."""
     output: str = "runs/bc"
     """Run directory (metrics, checkpoints, final model)."""
@@ -70,11 +69,11 @@ class TrainConfig:
     """Model size: ``default`` (ReferenceVF, ~1.9 M params) or ``tiny`` (tests)."""
     model_overrides: str = ""
     """JSON object of ReferenceVFConfig fields to override, e.g. '{"depth": 3}'."""
-    steps: int = 10_000
+    steps: int = 5000
     """Optimizer steps."""
     batch_size: int = 32
     """Transitions per step."""
-    lr: float = 1e-3
+    lr: float = 5e-4
     """Peak learning rate."""
     min_lr_ratio: float = 0.05
     """Final LR as a fraction of the peak (cosine floor)."""
@@ -106,7 +105,7 @@ class TrainConfig:
     """Stop (as if killed) after this many steps of this invocation (0: run to the end; tests)."""
     max_minutes: float = 0.0
     """Stop the loop after this wall time, checkpointing first (0: no limit)."""
-    eval_episodes: int = 5
+    eval_episodes: int = 10
     """Clean in-distribution episodes per task at the end (0 skips the evaluation)."""
     eval_mode: str = "random"
     """Action selection of the final evaluation: ``random`` (mean of K samples) or ``deterministic``."""
@@ -324,7 +323,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run behaviour cloning; return the summary written to ``<output>/summary.json``.
 
     Examples:
-        >>> summary = train(TrainConfig(dataset="demos/clean", output="runs/x", steps=10))  # doctest: +SKIP
+        >>> summary = train(TrainConfig(dataset="runs/demos/clean", output="runs/x", steps=10))  # doctest: +SKIP
     """
     torch.set_num_threads(cfg.num_threads)
     run_dir = Path(cfg.output)
@@ -445,7 +444,3 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     summary["model_dir"] = str(final_dir)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _batch_to(td: TensorDict, device: str) -> TensorDict:  # kept tiny: CPU-only today
-    return td.to(device)

@@ -324,11 +324,11 @@ def _jsonable(obj: Any) -> Any:
 class CollectConfig:
     """Scripted-demonstration collection on the tabletop suite (every field is a ``t3vf-rl collect`` option)."""
 
-    output: str = "demos/clean"
+    output: str = "runs/demos/clean"
     """Dataset directory to create (written atomically)."""
     tasks: list[str] = field(default_factory=lambda: ["all"])
     """Task names, or ``all``."""
-    episodes_per_task: int = 150
+    episodes_per_task: int = 200
     """Expert episodes attempted per task (failed ones are dropped)."""
     pool: str = "none"
     """``none`` (clean scenes) or ``train`` (the train pools of all seven perturbation dimensions)."""
