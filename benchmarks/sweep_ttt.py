@@ -30,9 +30,11 @@ from t3vf_rl.eval.stats import paired_test, rate
 
 #: The paper's defaults and the values tried for each factor.
 DEFAULTS = {"lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode",
-            "group": "image_queries"}
+            "group": "image_queries", "window": 10, "batch_size": 4}
 GRID = {"lr": [1e-2, 5e-2, 2e-1, 5e-1], "grad_steps": [1, 3], "gate_mode": ["rolling", "history"],
-        "reset_policy": ["episode", "never"], "group": ["image_queries", "query_norm"]}
+        "reset_policy": ["episode", "never"], "group": ["image_queries", "query_norm"],
+        # short episodes: a smaller |V| starts gating (and updating) earlier, a smaller B updates more often
+        "window": [4, 10], "batch_size": [2, 4]}
 
 
 def variants(full: bool) -> list[dict]:
@@ -46,7 +48,8 @@ def variants(full: bool) -> list[dict]:
 
 
 def _name(v: dict) -> str:
-    return "_".join(f"{k}={v[k]}" for k in v)
+    changed = [f"{k}={v[k]}" for k in v if v[k] != DEFAULTS.get(k)]
+    return "_".join(changed) or "defaults"
 
 
 def main(argv: list[str] | None = None) -> int:
