@@ -15,6 +15,7 @@ Observation/action keys come from :mod:`torchrl.data.vla`::
             slot: int64 [*B],                           # adaptation slot of each env
             action_samples: float [*B, K, chunk, action_dim],
             action_variance: float [*B],                # sigma^2_t of Sec. 3.3
+            action_noise: float [*B, K, chunk * action_dim],  # optional seeded sampler noise
             prefix_cache: float [*B, ...],              # optional detached prefix K/V
             foresight: uint8/float [*B, 3, H, W],       # optional predicted o_{t+n}
             accept: bool [*B],                          # gate decision for step t
@@ -58,6 +59,7 @@ __all__ = [
     "SLOT_KEY",
     "ACTION_SAMPLES_KEY",
     "ACTION_VARIANCE_KEY",
+    "ACTION_NOISE_KEY",
     "PREFIX_CACHE_KEY",
     "FORESIGHT_KEY",
     "ACCEPT_KEY",
@@ -83,6 +85,9 @@ SLOT_KEY: NestedKey = (T3VF_KEY, "slot")
 ACTION_SAMPLES_KEY: NestedKey = (T3VF_KEY, "action_samples")
 #: sigma^2_t = (1/K) sum_k ||a_k - a_bar||^2, one value per env.
 ACTION_VARIANCE_KEY: NestedKey = (T3VF_KEY, "action_variance")
+#: Optional standard-normal action noise ``[*B, K, chunk * action_dim]`` a backbone that
+#: declares ``reads_action_noise = True`` uses instead of drawing its own (per-episode seeding).
+ACTION_NOISE_KEY: NestedKey = (T3VF_KEY, "action_noise")
 #: Detached prefix keys/values of the act-time forward (prefix-cached updates).
 PREFIX_CACHE_KEY: NestedKey = (T3VF_KEY, "prefix_cache")
 #: The model's foresight o_hat_{t+n} (optional, for visualisation).

@@ -16,18 +16,13 @@ episode->env assignment or a resume, until the methods' trajectories diverge
 the divergence too). ``t`` comes from a :class:`torchrl.envs.StepCounter` on the
 env, so the module keeps no state.
 
-The noise is written at :data:`ACTION_NOISE_KEY` before the backbone runs. A
-backbone that reads that key natively sets ``reads_action_noise = True``; for
-backbones with a flow-matching ``action_head.sample(..., noise=...)`` (the
-reference model) :class:`SeededPolicy` passes it in for the duration of the
-forward.
+The noise is written at :data:`~t3vf_rl.keys.ACTION_NOISE_KEY` before the
+backbone runs; a backbone that reads that key (``reads_action_noise = True``
+in the :class:`~t3vf_rl.modules.contract.VFBackbone` contract, as the
+reference and HF backbones do) samples from it instead of its own RNG.
 """
 
 from __future__ import annotations
-
-import contextlib
-import functools
-from collections.abc import Iterator
 
 import torch
 from tensordict import TensorDictBase
@@ -39,8 +34,7 @@ from t3vf_rl import keys as K
 
 __all__ = ["ACTION_NOISE_KEY", "EpisodeNoise", "SeededPolicy", "hash_normal", "noise_dim"]
 
-#: Standard-normal action noise ``[*B, K, chunk * action_dim]`` for the backbone's sampler.
-ACTION_NOISE_KEY: NestedKey = (K.T3VF_KEY, "action_noise")
+ACTION_NOISE_KEY: NestedKey = K.ACTION_NOISE_KEY
 
 _M64 = (1 << 64) - 1
 
@@ -170,18 +164,6 @@ class EpisodeNoise(TensorDictModuleBase):
         return tensordict
 
 
-@contextlib.contextmanager
-def _head_noise(backbone: nn.Module, noise: torch.Tensor) -> Iterator[None]:
-    """Pass ``noise`` to ``backbone.action_head.sample`` for the duration of one forward."""
-    head = backbone.action_head
-    original = head.sample
-    head.sample = functools.partial(original, noise=noise)
-    try:
-        yield
-    finally:
-        del head.sample  # drop the instance attribute, back to the class method
-
-
 class SeededPolicy(TensorDictModuleBase):
     """``EpisodeNoise`` then the T3VF policy, with the noise handed to the backbone's sampler.
 
@@ -200,20 +182,14 @@ class SeededPolicy(TensorDictModuleBase):
         self.backbone = backbone
         self.in_keys = list(dict.fromkeys([*noise.in_keys, *policy.in_keys]))
         self.out_keys = list(dict.fromkeys([*noise.out_keys, *policy.out_keys]))
-        self._native = bool(getattr(backbone, "reads_action_noise", False))
-        if not self._native and not hasattr(getattr(backbone, "action_head", None), "sample"):
+        if not getattr(backbone, "reads_action_noise", False):
             raise TypeError(
-                f"{type(backbone).__name__} neither reads {ACTION_NOISE_KEY!r} "
-                "(reads_action_noise=True) nor has action_head.sample(noise=...): cannot seed its sampling"
+                f"{type(backbone).__name__} does not read {ACTION_NOISE_KEY!r} "
+                "(reads_action_noise=False): its sampling cannot be seeded per episode"
             )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         it = interaction_type()
         if it not in (None, InteractionType.RANDOM):
             return self.policy(tensordict)
-        tensordict = self.noise(tensordict)
-        if self._native:
-            return self.policy(tensordict)
-        noise = tensordict.get(self.noise.noise_key)
-        with _head_noise(self.backbone, noise.reshape(-1, *noise.shape[-2:])):
-            return self.policy(tensordict)
+        return self.policy(self.noise(tensordict))

@@ -61,6 +61,10 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     in_keys: list[NestedKey]
     out_keys: list[NestedKey]
 
+    #: True when the forward uses ``ACTION_NOISE_KEY`` (if present) as its sampling noise,
+    #: so an evaluator can give every episode its own seeded noise.
+    reads_action_noise: bool = False
+
     #: keys of step t the pairing must store; defaults to ``in_keys``.
     @property
     def pair_input_keys(self) -> list[NestedKey]:

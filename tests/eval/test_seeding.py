@@ -64,4 +64,4 @@ def test_seeded_policy_feeds_the_reference_action_head():
     assert torch.equal(a, b)
     assert torch.equal(a[0], a[1])  # same episode seed, same inputs -> same samples
     assert a[0].std(0).sum() > 0  # still K distinct samples
-    assert "sample" not in vars(model.action_head)  # the patch is removed after the forward
+    assert not torch.equal(a, policy.policy(obs.clone()).get(K.ACTION_SAMPLES_KEY))  # noise is read from the key

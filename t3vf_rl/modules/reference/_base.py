@@ -180,6 +180,9 @@ class Prefix(NamedTuple):
 
 
 class ForesightVLABase(VFBackbone):
+
+    reads_action_noise = True  # forward() samples from ACTION_NOISE_KEY when it is present
+
     """Common implementation of the VF backbone contract (see module docstring)."""
 
     config_class: ClassVar[type[ForesightVLAConfig]] = ForesightVLAConfig
@@ -533,11 +536,14 @@ class ForesightVLABase(VFBackbone):
         prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
         states = self._query_states(prefix, inp["slot"])
         qi = c.num_image_queries
+        deterministic = self._deterministic()
+        noise = None if deterministic else tensordict.get(K.ACTION_NOISE_KEY, None)
         samples = self.action_head.sample(
             states[:, qi:],
             c.num_samples,
-            deterministic=self._deterministic(),
+            deterministic=deterministic,
             generator=self.generator,
+            noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
         )
         tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, *samples.shape[1:]))
         if c.cache_prefix:
