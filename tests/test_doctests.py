@@ -6,6 +6,7 @@ import importlib
 import pytest
 
 MODULES = [
+    "t3vf_rl._fields",
     "t3vf_rl.keys",
     "t3vf_rl.modules.action_variance",
     "t3vf_rl.modules.queries",

@@ -9,16 +9,15 @@ expected, with a did-you-mean suggestion for names.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import difflib
-import inspect
-import textwrap
 import types
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
+
+from t3vf_rl._fields import field_docs
 
 __all__ = [
     "ConfigError",
@@ -188,34 +187,6 @@ NON_RESULT_FIELDS: frozenset[str] = frozenset(
     {"num_envs", "output_dir", "chunk", "videos", "plots", "progress", "device", "episodes",
      "dimensions", "levels", "tasks", "methods", "threads", "split"}
 )
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """Attribute docstrings of a dataclass (the string literal under each field).
-
-    Examples:
-        >>> field_docs(EvalConfig)["num_envs"]
-        'Envs stepped together in one SerialEnv (one adaptation slot each).'
-    """
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError):
-            continue
-        body = tree.body[0].body  # type: ignore[attr-defined]
-        for node, nxt in zip(body, body[1:], strict=False):
-            if (
-                isinstance(node, ast.AnnAssign)
-                and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)
-            ):
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
 
 
 def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
