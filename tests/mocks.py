@@ -91,8 +91,10 @@ class TinyBackbone(VFBackbone):
     Tokens: [image, state, image queries q (adapted), action query]. One causal
     attention layer; the image head reads the image-query states and predicts a
     4x4 low-resolution o_{t+n}; the action head is Gaussian with a learnt std,
-    K samples from one pass.
+    K samples from one pass (from ``ACTION_NOISE_KEY`` when present).
     """
+
+    reads_action_noise = True
 
     def __init__(self, num_slots: int = 1, num_samples: int = 5, dim: int = 16, chunk: int = 2, action_dim: int = 2,
                  state_dim: int = 2, num_queries: int = 2, seed: int = 0):
@@ -161,7 +163,10 @@ class TinyBackbone(VFBackbone):
         slot = tensordict.get(K.SLOT_KEY).reshape(-1)
         h, nq = self._hidden(image, state, slot)
         mean = torch.tanh(self.action_head(h[:, -1]))
-        noise = torch.randn(mean.shape[0], self._k, mean.shape[-1])
+        noise = tensordict.get(K.ACTION_NOISE_KEY, None)  # per-episode seeded noise, when given
+        if noise is None:
+            noise = torch.randn(mean.shape[0], self._k, mean.shape[-1])
+        noise = noise.reshape(mean.shape[0], self._k, mean.shape[-1])
         if interaction_type() in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN):
             noise = torch.zeros_like(noise)
         samples = mean[:, None] + self.log_std.exp() * noise

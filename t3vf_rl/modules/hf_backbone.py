@@ -25,7 +25,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from t3vf_rl.modules.reference._base import ForesightVLABase, ForesightVLAConfig
+from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
 from t3vf_rl.modules.tokenizer import ByteTokenizer
 
 __all__ = ["HFVFConfig", "HFVFBackbone"]
@@ -78,24 +78,7 @@ class HFVFConfig(ForesightVLAConfig):
     def tiny(cls, **overrides: Any) -> HFVFConfig:
         """A tiny config for tests (32x32 images, 2 layers of width 32)."""
         base: dict[str, Any] = dict(
-            image_size=32,
-            dim=32,
-            num_layers=2,
-            num_heads=2,
-            num_kv_heads=1,
-            intermediate_size=64,
-            num_image_queries=2,
-            num_action_queries=2,
-            encoder_channels=(8, 16, 16),
-            num_keypoints=4,
-            keypoints_per_token=2,
-            context_size=8,
-            decoder_channels=(16, 8),
-            action_hidden=32,
-            action_depth=1,
-            flow_steps=3,
-            flow_repeats=2,
-            max_instruction_length=16,
+            TINY_SHARED, num_layers=2, num_heads=2, num_kv_heads=1, intermediate_size=64
         )
         base.update(overrides)
         return cls(**base)

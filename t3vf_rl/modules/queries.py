@@ -11,7 +11,15 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["SlotQueries"]
+__all__ = ["SlotQueries", "replicate_first_slot"]
+
+
+def replicate_first_slot(param: torch.Tensor, num_slots: int) -> nn.Parameter:
+    """A new ``[num_slots, ...]`` parameter, every slot a copy of slot 0 (the checkpoint's values)."""
+    if num_slots < 1:
+        raise ValueError(f"num_slots={num_slots} must be >= 1")
+    base = param[:1].detach().clone()
+    return nn.Parameter(base.expand(num_slots, *base.shape[1:]).clone())
 
 
 class SlotQueries(nn.Module):
@@ -46,11 +54,7 @@ class SlotQueries(nn.Module):
 
     def set_num_slots(self, num_slots: int) -> None:
         """Re-allocate ``num_slots`` slots, each a copy of slot 0 (the checkpoint's q)."""
-        if num_slots < 1:
-            raise ValueError(f"num_slots={num_slots} must be >= 1")
-        with torch.no_grad():
-            base = self.weight[:1].detach().clone()
-        self.weight = nn.Parameter(base.expand(num_slots, *base.shape[1:]).clone())
+        self.weight = replicate_first_slot(self.weight, num_slots)
 
     def forward(self, slot: torch.Tensor) -> torch.Tensor:
         slot = slot.reshape(-1).long()

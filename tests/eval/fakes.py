@@ -12,7 +12,6 @@ from pathlib import Path
 
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
-from tensordict.nn import InteractionType, interaction_type
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
@@ -21,7 +20,6 @@ from mocks import TinyBackbone  # noqa: E402
 
 from t3vf_rl import keys as K  # noqa: E402
 from t3vf_rl.eval.runner import EvalEpisode  # noqa: E402
-from t3vf_rl.eval.seeding import ACTION_NOISE_KEY  # noqa: E402
 
 IMG = 8
 DIMS = ("camera", "robot", "light")
@@ -118,28 +116,8 @@ class FakeSuite:
         return FakeListEnv(episodes, image_size=IMG)
 
 
-class SeededTinyBackbone(TinyBackbone):
-    """:class:`TinyBackbone` that reads its action noise from ``ACTION_NOISE_KEY`` when present."""
-
-    reads_action_noise = True
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        noise = tensordict.get(ACTION_NOISE_KEY, None)
-        if noise is None:
-            return super().forward(tensordict)
-        batch = tensordict.batch_size
-        image = tensordict.get(K.IMAGE_KEY).reshape(-1, 3, *tensordict.get(K.IMAGE_KEY).shape[-2:])
-        state = tensordict.get(K.STATE_KEY).reshape(image.shape[0], -1)
-        slot = tensordict.get(K.SLOT_KEY).reshape(-1)
-        h, nq = self._hidden(image, state, slot)
-        mean = torch.tanh(self.action_head(h[:, -1]))
-        noise = noise.reshape(mean.shape[0], self._k, mean.shape[-1])
-        if interaction_type() in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN):
-            noise = torch.zeros_like(noise)
-        samples = (mean[:, None] + self.log_std.exp() * noise).reshape(*batch, self._k, self.chunk, self.action_dim)
-        tensordict.set(K.ACTION_SAMPLES_KEY, samples)
-        tensordict.set(K.FORESIGHT_KEY, self._foresight(h, nq).reshape(*batch, 3, 4, 4))
-        return tensordict
+#: The tiny backbone reads ``ACTION_NOISE_KEY`` natively (kept as a name for the eval tests).
+SeededTinyBackbone = TinyBackbone
 
 
 def tiny_backbone() -> SeededTinyBackbone:

@@ -171,6 +171,25 @@ class ForesightVLAConfig:
         return cls(**data)
 
 
+#: Fields shared by the tiny test configs of every backbone (32x32 images, width 32).
+TINY_SHARED: dict[str, Any] = dict(
+    image_size=32,
+    dim=32,
+    num_image_queries=2,
+    num_action_queries=2,
+    encoder_channels=(8, 16, 16),
+    num_keypoints=4,
+    keypoints_per_token=2,
+    context_size=8,
+    decoder_channels=(16, 8),
+    action_hidden=32,
+    action_depth=1,
+    flow_steps=3,
+    flow_repeats=2,
+    max_instruction_length=16,
+)
+
+
 class Prefix(NamedTuple):
     """What the query stage needs from the prefix: per-layer K/V, key validity and the head's context."""
 

@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from t3vf_rl.modules.queries import replicate_first_slot
+
 __all__ = ["ImageTokenizer", "InstructionPooler", "StateEncoder", "SlotAffine", "coord_channels"]
 
 
@@ -176,12 +178,8 @@ class SlotAffine(nn.Module):
         return self.weight.shape[0]
 
     def set_num_slots(self, num_slots: int) -> None:
-        if num_slots < 1:
-            raise ValueError(f"num_slots={num_slots} must be >= 1")
-        with torch.no_grad():
-            w, b = self.weight[:1].clone(), self.bias[:1].clone()
-        self.weight = nn.Parameter(w.expand(num_slots, -1, -1).clone())
-        self.bias = nn.Parameter(b.expand(num_slots, -1, -1).clone())
+        self.weight = replicate_first_slot(self.weight, num_slots)
+        self.bias = replicate_first_slot(self.bias, num_slots)
 
     def forward(self, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         return x * self.weight[slot] + self.bias[slot]

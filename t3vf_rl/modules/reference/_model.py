@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.reference._base import ForesightVLABase, ForesightVLAConfig
+from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
 from t3vf_rl.modules.reference._layers import InstructionPooler
 from t3vf_rl.modules.tokenizer import ByteTokenizer
 
@@ -44,25 +44,7 @@ class ReferenceVFConfig(ForesightVLAConfig):
     @classmethod
     def tiny(cls, **overrides: Any) -> ReferenceVFConfig:
         """A few-thousand-parameter config for tests (32x32 images)."""
-        base: dict[str, Any] = dict(
-            image_size=32,
-            dim=32,
-            depth=2,
-            num_heads=2,
-            num_image_queries=2,
-            num_action_queries=2,
-            encoder_channels=(8, 16, 16),
-            num_keypoints=4,
-            keypoints_per_token=2,
-            context_size=8,
-            decoder_channels=(16, 8),
-            action_hidden=32,
-            action_depth=1,
-            flow_steps=3,
-            flow_repeats=2,
-            max_instruction_length=16,
-            num_instruction_tokens=2,
-        )
+        base: dict[str, Any] = dict(TINY_SHARED, depth=2, num_heads=2, num_instruction_tokens=2)
         base.update(overrides)
         return cls(**base)
 
