@@ -13,9 +13,12 @@ from tensordict import TensorDictBase
 
 
 def take(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
-    """``td[index]`` for a 1-D long ``index`` along dim 0, via ``index_select``."""
-    index = index.to(td.device) if td.device is not None else index
-    return td.apply(lambda t: t.index_select(0, index.to(t.device)), batch_size=[index.numel()])
+    """``td[index]`` for a long ``index`` (any shape) along dim 0, via ``index_select``."""
+    shape = index.shape
+    flat = index.reshape(-1)
+    if td.device is not None:
+        flat = flat.to(td.device)
+    return td.apply(lambda t: t.index_select(0, flat).reshape(*shape, *t.shape[1:]), batch_size=shape)
 
 
 def _wide(t: torch.Tensor) -> torch.Tensor:

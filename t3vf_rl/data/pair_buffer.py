@@ -71,6 +71,7 @@ class PairBuffer:
         )
         self.head = torch.zeros(num_slots, dtype=torch.long)  # oldest row of each slot's ring
         self.counts = torch.zeros(num_slots, dtype=torch.long)  # pairs held per slot
+        self._offsets = torch.arange(batch_size)
 
     def __len__(self) -> int:
         return int(self.counts.sum())
@@ -97,13 +98,14 @@ class PairBuffer:
         slots = slots.reshape(-1).long().cpu()
         if select is not None:
             slots = slots.index_select(0, select.cpu())
-        lo, hi = (int(v) for v in torch.aminmax(slots))
-        if lo < 0 or hi >= self.num_slots:
-            raise ValueError(
-                f"PairBuffer.extend: slot values in [{lo}, {hi}] outside [0, {self.num_slots - 1}] "
-                f"(num_slots={self.num_slots})"
-            )
+        if slots.numel() and int(slots.min()) < 0:
+            raise ValueError(f"PairBuffer.extend: negative slot values {slots[slots < 0].tolist()}")
         added = torch.bincount(slots, minlength=self.num_slots)
+        if added.numel() > self.num_slots:  # a slot index >= num_slots
+            raise ValueError(
+                f"PairBuffer.extend: slot values up to {added.numel() - 1} outside "
+                f"[0, {self.num_slots - 1}] (num_slots={self.num_slots})"
+            )
         over = self.counts + added > self.capacity
         if over.any():
             s = int(over.nonzero()[0])
@@ -121,8 +123,8 @@ class PairBuffer:
             rank = torch.empty_like(slots)
             rank[order] = torch.arange(num) - first
         rows = slots * self.capacity + (self.head[slots] + self.counts[slots] + rank) % self.capacity
-        if pairs.device != self.device:
-            pairs = pairs.to(self.device)
+        if pairs.device is not None and pairs.device != self.device:
+            pairs = pairs.to(self.device)  # a device-less tensordict is written leaf by leaf as is
         if not self.storage.initialized:
             # Materialise all rows once (the lazy storage counts written rows as its length),
             # then keep a view of them to write and read rows with the fast kernels.
@@ -142,12 +144,12 @@ class PairBuffer:
         slots = self.ready_slots()
         if slots.numel() == 0:
             return slots, None
-        offsets = torch.arange(self.batch_size)
-        rows = slots.unsqueeze(1) * self.capacity + (self.head[slots].unsqueeze(1) + offsets) % self.capacity
-        batch = self._rows.take(rows.reshape(-1))
-        self.head[slots] = (self.head[slots] + self.batch_size) % self.capacity
+        head = self.head[slots]
+        rows = slots.unsqueeze(1) * self.capacity + (head.unsqueeze(1) + self._offsets) % self.capacity
+        batch = self._rows.take(rows)
+        self.head[slots] = (head + self.batch_size) % self.capacity
         self.counts[slots] -= self.batch_size
-        return slots, batch.reshape(slots.numel(), self.batch_size)
+        return slots, batch
 
     def clear(self, slots: torch.Tensor | None = None) -> None:
         """Drop the pairs of ``slots`` (all when ``None``), e.g. when their episode ended."""

@@ -156,13 +156,22 @@ class RollingQuantileGate(Transform):
         self.count.copy_(torch.clamp(self.count + 1, max=capacity))
         if self.mode == "rolling":
             # Algorithm 1: the window must have been full *before* this step.
-            q = torch.quantile(self.values, self.rho, dim=1, interpolation=self.interpolation)
-            return (seen_before >= self.window) & (variance <= q)
+            return (seen_before >= self.window) & (variance <= self._window_quantile())
         # history: quantile over the values seen this episode (unused slots are NaN-masked).
         used = torch.arange(capacity, device=variance.device) < self.count.unsqueeze(1)
         hist = torch.where(used, self.values, torch.full_like(self.values, float("nan")))
         q = torch.nanquantile(hist, self.rho, dim=1, interpolation=self.interpolation)
         return (seen_before < self.warmup) | (variance <= q)
+
+    def _window_quantile(self) -> torch.Tensor:
+        """Quantile_rho of each full window; linear interpolation as :func:`torch.quantile`, from one sort."""
+        if self.interpolation != "linear":
+            return torch.quantile(self.values, self.rho, dim=1, interpolation=self.interpolation)
+        ordered = self.values.sort(dim=1).values
+        pos = self.rho * (self.window - 1)  # W and rho are fixed: the interpolation points are constants
+        lo = int(pos)
+        hi = min(lo + 1, self.window - 1)
+        return torch.lerp(ordered[:, lo], ordered[:, hi], pos - lo)
 
     def reset_envs(self, mask: torch.Tensor) -> None:
         """Clear the windows of the envs in ``mask`` (``bool [N]``)."""
