@@ -384,24 +384,6 @@ def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):
     return suite.make_env(episodes, image_size=image_size)
 
 
-class PausableTracker(EpisodeTracker):
-    """An :class:`~t3vf_rl.ttt.loop.EpisodeTracker` whose episode clocks stop while its method waits its turn.
-
-    Interleaving methods would otherwise charge one method's episodes with the
-    time the others ran.
-    """
-
-    paused_at: float | None = None
-
-    def pause(self) -> None:
-        self.paused_at = time.perf_counter()
-
-    def resume(self) -> None:
-        if self.paused_at is not None:
-            self.start += time.perf_counter() - self.paused_at
-            self.paused_at = None
-
-
 class MethodRun:
     """One method over its episode lists: SerialEnv -> T3VF transforms -> Collector -> :func:`run_ttt`.
 
@@ -476,7 +458,7 @@ class MethodRun:
                 batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
                 weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
                 reset_policy=config.reset_policy))
-        self.tracker = PausableTracker(n)
+        self.tracker = EpisodeTracker(n)
         self.tracker.pause()
         self._records: Iterator = run_ttt(self.collector, self.trainer, num_envs=n, tracker=self.tracker)
         self.active_seconds = 0.0

@@ -70,6 +70,17 @@ class EpisodeTracker:
         self.loss_sum = torch.zeros(num_envs, dtype=torch.float64)
         self.update_time = torch.zeros(num_envs, dtype=torch.float64)
         self.start = torch.full((num_envs,), time.perf_counter(), dtype=torch.float64)
+        self._paused_at: float | None = None
+
+    def pause(self) -> None:
+        """Stop the episode clocks (e.g. while other methods run interleaved on the same machine)."""
+        self._paused_at = time.perf_counter()
+
+    def resume(self) -> None:
+        """Restart the clocks; the paused time is not charged to any episode."""
+        if self._paused_at is not None:
+            self.start += time.perf_counter() - self._paused_at
+            self._paused_at = None
 
     def record_step(self, step: TensorDictBase) -> torch.Tensor:
         """Count one step of every env; returns the ``done`` mask ``[N]``."""

@@ -52,3 +52,20 @@ def test_base_run_has_no_updates_and_same_steps():
 def test_multi_step_batches():
     _, _, records = run(2, TTTConfig(batch_size=2), GateConfig(mode="off"), frames_per_batch=8)
     assert len(records) == 6 and any(r.updates for r in records)
+
+
+def test_tracker_pause_excludes_waiting_time():
+    import time
+
+    from tensordict import TensorDict
+
+    from t3vf_rl.ttt import EpisodeTracker
+
+    tracker = EpisodeTracker(1)
+    tracker.pause()
+    time.sleep(0.2)
+    tracker.resume()
+    step = TensorDict({("next", "done"): torch.ones(1, 1, dtype=torch.bool)}, [1])
+    done = tracker.record_step(step)
+    (record,) = tracker.finish(step, done)
+    assert record.wall_time < 0.1 and record.steps == 1
