@@ -155,8 +155,8 @@ class EvalConfig:
         for name in ("episodes", "chunk", "videos", "warmup", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name}: got {getattr(self, name)}; expected an integer >= 0")
-        if self.rho is not None and not 0.0 < self.rho <= 1.0:
-            raise ConfigError(f"--rho: got {self.rho}; expected a quantile in (0, 1]")
+        if self.rho is not None and not 0.0 < self.rho < 1.0:
+            raise ConfigError(f"--rho: got {self.rho}; expected a quantile in the open interval (0, 1)")
         if not self.lr > 0:
             raise ConfigError(f"--lr: got {self.lr}; expected a learning rate > 0")
         if self.weight_decay < 0:

@@ -56,6 +56,7 @@ def test_smoke_writes_the_run_directory(tmp_path, capsys):
         (["--num-envs", "0"], "--num-envs: got 0; expected an integer >= 1"),
         (["--num-envs", "two"], "argument --num-envs: invalid int value 'two'"),
         (["--rho", "1.5"], "--rho: got 1.5"),
+        (["--rho", "1.0"], "--rho: got 1.0"),
         (["--optimizer", "adamm"], "did you mean 'adam'?"),
         (["--levels", "7"], "--levels: got 7"),
         ([*FAKE, "--dimensions", "robto"], "--dimensions: invalid value 'robto'; did you mean 'robot'?"),
