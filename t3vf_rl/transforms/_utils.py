@@ -42,7 +42,3 @@ def reset_mask(tensordict: TensorDictBase, num_envs: int, reset_key: NestedKey =
     if reset is None:
         return torch.ones(num_envs, dtype=torch.bool, device=tensordict.device)
     return flat_per_env(reset, num_envs, "reset", reset_key).bool()
-
-
-def env_batch_shape(tensordict: TensorDictBase) -> torch.Size:
-    return tensordict.batch_size

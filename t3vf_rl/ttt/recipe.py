@@ -17,7 +17,6 @@ from t3vf_rl.transforms import (
     RollingQuantileGate,
     TokenizeInstruction,
 )
-from t3vf_rl.ttt.trainer import TTTConfig
 
 __all__ = ["GateConfig", "METHODS", "Method", "make_t3vf_env", "make_policy", "method_preset"]
 
@@ -120,8 +119,3 @@ def make_t3vf_env(
 def make_policy(backbone: VFBackbone, *, select: str = "mean") -> TensorDictSequential:
     """The T3VF policy: the backbone's K samples, then :class:`ActionVariance` (executes the mean)."""
     return TensorDictSequential(backbone, ActionVariance(select=select))
-
-
-def default_ttt_config(**overrides) -> TTTConfig:
-    """:class:`TTTConfig` with overrides (a convenience for CLIs)."""
-    return TTTConfig(**overrides)
