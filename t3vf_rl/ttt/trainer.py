@@ -162,6 +162,12 @@ class TTTTrainer:
         if batch is None:
             return UpdateResult()
         start = time.perf_counter()
+        current = self.backbone.adapted_parameters(self.config.group)
+        if any(current[n] is not p for n, p in self.params.items()):
+            raise RuntimeError(
+                "TTTTrainer: the backbone's adapted parameters were replaced (set_num_slots after the "
+                "trainer was built?); build the trainer after allocating the slots"
+            )
         names = list(self.params)
         first_losses = None
         skipped = torch.zeros(self.num_slots, dtype=torch.bool)

@@ -129,3 +129,12 @@ def test_trainer_adapts_the_configured_group_of_the_reference_model():
     assert trainer.update().slots.tolist() == [0, 1]
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith("query_norm.") for k in changed), changed
+
+
+def test_stale_parameters_are_an_error():
+    backbone = TinyBackbone(num_slots=1)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=1))
+    backbone.set_num_slots(2)  # new Parameters: the trainer's optimizer would update orphans
+    trainer.observe(TinyBackbone.random_pairs(1, slots=[0]))
+    with pytest.raises(RuntimeError, match="set_num_slots"):
+        trainer.update()
