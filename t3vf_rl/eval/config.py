@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from t3vf_rl._fields import field_docs
+from t3vf_rl.ttt.recipe import GateConfig
+from t3vf_rl.ttt.trainer import TTTConfig
 
 __all__ = [
     "ConfigError",
@@ -90,29 +92,29 @@ class EvalConfig:
     """Torch device of the model."""
     gap: int = 4
     """n: prediction gap (steps between o_t and the attained o_{t+n})."""
-    batch_size: int = 4
+    batch_size: int = TTTConfig.batch_size
     """B: accepted pairs per query update."""
     num_samples: int = 5
     """K: action samples per step (the executed action is their mean, for every method)."""
-    window: int = 10
+    window: int = GateConfig.window
     """|V|: size of the rolling variance buffer."""
     rho: float | None = None
     """Gate quantile (default: 0.3 rolling, 0.7 history)."""
-    warmup: int = 10
+    warmup: int = GateConfig.warmup
     """history gate: accept-all steps at episode start."""
     fixed_threshold: float | None = None
     """tau of ttt-fixed (default: the rho-quantile of base variances on validation episodes)."""
-    lr: float = 5e-2
+    lr: float = TTTConfig.lr
     """Learning rate of the query optimizer."""
-    optimizer: str = "adam"
+    optimizer: str = TTTConfig.optimizer
     """Query optimizer: adam, adamw or sgd."""
-    weight_decay: float = 0.0
+    weight_decay: float = TTTConfig.weight_decay
     """Weight decay of the query optimizer."""
-    grad_steps: int = 1
+    grad_steps: int = TTTConfig.grad_steps
     """Gradient steps per update on the same B pairs."""
-    group: str = "image_queries"
+    group: str = TTTConfig.group
     """Adapted parameter group of the backbone."""
-    reset_policy: str = "episode"
+    reset_policy: str = TTTConfig.reset_policy
     """episode: restore q at every episode start (the paper); never: continual adaptation."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
