@@ -441,7 +441,10 @@ def ensure_gl_backend() -> None:
     module would lock in GLFW, which fails on a headless machine. Rebinding the
     backend class is enough because ``Renderer`` looks it up at construction.
     """
-    from mujoco.rendering.classic import gl_context
+    try:
+        from mujoco.rendering.classic import gl_context  # mujoco >= 4.0
+    except ImportError:  # mujoco 3.x (e.g. beside LIBERO / robosuite 1.4): the module sits at the top
+        from mujoco import gl_context
 
     wanted = os.environ.get("MUJOCO_GL", "egl").lower()
     if wanted == "egl" and getattr(gl_context, "_MUJOCO_GL", "egl") != "egl":
