@@ -452,3 +452,23 @@ def ensure_gl_backend() -> None:
         from mujoco.egl import GLContext
 
         gl_context.GLContext = GLContext
+
+
+def release_gl_context() -> None:
+    """Unbind the calling thread's current EGL context (no-op for other GL backends).
+
+    ``mujoco.Renderer`` makes its context current at construction and at every
+    ``render()`` and leaves it bound to that thread; EGL forbids binding a
+    context current in another thread (``EGL_BAD_ACCESS``). Releasing it after
+    each render lets an env built in one thread step in another (Ray actors,
+    TorchRL's thread-backed evaluators). Costs a few microseconds per frame.
+    """
+    if os.environ.get("MUJOCO_GL", "egl").lower() != "egl":
+        return
+    import mujoco.egl as mj_egl
+
+    if mj_egl.EGL_DISPLAY is not None:
+        EGL = mj_egl.EGL
+        EGL.eglMakeCurrent(
+            mj_egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT
+        )

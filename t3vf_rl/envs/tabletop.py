@@ -48,6 +48,7 @@ from t3vf_rl.envs.scene import (  # noqa: E402
     SceneHandles,
     build_scene,
     ensure_gl_backend,
+    release_gl_context,
 )
 from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task  # noqa: E402
 
@@ -87,6 +88,7 @@ class _Structure:
         self.model, self.h = build_scene(shapes, image_size=image_size)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, image_size, image_size)
+        release_gl_context()  # the constructor leaves it bound to this thread
         self.defaults = {f: getattr(self.model, f).copy() for f in self._FIELDS}
         self.headlight_ambient = self.model.vis.headlight.ambient.copy()
 
@@ -310,7 +312,10 @@ class TabletopSim:
         r = self.renderer
         r.update_scene(self.data, camera=self._s.h.camera)
         TabletopSim.renders += 1
-        return r.render()
+        img = r.render()
+        # unbind so the env can step in another thread (Ray actors, thread evaluators)
+        release_gl_context()
+        return img
 
     def _observe(self) -> dict[str, np.ndarray | str]:
         img = self.render_clean()
