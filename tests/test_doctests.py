@@ -10,7 +10,7 @@ MODULES = [
     "t3vf_rl.keys",
     "t3vf_rl.modules.action_variance",
     "t3vf_rl.modules.queries",
-    "t3vf_rl.modules.tokenizer",
+    "t3vf_rl.tokenizer",
     "t3vf_rl.transforms.gate",
     "t3vf_rl.transforms.pairing",
     "t3vf_rl.transforms.slot",

@@ -9,7 +9,7 @@ from t3vf_rl.modules.checkpoint import CheckpointError, load_checkpoint, save_ch
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone
 from t3vf_rl.modules.queries import SlotQueries
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
-from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.tokenizer import ByteTokenizer
 
 __all__ = [
     "ActionVariance",

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
-from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.tokenizer import ByteTokenizer
 
 __all__ = ["HFVFConfig", "HFVFBackbone"]
 
@@ -152,6 +152,26 @@ class HFVFBackbone(ForesightVLABase):
         c = self.config
         return c.num_layers, c.num_kv_heads, c.dim // c.num_heads
 
+    def _lora_shapes(self) -> list[tuple[int, int]]:
+        c = self.config
+        hd = c.dim // c.num_heads
+        return [(c.dim, c.dim), (c.dim, c.num_kv_heads * hd)] * c.num_layers  # q_proj, v_proj per layer
+
+    def _lora_hooks(self, slot: torch.Tensor, start: int) -> list[Any]:
+        """Forward hooks adding the per-slot ``query_lora`` to q_proj / v_proj for rows ``start:``."""
+        handles = []
+        for i, layer in enumerate(self.lm.layers):
+            for j, proj in enumerate((layer.self_attn.q_proj, layer.self_attn.v_proj)):
+
+                def hook(module: Any, args: tuple, out: torch.Tensor, t: int = 2 * i + j) -> torch.Tensor:
+                    delta = self.query_lora.delta(t, args[0][:, start:], slot)
+                    if start == 0:
+                        return out + delta
+                    return torch.cat([out[:, :start], out[:, start:] + delta], dim=1)
+
+                handles.append(proj.register_forward_hook(hook))
+        return handles
+
     def _embed_instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pad = self.config.max_instruction_length - tokens.shape[1]
         if pad:
@@ -171,6 +191,8 @@ class HFVFBackbone(ForesightVLABase):
         mask: torch.Tensor,
         offset: int,
         prefix_only: bool = False,
+        slot: torch.Tensor | None = None,
+        lora_from: int = 0,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         b, t, _ = x.shape
         cache = self._cache_cls()
@@ -182,13 +204,18 @@ class HFVFBackbone(ForesightVLABase):
         additive = torch.zeros(mask.shape, dtype=x.dtype, device=x.device)
         additive = additive.masked_fill(~mask, torch.finfo(x.dtype).min)
         positions = torch.arange(offset, offset + t, device=x.device).expand(b, -1)
-        out = self.lm(
-            inputs_embeds=x,
-            attention_mask=additive,
-            position_ids=positions,
-            use_cache=True,
-            **{self._cache_kwarg: cache},
-        )
+        handles = [] if slot is None else self._lora_hooks(slot, lora_from)
+        try:
+            out = self.lm(
+                inputs_embeds=x,
+                attention_mask=additive,
+                position_ids=positions,
+                use_cache=True,
+                **{self._cache_kwarg: cache},
+            )
+        finally:
+            for handle in handles:
+                handle.remove()
         kv = []
         for i in range(self.config.num_layers):
             k, v = self._layer_kv(cache, i)

@@ -9,7 +9,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from t3vf_rl import keys as K
-from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.tokenizer import ByteTokenizer
 from t3vf_rl.transforms._utils import check_positive_int, reset_mask
 
 __all__ = ["TokenizeInstruction"]
