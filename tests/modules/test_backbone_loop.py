@@ -67,11 +67,12 @@ def test_full_ttt_episodes(name, cache_prefix):
     assert backbone.image_queries.weight.shape == q0.shape
 
 
-@pytest.mark.parametrize("group", ["image_queries", "query_norm"])
+@pytest.mark.parametrize("group", ["image_queries", "query_norm", "encoder_norm", "query_lora"])
 @pytest.mark.parametrize("name", ["reference", "hf"])
 def test_trainer_updates_only_its_group(name, group):
     backbone = make(name)
     backbone.set_num_slots(2)
+    backbone.prepare_group(group)
     with torch.no_grad():
         backbone.image_head.out.weight.normal_(0, 0.3)
     c = backbone.config
@@ -100,4 +101,8 @@ def test_trainer_updates_only_its_group(name, group):
     assert sorted(trainer.update().slots.tolist()) == [0, 1]
     after = backbone.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
-    assert changed == set(backbone.adapted_parameters(group))
+    adapted = set(backbone.adapted_parameters(group))
+    if group == "query_lora":  # LoRA's A gets no gradient while B is still zero: only B moves
+        assert changed and changed <= adapted and all(k.split(".")[-1].startswith("b") for k in changed)
+    else:
+        assert changed == adapted

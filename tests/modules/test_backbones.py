@@ -128,10 +128,13 @@ class TestForward:
 
 
 class TestSlotsAndGroups:
-    @pytest.mark.parametrize("group", ["image_queries", "query_norm", "action_queries"])
+    @pytest.mark.parametrize(
+        "group", ["image_queries", "query_norm", "action_queries", "encoder_norm", "query_lora"]
+    )
     def test_only_adapted_group_gets_gradient(self, name, group):
         model = make(name)
         sharpen(model)
+        model.prepare_group(group)
         td = model(inputs(model, 3))
         loss = model.image_loss(td.select(*model.pair_input_keys), targets(model, 3), group=group)
         loss.sum().backward()
@@ -154,9 +157,11 @@ class TestSlotsAndGroups:
         model.image_loss(td.select(*model.pair_input_keys), targets(model, 2)).sum().backward()
         got = {n for n, p in model.named_parameters() if p.grad is not None}
         # action queries sit after the image queries: no path from the image loss
+        # the prefix group (encoder_norm) is constant under the cache
         expected = {
             *model.adapted_parameters("image_queries"),
             *model.adapted_parameters("query_norm"),
+            *model.adapted_parameters("query_lora"),
         }
         assert got == expected
 
@@ -217,7 +222,7 @@ class TestSlotsAndGroups:
 
 
 class TestPrefixCache:
-    @pytest.mark.parametrize("group", ["image_queries", "query_norm"])
+    @pytest.mark.parametrize("group", ["image_queries", "query_norm", "query_lora"])
     def test_cached_gradient_equals_full_recompute(self, name, group):
         model = make(name)
         sharpen(model)
@@ -230,9 +235,10 @@ class TestPrefixCache:
         full = model.image_loss(td.select(*model.in_keys), tgt, group=group, use_cache=False)
         g_full = torch.autograd.grad(full.sum(), params)
         torch.testing.assert_close(cached, full, atol=1e-6, rtol=0)
+        scale = max(float(b.abs().max()) for b in g_full)
+        assert scale > 1e-7
         for a, b in zip(g_cached, g_full, strict=True):
-            assert b.abs().max() > 1e-5
-            torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+            torch.testing.assert_close(a, b, atol=min(1e-5, 1e-3 * scale), rtol=0)
 
     def test_pair_input_keys(self, name):
         model = make(name)

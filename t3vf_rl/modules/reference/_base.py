@@ -47,7 +47,13 @@ from t3vf_rl import keys as K
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone, check_input_keys, default_in_keys
 from t3vf_rl.modules.heads import FlowMatchingActionHead, ForesightImageHead, low_res_context
 from t3vf_rl.modules.queries import SlotQueries
-from t3vf_rl.modules.reference._layers import ImageTokenizer, SlotAffine, StateEncoder
+from t3vf_rl.modules.reference._layers import (
+    ImageTokenizer,
+    SlotAffine,
+    SlotChannelAffine,
+    SlotLoRA,
+    StateEncoder,
+)
 
 __all__ = [
     "ForesightVLAConfig",
@@ -55,6 +61,7 @@ __all__ = [
     "FUTURE_IMAGE_KEY",
     "CHUNK_MASK_KEY",
     "ADAPTABLE",
+    "PREFIX_GROUPS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -66,6 +73,8 @@ CHUNK_MASK_KEY: NestedKey = (K.T3VF_KEY, "chunk_mask")
 
 #: ``image_loss(group=ADAPTABLE)``: differentiable in every adaptable group, constant elsewhere.
 ADAPTABLE = "adaptable"
+#: Adapted groups that live in the prefix: their image loss recomputes the prefix from the raw inputs.
+PREFIX_GROUPS: tuple[str, ...] = ("encoder_norm",)
 
 # Token groups (for the attention masks).
 INSTR, STATE, GAP, IMG, IQ, AQ = range(6)
@@ -108,6 +117,7 @@ class ForesightVLAConfig:
         flow_repeats: (noise, time) draws per example in the flow-matching loss.
         image_loss_weight: weight of L_img in :meth:`training_loss`.
         action_loss_weight: lambda, weight of L_act in :meth:`training_loss`.
+        lora_rank: rank r of the per-slot ``"query_lora"`` adapters on the query stage.
     """
 
     image_size: int = 64
@@ -139,6 +149,7 @@ class ForesightVLAConfig:
     flow_repeats: int = 4
     image_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
+    lora_rank: int = 4
 
     def __post_init__(self) -> None:
         for name in ("encoder_channels", "decoder_channels"):
@@ -153,6 +164,7 @@ class ForesightVLAConfig:
             "num_image_queries",
             "num_action_queries",
             "chunk_size",
+            "lora_rank",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
@@ -231,6 +243,7 @@ class ForesightVLABase(VFBackbone):
             c.num_action_queries, c.dim, c.num_slots, c.query_init_std
         )
         self.query_norm = SlotAffine(c.dim, c.num_slots)
+        self.encoder_norm = SlotChannelAffine(self.image_tokens.norm_channels, c.num_slots)
         self.image_head = ForesightImageHead(
             c.dim, c.image_size, c.context_size, c.decoder_channels
         )
@@ -260,10 +273,14 @@ class ForesightVLABase(VFBackbone):
         mask: torch.Tensor,
         offset: int,
         prefix_only: bool = False,
+        slot: torch.Tensor | None = None,
+        lora_from: int = 0,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         """Run ``x [B, T, D]`` at positions ``offset..offset+T`` after ``past`` K/V under ``mask``
         (bool ``[B|1, 1, T, Tpast + T]``); return (final-normed states, this chunk's per-layer K/V).
-        ``prefix_only``: the states will not be read, only the K/V (a trunk may skip work)."""
+        ``prefix_only``: the states will not be read, only the K/V (a trunk may skip work).
+        ``slot``: apply the per-slot ``query_lora`` adapters to rows ``lora_from:`` of ``x``
+        (the query tokens); ``None`` = no adapters (the prefix)."""
 
     @abc.abstractmethod
     def _kv_shape(self) -> tuple[int, int, int]:
@@ -276,9 +293,14 @@ class ForesightVLABase(VFBackbone):
 
     bidirectional_prefix: bool = False
 
+    @abc.abstractmethod
+    def _lora_shapes(self) -> list[tuple[int, int]]:
+        """(in, out) of every query-stage projection that gets a ``"query_lora"`` adapter."""
+
     def _finish_init(self) -> None:
         """Build the static attention pattern (call at the end of the subclass ``__init__``)."""
         c = self.config
+        self.query_lora = SlotLoRA(self._lora_shapes(), c.lora_rank, c.num_slots)
         groups = (
             [INSTR] * self.num_instruction_tokens
             + [STATE, GAP]
@@ -323,15 +345,22 @@ class ForesightVLABase(VFBackbone):
 
     @property
     def adaptable_groups(self) -> Sequence[str]:
-        return ("image_queries", "action_queries", "query_norm")
+        return ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
 
     def adapted_parameters(self, group: str = DEFAULT_GROUP) -> dict[str, nn.Parameter]:
         """Parameters of ``group`` by their full names, each ``[num_slots, ...]``.
 
-        ``"image_queries"`` (default, as the paper), ``"action_queries"`` (the image
-        loss gives them zero gradient: they come after the image queries in causal
-        order; kept for ablations) and ``"query_norm"`` (per-slot affine on the
-        query states).
+        * ``"image_queries"`` (default, as the paper): the learnable image queries q;
+        * ``"action_queries"``: the image loss gives them zero gradient (they come
+          after the image queries in causal order); kept for ablations;
+        * ``"query_norm"``: per-slot affine on the final query states;
+        * ``"encoder_norm"``: per-slot affine after each GroupNorm of the image
+          encoder (a prefix group: its loss recomputes the prefix from raw inputs);
+        * ``"query_lora"``: per-slot rank-``lora_rank`` adapters on the query
+          stage's attention projections (the prefix and its cache stay exact).
+
+        The last two start at the identity, so checkpoints written before they
+        existed load unchanged (:meth:`optional_state_keys`).
         """
         self.check_group(group)
         module = getattr(self, group)
@@ -343,6 +372,12 @@ class ForesightVLABase(VFBackbone):
             getattr(self, group).set_num_slots(num_slots)
         self.config.num_slots = int(num_slots)
 
+    def optional_state_keys(self) -> set[str]:
+        """State-dict keys a checkpoint may lack: identity-initialised adapter groups added later."""
+        return {
+            k for k in self.state_dict() if k.split(".")[0] in ("encoder_norm", "query_lora")
+        }
+
     @property
     def pair_input_keys(self) -> list[NestedKey]:
         """Keys of step t the pairing stores for :meth:`image_loss`.
@@ -351,13 +386,25 @@ class ForesightVLABase(VFBackbone):
         key validity and the low-res context) and the slot; otherwise the raw
         inputs. The raw image is added when ``change_weight > 0`` (the weights
         need the full-resolution o_t; the head still sees only the context).
+        Set :attr:`store_raw_inputs` (or build with ``cache_prefix=False``) to
+        adapt a prefix group (:data:`PREFIX_GROUPS`), whose loss needs the raw inputs.
         """
         if self.config.cache_prefix:
             keys = [K.PREFIX_CACHE_KEY, K.SLOT_KEY]
-            if self.config.change_weight > 0:
+            if self.store_raw_inputs:
+                keys = [K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY] + keys
+            elif self.config.change_weight > 0:
                 keys.insert(0, K.IMAGE_KEY)
             return keys
         return list(self.in_keys)
+
+    #: Also store the raw inputs in each pair (needed to adapt a prefix group with the cache on).
+    store_raw_inputs: bool = False
+
+    def prepare_group(self, group: str) -> None:
+        """Make :attr:`pair_input_keys` hold what adapting ``group`` needs (call before building envs)."""
+        self.check_group(group)
+        self.store_raw_inputs = group in PREFIX_GROUPS
 
     def pair_input_specs(self) -> dict[NestedKey, TensorSpec]:
         """Unbatched spec of the policy-written prefix cache (the env has no spec for it)."""
@@ -445,19 +492,34 @@ class ForesightVLABase(VFBackbone):
                 raise TypeError(f"{who}: key {K.SLOT_KEY!r} must be int64 [*B], got {slot.dtype}")
             lead_of(K.SLOT_KEY, slot, 0)
             out["slot"] = slot.reshape(-1).long()
+            if out["slot"].numel() and (
+                int(out["slot"].min()) < 0 or int(out["slot"].max()) >= self.num_slots
+            ):
+                raise IndexError(
+                    f"{who}: slot index out of range: got values in [{int(out['slot'].min())}, "
+                    f"{int(out['slot'].max())}], expected [0, {self.num_slots - 1}] (call set_num_slots first)"
+                )
         assert lead is not None
         return out, lead
 
     # ------------------------------------------------------------------ model
-    def _prefix(self, image: torch.Tensor, state: torch.Tensor, tokens: torch.Tensor) -> Prefix:
+    def _prefix(
+        self,
+        image: torch.Tensor,
+        state: torch.Tensor,
+        tokens: torch.Tensor,
+        slot: torch.Tensor | None = None,
+    ) -> Prefix:
         b = image.shape[0]
+        if slot is None:  # slot 0 (training, or a single-slot model)
+            slot = torch.zeros(b, dtype=torch.long, device=image.device)
         inst, inst_valid = self._embed_instruction(tokens)
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image),
+                self.image_tokens(image, self.encoder_norm, slot),
             ],
             dim=1,
         )
@@ -490,7 +552,7 @@ class ForesightVLABase(VFBackbone):
         if prefix.valid is not None:
             valid = torch.cat([prefix.valid, prefix.valid.new_ones(q.shape[0], nq)], dim=1)
             mask = mask & valid[:, None, None, :]
-        h, _ = self._trunk(q, prefix.kv, mask, tp)
+        h, _ = self._trunk(q, prefix.kv, mask, tp, slot=slot)
         return self.query_norm(h, slot)
 
     def _joint_query_states(self, inp: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -503,7 +565,7 @@ class ForesightVLABase(VFBackbone):
                 inst,
                 self.state_encoder(inp["state"]),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image),
+                self.image_tokens(image, self.encoder_norm, slot),
                 self.image_queries(slot),
                 self.action_queries(slot),
             ],
@@ -515,7 +577,7 @@ class ForesightVLABase(VFBackbone):
                 [inst_valid, inst_valid.new_ones(b, x.shape[1] - inst_valid.shape[1])], 1
             )
             mask = self._with_valid(mask, valid)
-        h, _ = self._trunk(x, None, mask, 0)
+        h, _ = self._trunk(x, None, mask, 0, slot=slot, lora_from=self.prefix_length)
         return self.query_norm(h[:, self.prefix_length :], slot)
 
     def _pack(self, prefix: Prefix) -> torch.Tensor:
@@ -552,7 +614,7 @@ class ForesightVLABase(VFBackbone):
         who = f"{type(self).__name__}.forward"
         inp, lead = self._read_inputs(tensordict, who)
         c = self.config
-        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
         states = self._query_states(prefix, inp["slot"])
         qi = c.num_image_queries
         deterministic = self._deterministic()
@@ -577,7 +639,7 @@ class ForesightVLABase(VFBackbone):
     def predict_foresight(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The predicted o_{t+n}, float ``[*B, 3, H, W]`` in [0, 1] (for visualisation)."""
         inp, lead = self._read_inputs(tensordict, f"{type(self).__name__}.predict_foresight")
-        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
         states = self._query_states(prefix, inp["slot"], with_actions=False)
         pred = self.image_head(states, prefix.context).clamp(0, 1)
         return pred.reshape(*lead, *pred.shape[1:])
@@ -650,12 +712,22 @@ class ForesightVLABase(VFBackbone):
             self.check_group(group)
         has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
         cached = self.config.cache_prefix and has_cache if use_cache is None else use_cache
+        if use_cache is None and group in PREFIX_GROUPS:
+            cached = False  # the detached cache is constant in a prefix group
+        if cached and group in PREFIX_GROUPS:
+            raise ValueError(f"{who}: group={group!r} adapts the prefix; it cannot use the prefix cache")
         with self._grad_only(group):
+            if not cached and K.IMAGE_KEY not in inputs.keys(include_nested=True):
+                raise KeyError(
+                    f"{who}: group={group!r} needs the raw inputs of each pair (image, state, "
+                    "tokens) but only the prefix cache was stored; call backbone.prepare_group(group) "
+                    "before building the env (or use cache_prefix=False)"
+                )
             inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
             if cached:
                 prefix = self._unpack(inp["cache"])
             else:
-                prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+                prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
             current = None
             if self.config.change_weight > 0:
                 current = self._get(inputs, K.IMAGE_KEY, who).reshape(
@@ -677,6 +749,47 @@ class ForesightVLABase(VFBackbone):
                 # e.g. "action_queries": causally after the image queries, so the image loss
                 # does not depend on them; return an explicit zero gradient, not an error.
                 loss = loss + sum(p.sum() for p in self._group_params(group).values()) * 0.0
+            return loss.reshape(lead)
+
+    def action_loss(
+        self,
+        inputs: TensorDictBase,
+        actions: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        group: str | None = ADAPTABLE,
+        use_cache: bool | None = None,
+    ) -> torch.Tensor:
+        """Per-example flow-matching action loss ``[P]`` (the training L_act) of step-t inputs against labels.
+
+        An optional part of the backbone contract, used by ``t3vf-rl diagnose`` for the oracle
+        ceiling: test-time training with the expert's action labels in place of L_img. The loss
+        draws its own (noise, time) samples from torch's global RNG, as in training.
+
+        Args:
+            inputs: tensordict ``[P]`` with :attr:`pair_input_keys` (or the raw ``in_keys``).
+            actions: label chunks ``[P, chunk, action_dim]`` in [-1, 1].
+            mask: optional validity of each chunk step ``[P, chunk]`` (e.g. only step 0 labelled).
+            group: as in :meth:`image_loss`.
+            use_cache: as in :meth:`image_loss`.
+        """
+        who = f"{type(self).__name__}.action_loss"
+        c = self.config
+        if group not in (None, ADAPTABLE):
+            self.check_group(group)
+        has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
+        cached = c.cache_prefix and has_cache if use_cache is None else use_cache
+        with self._grad_only(group):
+            inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
+            prefix = self._unpack(inp["cache"]) if cached else self._prefix(inp["image"], inp["state"], inp["tokens"])
+            b = prefix.context.shape[0]
+            if actions.numel() != b * c.chunk_size * c.action_dim:
+                raise ValueError(
+                    f"{who}: actions have shape {tuple(actions.shape)}; expected [{b}, {c.chunk_size}, {c.action_dim}]"
+                )
+            states = self._query_states(prefix, inp["slot"])
+            acts = actions.reshape(b, c.chunk_size, c.action_dim).float()
+            m = mask.reshape(b, c.chunk_size) if mask is not None else None
+            loss = self.action_head.loss(states[:, c.num_image_queries :], acts, m)
             return loss.reshape(lead)
 
     def training_loss(
@@ -717,7 +830,7 @@ class ForesightVLABase(VFBackbone):
         actions = actions.reshape(b, c.chunk_size, c.action_dim).float()
         mask = batch.get(mask_key, None)
         mask = mask.reshape(b, c.chunk_size) if mask is not None else None
-        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"])
+        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], slot)
         states = self._query_states(prefix, slot)
         qi = c.num_image_queries
         loss_act = self.action_head.loss(states[:, qi:], actions, mask).mean()

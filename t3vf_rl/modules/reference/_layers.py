@@ -10,7 +10,15 @@ from torch import nn
 
 from t3vf_rl.modules.queries import replicate_first_slot
 
-__all__ = ["ImageTokenizer", "InstructionPooler", "StateEncoder", "SlotAffine", "coord_channels"]
+__all__ = [
+    "ImageTokenizer",
+    "InstructionPooler",
+    "StateEncoder",
+    "SlotAffine",
+    "SlotChannelAffine",
+    "SlotLoRA",
+    "coord_channels",
+]
 
 
 def coord_channels(b: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
@@ -94,12 +102,39 @@ class ImageTokenizer(nn.Module):
     def num_tokens(self) -> int:
         return self.num_patches + self.num_kp_tokens
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``."""
+    @property
+    def norm_channels(self) -> list[int]:
+        """Channels of the stem's GroupNorms, in order (what :class:`SlotChannelAffine` adapts)."""
+        return [m.num_channels for m in self.stem.modules() if isinstance(m, nn.GroupNorm)]
+
+    def _stem(self, x: torch.Tensor, norm: SlotChannelAffine | None, slot: torch.Tensor | None) -> torch.Tensor:
+        if norm is None:
+            return self.stem(x)
+        i = 0
+        for m in self.stem.modules():
+            if len(m._modules):  # containers: their leaves come next in modules()
+                continue
+            x = m(x)
+            if isinstance(m, nn.GroupNorm):
+                x = norm(i, x, slot)
+                i += 1
+        return x
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        norm: SlotChannelAffine | None = None,
+        slot: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``.
+
+        ``norm``/``slot``: a per-slot affine applied after each GroupNorm of the
+        stem (the ``"encoder_norm"`` adapted group); identity at its init.
+        """
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image
         b, _, h, w = x.shape
         x = torch.cat([(x - 0.5) / 0.25, coord_channels(b, h, w, x)], dim=1)
-        f = self.stem(x)
+        f = self._stem(x, norm, slot)
         tokens = self.patch(f).flatten(2).transpose(1, 2) + self.patch_pos
         if self.num_keypoints:
             heat = self.heat(f) * self.log_temp.exp()
@@ -183,3 +218,84 @@ class SlotAffine(nn.Module):
 
     def forward(self, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         return x * self.weight[slot] + self.bias[slot]
+
+
+class SlotChannelAffine(nn.Module):
+    """Per-slot channel affines ``x * w_i[slot] + b_i[slot]`` after the encoder's GroupNorms.
+
+    The ``"encoder_norm"`` adapted group: the normalisation affine parameters of
+    the image encoder, the group PAD / TENT-style adaptation updates, as a
+    per-slot *residual* on top of the trained GroupNorm affine (identity at init,
+    so a checkpoint without it loads unchanged). It sits in the prefix, so its
+    image loss recomputes the prefix from the raw inputs (never the detached cache).
+
+    Examples:
+        >>> a = SlotChannelAffine([8, 16], num_slots=2)
+        >>> x = torch.randn(3, 16, 4, 4)
+        >>> torch.equal(a(1, x, torch.tensor([0, 1, 1])), x)
+        True
+    """
+
+    def __init__(self, channels: Sequence[int], num_slots: int = 1):
+        super().__init__()
+        self.num_layers = len(channels)
+        for i, c in enumerate(channels):
+            self.register_parameter(f"weight{i}", nn.Parameter(torch.ones(num_slots, c)))
+            self.register_parameter(f"bias{i}", nn.Parameter(torch.zeros(num_slots, c)))
+
+    @property
+    def num_slots(self) -> int:
+        return self.weight0.shape[0]
+
+    def set_num_slots(self, num_slots: int) -> None:
+        for name, p in list(self.named_parameters()):
+            setattr(self, name, replicate_first_slot(p, num_slots))
+
+    def forward(self, i: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        w = getattr(self, f"weight{i}")[slot][:, :, None, None]
+        b = getattr(self, f"bias{i}")[slot][:, :, None, None]
+        return x * w + b
+
+
+class SlotLoRA(nn.Module):
+    """Per-slot low-rank adapters ``y += x A[slot]^T B[slot]^T`` on a list of linear layers.
+
+    The ``"query_lora"`` adapted group (LoRA, Hu et al. 2022, per slot): target
+    ``j`` maps ``in_j -> out_j``; ``A_j [S, r, in_j]`` starts at a fixed seeded
+    random projection (the same on every load, so a checkpoint without the group
+    loads unchanged) and ``B_j [S, out_j, r]`` at zero, so the adapter is exactly
+    the identity until it is trained. The backbones apply it to the *query stage*
+    only (the query tokens' projections), so the prefix and its cache stay exact.
+
+    Examples:
+        >>> lora = SlotLoRA([(8, 24), (8, 8)], rank=2, num_slots=2)
+        >>> x = torch.randn(3, 5, 8)
+        >>> lora.delta(0, x, torch.tensor([0, 1, 1])).abs().max().item()
+        0.0
+    """
+
+    def __init__(self, shapes: Sequence[tuple[int, int]], rank: int = 4, num_slots: int = 1):
+        super().__init__()
+        if rank < 1:
+            raise ValueError(f"rank={rank} must be >= 1")
+        self.rank = rank
+        self.num_targets = len(shapes)
+        g = torch.Generator().manual_seed(0)
+        for j, (d_in, d_out) in enumerate(shapes):
+            a = torch.randn(1, rank, d_in, generator=g) / d_in**0.5
+            self.register_parameter(f"a{j}", nn.Parameter(a.expand(num_slots, -1, -1).clone()))
+            self.register_parameter(f"b{j}", nn.Parameter(torch.zeros(num_slots, d_out, rank)))
+
+    @property
+    def num_slots(self) -> int:
+        return self.a0.shape[0]
+
+    def set_num_slots(self, num_slots: int) -> None:
+        for name, p in list(self.named_parameters()):
+            setattr(self, name, replicate_first_slot(p, num_slots))
+
+    def delta(self, j: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """The adapter's output for target ``j``: ``x [B, T, in]`` -> ``[B, T, out]``."""
+        a = getattr(self, f"a{j}")[slot]  # [B, r, in]
+        b = getattr(self, f"b{j}")[slot]  # [B, out, r]
+        return (x @ a.transpose(1, 2)) @ b.transpose(1, 2)

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
-from t3vf_rl.modules.reference._layers import InstructionPooler
+from t3vf_rl.modules.reference._layers import InstructionPooler, SlotLoRA
 from t3vf_rl.modules.tokenizer import ByteTokenizer
 
 __all__ = ["ReferenceVFConfig", "ReferenceVF"]
@@ -49,6 +49,19 @@ class ReferenceVFConfig(ForesightVLAConfig):
         return cls(**base)
 
 
+class _Adapter:
+    """The per-slot LoRA of one block, applied to rows ``start:`` of its input (the query tokens)."""
+
+    def __init__(self, lora: SlotLoRA, layer: int, slot: torch.Tensor, start: int):
+        self.lora, self.layer, self.slot, self.start = lora, layer, slot, start
+
+    def __call__(self, j: int, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        delta = self.lora.delta(2 * self.layer + j, x[:, self.start :], self.slot)
+        if self.start == 0:
+            return y + delta
+        return torch.cat([y[:, : self.start], y[:, self.start :] + delta], dim=1)
+
+
 class _Block(nn.Module):
     """Pre-LN transformer block whose attention can extend cached keys/values."""
 
@@ -68,19 +81,23 @@ class _Block(nn.Module):
         past: tuple[torch.Tensor, torch.Tensor] | None,
         mask: torch.Tensor,
         need_output: bool = True,
+        adapter: _Adapter | None = None,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         b, t, d = x.shape
-        q, k, v = (
-            self.qkv(self.norm1(x))
-            .view(b, t, 3, self.heads, d // self.heads)
-            .permute(2, 0, 3, 1, 4)
-        )
+        h = self.norm1(x)
+        qkv = self.qkv(h)
+        if adapter is not None:
+            qkv = adapter(0, h, qkv)
+        q, k, v = qkv.view(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         if not need_output:  # last layer of the prefix: only its K/V are ever read
             return x, (k, v)
         kk = k if past is None else torch.cat([past[0], k], dim=2)
         vv = v if past is None else torch.cat([past[1], v], dim=2)
-        a = F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask)
-        x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
+        a = F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask).transpose(1, 2).reshape(b, t, d)
+        out = self.proj(a)
+        if adapter is not None:
+            out = adapter(1, a, out)
+        x = x + out
         x = x + self.mlp(self.norm2(x))
         return x, (k, v)
 
@@ -148,6 +165,10 @@ class ReferenceVF(ForesightVLABase):
         c = self.config
         return c.depth, c.num_heads, c.dim // c.num_heads
 
+    def _lora_shapes(self) -> list[tuple[int, int]]:
+        d = self.config.dim
+        return [(d, 3 * d), (d, d)] * self.config.depth  # per block: qkv, then the output projection
+
     def _embed_instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, None]:
         return self.instruction(tokens), None
 
@@ -158,12 +179,17 @@ class ReferenceVF(ForesightVLABase):
         mask: torch.Tensor,
         offset: int,
         prefix_only: bool = False,
+        slot: torch.Tensor | None = None,
+        lora_from: int = 0,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         kv = []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             layer_past = None if past is None else past[i]
+            adapter = None if slot is None else _Adapter(self.query_lora, i, slot, lora_from)
             # The prefix's last-layer states are never read, only its K/V: skip that layer's rest.
-            x, layer_kv = block(x, layer_past, mask, need_output=not (prefix_only and i == last))
+            x, layer_kv = block(
+                x, layer_past, mask, need_output=not (prefix_only and i == last), adapter=adapter
+            )
             kv.append(layer_kv)
         return (x if prefix_only else self.final_norm(x)), kv
