@@ -3,14 +3,15 @@
 With no arguments it evaluates the shipped perturbed-train checkpoint on a
 small default subset of the eval set (8 episodes per dimension, one per task) and prints the
 per-dimension success table. ``--help`` lists every option (from
-:class:`~t3vf_rl.eval.config.EvalConfig`).
+:class:`~t3vf_rl.eval.config.EvalConfig`). Arguments are parsed and checked
+before torch is imported; a bad one exits with code 2 and one line naming it.
 """
 
 from __future__ import annotations
 
-import logging
 import sys
 
+from t3vf_rl.cli._args import configure_logging, run_command
 from t3vf_rl.eval.config import ConfigError, EvalConfig, config_from_args
 
 PROG = "t3vf-rl eval"
@@ -21,7 +22,7 @@ def parse(argv: list[str], prog: str = PROG) -> EvalConfig | int:
     try:
         return config_from_args(argv, EvalConfig, prog=prog)
     except ConfigError as err:
-        print(f"{prog}: error: {err}\n(see '{prog} --help')", file=sys.stderr)
+        print(f"{prog}: error: {err} (see '{prog} --help')", file=sys.stderr)
         return 2
     except SystemExit as exit_:  # --help
         return int(exit_.code or 0)
@@ -33,19 +34,23 @@ def main(argv: list[str] | None = None) -> int:
     config = parse(argv)
     if isinstance(config, int):
         return config
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(config.verbose)
+    return run_command(PROG, lambda: _run(config))
+
+
+def _run(config: EvalConfig) -> int:
     from t3vf_rl.eval.session import run_evaluation
 
-    try:
-        result = run_evaluation(config)
-    except ConfigError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    result = run_evaluation(config)
     n_eps = len({r["key"] for r in result.records})
     print(f"\n{config.checkpoint}: {n_eps} episodes x {len(config.methods)} methods "
           f"({result.new_records} run now), split {config.split!r}\n")
     print(result.table)
     print("\nsuccess % [95% Wilson CI]; Δ in points vs base, p = exact McNemar (paired episodes)")
+    skipped = sum(int(r.get("skipped_updates") or 0) for r in result.records)
+    if skipped:
+        print(f"{skipped} query update(s) were skipped (non-finite loss, gradient or result); "
+              "see skipped_updates in episodes.jsonl")
     print(f"run directory: {result.run_dir}")
     return 0
 

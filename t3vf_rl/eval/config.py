@@ -10,16 +10,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import difflib
-import types
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from t3vf_rl._fields import field_docs
-from t3vf_rl.ttt.recipe import GateConfig
-from t3vf_rl.ttt.trainer import TTTConfig
+from t3vf_rl.cli._args import (
+    DEFAULT_MAX_MEMORY_GB,
+    ConfigError,
+    _unwrap_optional,
+    check_choice,
+    check_device,
+    check_float,
+    check_int,
+    check_output_dir,
+    check_types,
+    did_you_mean,
+)
 
 __all__ = [
     "ConfigError",
@@ -36,30 +44,37 @@ __all__ = [
 EVAL_METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf")
 #: Gate modes of ``t3vf``: the paper's rolling window or the official code's whole-history gate.
 GATE_MODES: tuple[str, ...] = ("rolling", "history")
+#: Where the episodes run (``--backend``): this process, or Ray actors (:mod:`t3vf_rl.eval.ray_backend`).
+BACKENDS: tuple[str, ...] = ("local", "ray")
+#: Bounds of ``--workers`` / ``--overlap`` (each worker or group holds its own envs and model copy).
+MAX_WORKERS: int = 4096
+MAX_OVERLAP: int = 64
 
 
-class ConfigError(ValueError):
-    """A bad command-line argument or config value (the message names both)."""
+#: Defaults shared with :class:`~t3vf_rl.ttt.TTTConfig` and :class:`~t3vf_rl.ttt.recipe.GateConfig`,
+#: written out here so that parsing imports no torch (``tests/test_hardening_cli.py`` checks they agree).
+_TTT_DEFAULTS: dict[str, Any] = {"batch_size": 4, "lr": 5e-2, "optimizer": "adam", "weight_decay": 0.0,
+                                 "grad_steps": 1, "group": "image_queries", "reset_policy": "episode"}
+_GATE_DEFAULTS: dict[str, Any] = {"window": 10, "warmup": 10}
+#: Choices of ``--optimizer`` / ``--reset-policy`` (``ttt.query_optimizer.OPTIMIZERS``, ``ttt.trainer.RESET_POLICIES``).
+OPTIMIZER_CHOICES: tuple[str, ...] = ("adam", "adamw", "sgd")
+RESET_CHOICES: tuple[str, ...] = ("episode", "never")
+#: Largest accepted learning rate / weight decay: beyond, one Adam step moves q by more than any
+#: activation scale of the backbones and the next forward overflows.
+MAX_LR: float = 10.0
+MAX_WEIGHT_DECAY: float = 10.0
 
 
-def did_you_mean(value: str, choices: Sequence[str]) -> str:
-    """``"; did you mean 'x'?"`` for the closest choice, or ``""``.
+def effective_rho(rho: float | None, gate_mode: str) -> float:
+    """The gate quantile a run uses: ``rho``, or the mode's default (0.3 rolling, 0.7 history).
 
     Examples:
-        >>> did_you_mean("tt3vf", ["base", "t3vf"])
-        "; did you mean 't3vf'?"
+        >>> effective_rho(None, "rolling"), effective_rho(None, "history"), effective_rho(0.5, "rolling")
+        (0.3, 0.7, 0.5)
     """
-    close = difflib.get_close_matches(value, list(choices), n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
-
-
-def check_choice(arg: str, value: str, choices: Sequence[str]) -> str:
-    """Return ``value`` if it is one of ``choices``, else raise a :class:`ConfigError` naming ``arg``."""
-    if value not in choices:
-        raise ConfigError(
-            f"{arg}: invalid value {value!r}{did_you_mean(value, choices)} (expected one of {list(choices)})"
-        )
-    return value
+    if rho is not None:
+        return float(rho)
+    return 0.7 if gate_mode == "history" else 0.3
 
 
 @dataclass
@@ -84,6 +99,16 @@ class EvalConfig:
     """Episodes per dimension, balanced over tasks and levels (0: every episode of the split)."""
     num_envs: int = 8
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
+    overlap: int = 0
+    """Env groups per method stepped in worker processes (TorchRL ParallelEnv), one group's env step overlapping another group's forward (0: off; >= 2 splits --num-envs into that many groups)."""
+    backend: str = "local"
+    """Where episodes run: local (this process) or ray (--workers Ray actors; pip install -e ".[ray]")."""
+    workers: int = 0
+    """Ray actors, each loading the checkpoint once and running --num-envs envs (0: one per CPU of the cluster, or one per GPU when it has GPUs)."""
+    address: str = ""
+    """Ray cluster to join (auto, or ray://host:10001); empty: start a local Ray on this machine."""
+    gpus_per_worker: float | None = None
+    """GPUs each Ray worker reserves; with GPUs its model runs on cuda (default: the cluster's GPUs / --workers, at most 1)."""
     seed: int = 0
     """Run seed, mixed into every episode's policy-noise seed (same for all methods)."""
     output_dir: str = ""
@@ -92,29 +117,29 @@ class EvalConfig:
     """Torch device of the model."""
     gap: int = 4
     """n: prediction gap (steps between o_t and the attained o_{t+n})."""
-    batch_size: int = TTTConfig.batch_size
+    batch_size: int = _TTT_DEFAULTS["batch_size"]
     """B: accepted pairs per query update."""
     num_samples: int = 5
     """K: action samples per step (the executed action is their mean, for every method)."""
-    window: int = GateConfig.window
+    window: int = _GATE_DEFAULTS["window"]
     """|V|: size of the rolling variance buffer."""
     rho: float | None = None
     """Gate quantile (default: 0.3 rolling, 0.7 history)."""
-    warmup: int = GateConfig.warmup
+    warmup: int = _GATE_DEFAULTS["warmup"]
     """history gate: accept-all steps at episode start."""
     fixed_threshold: float | None = None
     """tau of ttt-fixed (default: the rho-quantile of base variances on validation episodes)."""
-    lr: float = TTTConfig.lr
+    lr: float = _TTT_DEFAULTS["lr"]
     """Learning rate of the query optimizer."""
-    optimizer: str = TTTConfig.optimizer
+    optimizer: str = _TTT_DEFAULTS["optimizer"]
     """Query optimizer: adam, adamw or sgd."""
-    weight_decay: float = TTTConfig.weight_decay
+    weight_decay: float = _TTT_DEFAULTS["weight_decay"]
     """Weight decay of the query optimizer."""
-    grad_steps: int = TTTConfig.grad_steps
+    grad_steps: int = _TTT_DEFAULTS["grad_steps"]
     """Gradient steps per update on the same B pairs."""
-    group: str = TTTConfig.group
+    group: str = _TTT_DEFAULTS["group"]
     """Adapted parameter group of the backbone."""
-    reset_policy: str = TTTConfig.reset_policy
+    reset_policy: str = _TTT_DEFAULTS["reset_policy"]
     """episode: restore q at every episode start (the paper); never: continual adaptation."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
@@ -128,6 +153,10 @@ class EvalConfig:
     """Environment suite: tabletop, or ``module:object`` with episodes(split) and make_env(episodes, ...)."""
     threads: int = 1
     """torch intra-op threads (1 avoids stalls on small shared CPU machines; 0: torch's default)."""
+    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB
+    """Refuse to start when the estimated memory of the envs and action samples exceeds this (GB)."""
+    verbose: bool = False
+    """Show library INFO logs and third-party (torchrl) log lines."""
 
     def __post_init__(self) -> None:
         self.methods = tuple(self.methods)
@@ -136,10 +165,11 @@ class EvalConfig:
         self.tasks = tuple(self.tasks)
 
     def validate(self) -> EvalConfig:
-        """Check every value; raises :class:`ConfigError` naming the argument."""
-        from t3vf_rl.ttt.query_optimizer import OPTIMIZERS
-        from t3vf_rl.ttt.trainer import RESET_POLICIES
+        """Check every value (types, ranges, choices); raises :class:`ConfigError` naming the argument.
 
+        Imports no torch: the CLI calls it before loading anything.
+        """
+        check_types(self)
         if not self.methods:
             raise ConfigError("--methods: needs at least one method")
         for m in self.methods:
@@ -147,32 +177,48 @@ class EvalConfig:
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"--methods: duplicate methods in {list(self.methods)}")
         check_choice("--gate-mode", self.gate_mode, GATE_MODES)
-        check_choice("--optimizer", self.optimizer, OPTIMIZERS)
-        check_choice("--reset-policy", self.reset_policy, RESET_POLICIES)
+        check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
+        check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
+        check_choice("--backend", self.backend, BACKENDS)
+        check_int("--workers", self.workers, min=0, max=MAX_WORKERS)
+        check_int("--overlap", self.overlap, min=0, max=MAX_OVERLAP)
+        if self.overlap == 1:
+            raise ConfigError("--overlap: got 1; expected 0 (off) or >= 2 env groups to overlap")
+        if self.overlap > self.num_envs:
+            raise ConfigError(f"--overlap: got {self.overlap} groups for --num-envs {self.num_envs}; "
+                              "expected at most one group per env")
+        if self.gpus_per_worker is not None:
+            check_float("--gpus-per-worker", self.gpus_per_worker, min=0.0)
+        if self.backend == "ray" and self.reset_policy == "never":
+            raise ConfigError("--backend ray: --reset-policy never carries q across episodes, so results "
+                              "depend on which worker ran which episode; use --reset-policy episode "
+                              "or --backend local")
+        if self.backend != "ray":
+            for opt, value, default in (("--workers", self.workers, 0), ("--address", self.address, ""),
+                                        ("--gpus-per-worker", self.gpus_per_worker, None)):
+                if value != default:
+                    raise ConfigError(f"{opt}: got {value!r} with --backend {self.backend}; "
+                                      "it applies to --backend ray only")
         for name in ("num_envs", "gap", "batch_size", "window", "grad_steps"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')}: got {getattr(self, name)}; expected an integer >= 1")
+            check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
         if self.num_samples < 2:
             raise ConfigError(f"--num-samples: got {self.num_samples}; the action variance needs K >= 2")
         for name in ("episodes", "chunk", "videos", "warmup", "threads"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"--{name}: got {getattr(self, name)}; expected an integer >= 0")
+            check_int(f"--{name}", getattr(self, name), min=0)
         if self.rho is not None and not 0.0 < self.rho < 1.0:
             raise ConfigError(f"--rho: got {self.rho}; expected a quantile in the open interval (0, 1)")
-        if not self.lr > 0:
-            raise ConfigError(f"--lr: got {self.lr}; expected a learning rate > 0")
-        if self.weight_decay < 0:
-            raise ConfigError(f"--weight-decay: got {self.weight_decay}; expected >= 0")
+        if self.fixed_threshold is not None:
+            check_float("--fixed-threshold", self.fixed_threshold, min=0.0,
+                        what=" (a threshold on the action variance sigma^2, which is >= 0)")
+        check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
+        check_float("--weight-decay", self.weight_decay, min=0.0, max=MAX_WEIGHT_DECAY)
+        check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
         for level in self.levels:
             if not 1 <= level <= 5:
                 raise ConfigError(f"--levels: got {level}; expected levels in 1..5")
-        if self.device != "cpu":
-            import torch
-
-            try:
-                torch.device(self.device)
-            except RuntimeError as err:
-                raise ConfigError(f"--device: invalid value {self.device!r} ({err})") from None
+        check_device("--device", self.device)
+        if self.output_dir:
+            check_output_dir("--output-dir", self.output_dir)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -187,17 +233,9 @@ class EvalConfig:
 #: Fields that do not change any episode's result (may differ when resuming a run directory).
 NON_RESULT_FIELDS: frozenset[str] = frozenset(
     {"num_envs", "output_dir", "chunk", "videos", "plots", "progress", "device", "episodes",
-     "dimensions", "levels", "tasks", "methods", "threads", "split"}
+     "dimensions", "levels", "tasks", "methods", "threads", "split", "max_memory_gb", "verbose",
+     "backend", "workers", "address", "gpus_per_worker", "overlap"}
 )
-
-
-def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return args[0], True
-    return tp, False
 
 
 class _Parser(argparse.ArgumentParser):

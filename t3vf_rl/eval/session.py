@@ -3,7 +3,8 @@
 Run directory layout::
 
     <output_dir>/
-      config.json          the EvalConfig + resolved values (tau, rho, image size, episodes)
+      .lock                held (flock) by the run writing here: its PID, host and start time
+      config.json          the EvalConfig + resolved values (tau, rho, checkpoint sha256, episodes)
       episodes.jsonl       one record per finished (method, episode), append-only (resume key)
       episodes.csv         the same records as CSV
       eval_info.json       LeRobot-style: per_episode + aggregated (per dimension, level, task)
@@ -12,13 +13,27 @@ Run directory layout::
       timing.json          active seconds per method, per session (interleaved)
       plots/               success_by_dimension.png, adaptation.png
       videos/<method>/     a few episodes: attained | foresight (adapted) | foresight (checkpoint)
+
+One writer per run directory: :class:`RunLock` holds an exclusive ``flock`` on
+``.lock`` for the whole run, so a second ``t3vf-rl eval`` on the same
+directory is refused with the holder's PID and host. The kernel drops the lock
+when its process dies (even by ``kill -9``), so a stale lock is simply taken
+over; the PID and host it names are only reported.
+
+Resuming compares what determines a result: the weights' sha256 (not the
+checkpoint's path: a packaged name and its directory are the same run, new
+weights behind the same path are not), and every result-relevant option with
+its default made explicit (``--rho 0.3`` equals the rolling gate's default).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 import re
+import socket
 import sys
 import time
 from collections import defaultdict
@@ -29,7 +44,8 @@ from typing import Any
 
 import torch
 
-from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig
+from t3vf_rl.cli._args import check_device_available, check_memory
+from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig, effective_rho
 from t3vf_rl.eval.report import eval_info, rows_to_csv, success_table, summary_rows
 from t3vf_rl.eval.runner import (
     RECORD_FIELDS,
@@ -42,9 +58,15 @@ from t3vf_rl.eval.runner import (
     select_episodes,
 )
 
-__all__ = ["RunResult", "run_evaluation", "default_output_dir", "write_outputs"]
+__all__ = ["RunResult", "RunLock", "run_evaluation", "default_output_dir", "write_outputs", "estimate_memory",
+           "backbone_fingerprint"]
 
 logger = logging.getLogger(__name__)
+
+#: Resident memory of one tabletop env with its renderer (measured: ~20 MB, image 64).
+TABLETOP_ENV_MB: float = 20.0
+#: Memory per (env, action sample) of one act step of the reference model (measured: ~16 KB).
+SAMPLE_KB: float = 16.0
 
 
 @dataclass
@@ -65,19 +87,164 @@ def default_output_dir(config: EvalConfig) -> Path:
     return Path("runs") / f"eval-{name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
 
 
-def _check_resume(run_dir: Path, config: EvalConfig) -> dict[str, Any] | None:
+class RunLock:
+    """Exclusive lock on a run directory (``<run_dir>/.lock``), naming its holder's PID and host.
+
+    ``fcntl.flock`` is released by the kernel when the holder dies, so a lock
+    left by a killed run is free and taken over (logged); a live holder makes
+    :meth:`acquire` raise :class:`ConfigError`.
+
+    Examples:
+        >>> import tempfile
+        >>> run_dir = tempfile.mkdtemp()
+        >>> with RunLock(run_dir):
+        ...     RunLock(run_dir).acquire()
+        Traceback (most recent call last):
+        ...
+        t3vf_rl.cli._args.ConfigError: --output-dir: ... is in use by another run (pid ... on ...); ...
+    """
+
+    NAME = ".lock"
+
+    def __init__(self, run_dir: str | os.PathLike):
+        self.path = Path(run_dir) / self.NAME
+        self.fd: int | None = None
+
+    def _holder(self, fd: int) -> dict[str, Any]:
+        os.lseek(fd, 0, os.SEEK_SET)
+        try:
+            return json.loads(os.read(fd, 4096).decode() or "{}")
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            return {}
+
+    def acquire(self) -> RunLock:
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = self._holder(fd)
+            os.close(fd)
+            raise ConfigError(
+                f"--output-dir: {self.path.parent} is in use by another run (pid {holder.get('pid', '?')} on "
+                f"{holder.get('host', '?')}, since {holder.get('started', '?')}); wait for it to finish or "
+                "use another --output-dir") from None
+        previous = self._holder(fd)
+        if previous.get("pid"):
+            logger.info("%s: taking over the lock of pid %s on %s (that run is gone)", self.path.parent,
+                        previous.get("pid"), previous.get("host"))
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}).encode())
+        os.fsync(fd)
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.ftruncate(self.fd, 0)  # an empty lock file: nobody to report
+            os.close(self.fd)  # closing drops the flock
+            self.fd = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def backbone_fingerprint(checkpoint: str, backbone: torch.nn.Module) -> str:
+    """``sha256:`` of the checkpoint's ``model.safetensors``; for ``module:function`` backbones, of the state dict."""
+    if not (":" in checkpoint and not Path(checkpoint).exists()):
+        from t3vf_rl.modules.checkpoint import CheckpointError, checkpoint_fingerprint
+
+        try:
+            return checkpoint_fingerprint(checkpoint)
+        except CheckpointError as err:
+            raise ConfigError(f"--checkpoint: {err}") from None
+    digest = hashlib.sha256()
+    for name, tensor in sorted(backbone.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return "state-sha256:" + digest.hexdigest()
+
+
+def _result_settings(cfg: dict[str, Any], resolved: dict[str, Any]) -> dict[str, Any]:
+    """The result-relevant options with defaults made explicit (``rho=None`` -> 0.3 rolling)."""
+    out = {k: _norm(v) for k, v in cfg.items() if k not in NON_RESULT_FIELDS}
+    if "rho" in out:
+        out["rho"] = effective_rho(out["rho"], out.get("gate_mode", "rolling"))
+    if out.get("fixed_threshold") is None and resolved.get("fixed_threshold") is not None:
+        out["fixed_threshold"] = resolved["fixed_threshold"]  # the calibrated tau the run used
+    return out
+
+
+def _check_resume(run_dir: Path, config: EvalConfig, fingerprint: str) -> dict[str, Any] | None:
     path = run_dir / "config.json"
     if not path.exists():
         return None
-    saved = json.loads(path.read_text())
-    old = saved.get("config", {})
+    try:
+        saved = json.loads(path.read_text())
+        old, old_resolved = saved["config"], saved.get("resolved", {})
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+        raise ConfigError(f"--output-dir: {path} is not a run config ({err}); use another --output-dir") from None
+    old_fp = old_resolved.get("checkpoint_sha256")
+    if old_fp is not None and old_fp != fingerprint:
+        raise ConfigError(
+            f"--checkpoint: {run_dir} was run with other weights ({old.get('checkpoint')!r}, {old_fp[:19]}...); "
+            f"{config.checkpoint!r} now holds {fingerprint[:19]}...; use another --output-dir")
     new = config.to_dict()
-    diff = [k for k in new if k not in NON_RESULT_FIELDS and k in old and _norm(old[k]) != _norm(new[k])]
+    old_s = _result_settings(old, old_resolved)
+    new_s = _result_settings(new, old_resolved)
+    if old_fp is not None:  # the weights are compared above; the path may differ
+        old_s.pop("checkpoint", None)
+        new_s.pop("checkpoint", None)
+    diff = [k for k in new_s if k in old_s and old_s[k] != new_s[k]]
     if diff:
-        parts = ", ".join(f"--{k.replace('_', '-')} (run has {old[k]!r}, got {new[k]!r})" for k in diff)
+        parts = ", ".join(f"--{k.replace('_', '-')} (run has {old_s[k]!r}, got {new_s[k]!r})" for k in diff)
         raise ConfigError(f"--output-dir: {run_dir} holds a run with other settings: {parts}; "
                           "use another --output-dir or the same settings to resume it")
     return saved
+
+
+def estimate_memory(config: EvalConfig, episodes: Sequence[EvalEpisode], suite: Any,
+                    method_episodes: dict[str, Sequence[EvalEpisode]] | None = None) -> dict[str, float]:
+    """GB the run's envs and action samples will hold, by part (checked against ``--max-memory-gb``).
+
+    Every method builds its own batched env of ``min(num_envs, its episodes)``
+    envs (plus one for the ``ttt-fixed`` calibration); each act step draws K
+    samples per env. A suite may declare ``env_memory_mb``.
+
+    Examples:
+        >>> from t3vf_rl.eval.runner import EvalEpisode
+        >>> eps = [EvalEpisode("t", "d", 1, s, s) for s in range(1120)]
+        >>> round(sum(estimate_memory(EvalConfig(num_envs=10000), eps, None).values()), 1)
+        43.9
+    """
+    env_mb = float(getattr(suite, "env_memory_mb", TABLETOP_ENV_MB))
+    counts = [min(config.num_envs, len(method_episodes.get(m, episodes) if method_episodes else episodes))
+              for m in config.methods]
+    if "ttt-fixed" in config.methods and config.fixed_threshold is None:
+        counts.append(min(config.num_envs, 8))
+    envs = sum(counts)
+    return {
+        f"{envs} envs x {env_mb:g} MB": envs * env_mb / 1024,
+        f"{config.num_samples} action samples x {max(counts)} envs x {SAMPLE_KB:g} KB":
+            config.num_samples * max(counts) * SAMPLE_KB / 1024**2,
+    }
+
+
+def _prepare_run_dir(run_dir: Path) -> None:
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(f"--output-dir: cannot write {str(run_dir)!r} ({err.strerror or err})") from None
 
 
 def _norm(v: Any) -> Any:
@@ -157,36 +324,60 @@ def run_evaluation(
         >>> len(result.records), sorted(result.summary["rates"])
         (6, ['base', 't3vf'])
     """
+    config.validate()
     if config.threads:
         torch.set_num_threads(config.threads)
+    check_device_available("--device", config.device)
     suite = load_suite(config.suite)
     if episodes is None:
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
         raise ConfigError("no episode matches --split/--dimensions/--levels/--tasks")
+    estimate = check_memory("--max-memory-gb", estimate_memory(config, episodes, suite, method_episodes),
+                            config.max_memory_gb)
     run_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
-    saved = _check_resume(run_dir, config)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    _prepare_run_dir(run_dir)
+    with RunLock(run_dir):
+        return _run_locked(config, run_dir, suite, episodes, method_episodes, backbone, stop_after, on_record,
+                           estimate)
+
+
+def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequence[EvalEpisode],
+                method_episodes: dict[str, Sequence[EvalEpisode]] | None, backbone: torch.nn.Module | None,
+                stop_after: int | None, on_record: Callable[[dict[str, Any]], None] | None,
+                estimate: float) -> RunResult:
     if backbone is None:
         backbone = load_backbone(config.checkpoint, config.device)
+    if any(m != "base" for m in config.methods) and hasattr(backbone, "check_group"):
+        try:
+            backbone.check_group(config.group)
+        except ValueError as err:
+            raise ConfigError(f"--group: {err}") from None
+    fingerprint = backbone_fingerprint(config.checkpoint, backbone)
+    saved = _check_resume(run_dir, config, fingerprint)
     resolved = dict(saved.get("resolved", {})) if saved else {}
     tau = config.fixed_threshold if config.fixed_threshold is not None else resolved.get("fixed_threshold")
     if "ttt-fixed" in config.methods and tau is None:
         tau = calibrate_threshold(config, suite, backbone, quantile=config.rho or 0.3)
     resolved.update({
         "fixed_threshold": tau,
-        "rho": config.rho if config.rho is not None else (0.3 if config.gate_mode == "rolling" else 0.7),
+        "rho": effective_rho(config.rho, config.gate_mode),
         "suite": getattr(suite, "name", config.suite),
         "num_episodes": len(episodes),
         "backbone": type(backbone).__name__,
         "num_parameters": sum(p.numel() for p in backbone.parameters()),
+        "checkpoint_sha256": fingerprint,
+        "memory_estimate_gb": round(estimate, 3),
     })
     meta = {"config": config.to_dict(), "resolved": resolved,
             "started": saved.get("started") if saved else time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (run_dir / "config.json").write_text(json.dumps(meta, indent=1))
 
-    store = RecordStore(run_dir / "episodes.jsonl")
+    try:
+        store = RecordStore(run_dir / "episodes.jsonl")
+    except ValueError as err:  # a garbage line in the middle: not ours to repair
+        raise ConfigError(f"--output-dir: {err}; repair or remove that line, or use another --output-dir") from None
     wanted = {(m, e.key) for m in config.methods
               for e in (method_episodes.get(m, episodes) if method_episodes else episodes)}
     remaining = len(wanted - store.done())

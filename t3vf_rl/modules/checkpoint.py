@@ -9,14 +9,21 @@ A checkpoint directory holds::
 
 ``load_checkpoint`` rebuilds the model from the config dataclass and loads the
 tensors with strict name, shape and dtype checks. Every failure (missing,
-truncated or foreign file, unknown model class, wrong shape) raises
-:class:`CheckpointError` naming the file and the problem.
+truncated or foreign file, unknown model class, a config field of the wrong
+type or range, wrong shape) raises :class:`CheckpointError` naming the file and
+the problem. Config fields are type-checked against the config dataclass
+before anything is built: ints are not bools, bools must be JSON booleans
+(``"false"`` is refused, not read as true), sizes are >= 1.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import logging
+import math
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,6 +35,8 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "CheckpointError",
+    "checkpoint_fingerprint",
+    "resolve_checkpoint",
     "register_model_class",
     "CONFIG_NAME",
     "WEIGHTS_NAME",
@@ -132,7 +141,16 @@ def save_checkpoint(
     return directory
 
 
-def _resolve(dir_or_name: str | Path) -> Path:
+def resolve_checkpoint(dir_or_name: str | Path) -> Path:
+    """The checkpoint directory of a path or a packaged name; raises :class:`CheckpointError`.
+
+    Examples:
+        >>> resolve_checkpoint("tabletop-clean").name
+        'tabletop-clean'
+    """
+    if not isinstance(dir_or_name, (str, Path)) or not str(dir_or_name).strip():
+        # Path("") is the working directory: never look there by accident
+        raise CheckpointError(f"checkpoint {dir_or_name!r}: expected a checkpoint directory or a packaged name")
     path = Path(dir_or_name)
     if path.is_dir():
         return path
@@ -150,6 +168,76 @@ def _resolve(dir_or_name: str | Path) -> Path:
     )
 
 
+_resolve = resolve_checkpoint
+
+
+def checkpoint_fingerprint(dir_or_name: str | Path) -> str:
+    """``"sha256:<hex>"`` of the checkpoint's ``model.safetensors``: names the weights, not the path.
+
+    Examples:
+        >>> checkpoint_fingerprint("tabletop-clean").startswith("sha256:")
+        True
+    """
+    file = resolve_checkpoint(dir_or_name) / WEIGHTS_NAME
+    if not file.is_file():
+        raise CheckpointError(f"{file}: missing")
+    digest = hashlib.sha256()
+    with file.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return "sha256:" + digest.hexdigest()
+
+
+#: Integer config fields that may be 0 (everything else sized must be >= 1).
+_ZERO_OK: frozenset[str] = frozenset({"num_keypoints", "action_depth"})
+
+
+def _check_field(file: Path, where: str, value: Any, tp: Any, name: str) -> None:
+    bad = None
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if not isinstance(value, bool):  # "false" must not load as True
+            bad = "a JSON boolean (true/false)"
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            bad = "an integer"
+        elif value < (0 if name in _ZERO_OK else 1):
+            bad = f"an integer >= {0 if name in _ZERO_OK else 1}"
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            bad = "a finite number"
+        elif value < 0 and name.endswith(("weight", "_std", "theta")):
+            bad = "a number >= 0"
+    elif tp is str:
+        if not isinstance(value, str):
+            bad = "a string"
+    elif origin in (tuple, list):
+        inner = (typing.get_args(tp) or (Any,))[0]
+        if not isinstance(value, (list, tuple)):
+            bad = "a list"
+        else:
+            for i, item in enumerate(value):
+                _check_field(file, where, item, inner, f"{name}[{i}]")
+            if origin is tuple and len(typing.get_args(tp)) > 1 and typing.get_args(tp)[1] is not Ellipsis \
+                    and len(value) != len(typing.get_args(tp)):
+                bad = f"a list of {len(typing.get_args(tp))} items"
+    if bad is not None:
+        raise CheckpointError(f"{file}: {where}{name!r} is {value!r}; expected {bad}")
+
+
+def _check_config_types(file: Path, config_cls: type, config: Any) -> None:
+    """Every field of the stored config has the dataclass field's type (ints are not bools, bools are strict)."""
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{file}: 'config' is {type(config).__name__}; expected a JSON object")
+    hints = typing.get_type_hints(config_cls)
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(config) - names)
+    if unknown:
+        raise CheckpointError(f"{file}: unknown config fields {unknown} for {config_cls.__name__}")
+    for name, value in config.items():
+        _check_field(file, "config field ", value, hints[name], name)
+
+
 def _read_config(file: Path) -> dict[str, Any]:
     if not file.is_file():
         raise CheckpointError(f"{file}: missing ({CONFIG_NAME} is required next to {WEIGHTS_NAME})")
@@ -163,13 +251,23 @@ def _read_config(file: Path) -> dict[str, Any]:
         raise CheckpointError(
             f'{file}: foreign file (no "format": {FORMAT!r} entry); not a t3vf_rl checkpoint'
         )
-    if payload.get("format_version", 0) > FORMAT_VERSION:
+    version = payload.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise CheckpointError(f"{file}: format_version is {version!r}; expected an integer")
+    if version > FORMAT_VERSION:
         raise CheckpointError(
-            f"{file}: format_version {payload.get('format_version')} is newer than supported ({FORMAT_VERSION})"
+            f"{file}: format_version {version} is newer than supported ({FORMAT_VERSION})"
         )
     for field in ("model_class", "config"):
         if field not in payload:
             raise CheckpointError(f"{file}: missing field {field!r}")
+    if not isinstance(payload["model_class"], str):
+        raise CheckpointError(f"{file}: model_class is {payload['model_class']!r}; expected a string")
+    slots = payload.get("num_slots", 1)
+    if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
+        raise CheckpointError(f"{file}: num_slots is {slots!r}; expected an integer >= 1")
+    if not isinstance(payload.get("metadata", {}), dict):
+        raise CheckpointError(f"{file}: metadata is {payload['metadata']!r}; expected a JSON object")
     return payload
 
 
@@ -211,16 +309,20 @@ def load_checkpoint(dir_or_name: str | Path, map_location: str | torch.device = 
         )
     cls = _MODEL_CLASSES[name]()
     config_cls = cls.config_class  # type: ignore[attr-defined]
+    _check_config_types(cfg_file, config_cls, payload["config"])
     try:
         config = config_cls.from_dict(dict(payload["config"], num_slots=1))
         model = cls(config)
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, AssertionError, RuntimeError, ZeroDivisionError) as err:
         raise CheckpointError(f"{cfg_file}: config does not build a {name}: {err}") from err
-    num_slots = int(payload.get("num_slots", 1))
+    num_slots = payload.get("num_slots", 1)
     if num_slots != 1:
         model.set_num_slots(num_slots)  # type: ignore[attr-defined]
     tensors = _read_weights(w_file)
     expected = model.state_dict()
+    # identity-initialised adapter groups added after a checkpoint was written keep their init
+    optional = getattr(model, "optional_state_keys", lambda: set())()
+    tensors = {**{k: v for k, v in expected.items() if k in optional and k not in tensors}, **tensors}
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
