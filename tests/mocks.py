@@ -104,7 +104,7 @@ class TinyBackbone(VFBackbone):
         self.in_keys = [K.IMAGE_KEY, K.STATE_KEY, K.SLOT_KEY]
         self.out_keys = [K.ACTION_SAMPLES_KEY, K.FORESIGHT_KEY]
         self._k = num_samples
-        self.chunk, self.action_dim = chunk, action_dim
+        self.chunk, self._action_dim = chunk, action_dim
         self.image_proj = nn.Linear(3 * 4 * 4, dim)
         self.state_proj = nn.Linear(state_dim, dim)
         self.image_queries = SlotQueries(num_queries, dim, num_slots, init_std=0.5)
@@ -124,6 +124,19 @@ class TinyBackbone(VFBackbone):
     @property
     def num_samples(self) -> int:
         return self._k
+
+    def set_num_samples(self, num_samples: int) -> None:
+        if num_samples < 2:
+            raise ValueError(f"num_samples={num_samples} must be >= 2")
+        self._k = int(num_samples)
+
+    @property
+    def chunk_size(self) -> int:
+        return self.chunk
+
+    @property
+    def action_dim(self) -> int:
+        return self._action_dim
 
     @property
     def adaptable_groups(self) -> list[str]:

@@ -366,18 +366,14 @@ def _set_num_samples(backbone: nn.Module, k: int) -> None:
     if int(backbone.num_samples) == k:
         return
     try:
-        backbone.num_samples = k
-    except AttributeError:
-        if hasattr(backbone, "_k"):
-            backbone._k = k  # the test mocks keep K privately
-        else:
-            raise ConfigError(f"--num-samples: {type(backbone).__name__} cannot change K "
-                              f"(it draws {backbone.num_samples})") from None
+        backbone.set_num_samples(k)  # the contract's member (VFBackbone.set_num_samples)
+    except (ValueError, NotImplementedError) as err:
+        raise ConfigError(f"--num-samples: {type(backbone).__name__} cannot draw K={k} ({err})") from None
 
 
 def _image_size(backbone: nn.Module, default: int = 64) -> int:
-    config = getattr(backbone, "config", None)
-    return int(getattr(config, "image_size", default))
+    size = backbone.image_size  # the contract's member: None when the backbone reads any size
+    return default if size is None else int(size)
 
 
 def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):

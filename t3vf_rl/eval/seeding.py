@@ -93,17 +93,9 @@ def hash_normal(seed: torch.Tensor, step: torch.Tensor, size: int) -> torch.Tens
 
 
 def noise_dim(backbone: nn.Module) -> tuple[int, int]:
-    """``(K, chunk * action_dim)`` of a backbone's action noise (reference model or mocks)."""
-    k = int(backbone.num_samples)
-    config = getattr(backbone, "config", None)
-    if config is not None and hasattr(config, "chunk_size"):
-        return k, int(config.chunk_size) * int(config.action_dim)
-    if hasattr(backbone, "chunk") and hasattr(backbone, "action_dim"):
-        return k, int(backbone.chunk) * int(backbone.action_dim)
-    raise TypeError(
-        f"cannot infer the action-noise size of {type(backbone).__name__}: "
-        "expected config.chunk_size/config.action_dim or chunk/action_dim attributes"
-    )
+    """``(K, chunk * action_dim)`` of a backbone's action noise: its contract member ``action_noise_shape``."""
+    k, flat = backbone.action_noise_shape
+    return int(k), int(flat)
 
 
 class EpisodeNoise(TensorDictModuleBase):

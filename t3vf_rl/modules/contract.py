@@ -3,31 +3,54 @@
 The paper (Sec. 3.1) writes a VF-VLA as a backbone ``P(l, o_t, q)`` with an
 image head ``I_h`` and an action head ``A_h``; ``h_act`` is computed after
 ``h_img`` (causal order), so the learnable queries ``q`` shape both the foresight
-and the action. T3VF only needs four things from a backbone, and every core
-component (variance, gate, pairing, pair buffer, query optimizer, TTT loop)
-talks to it through them:
+and the action. Every core component (variance, gate, pairing, pair buffer,
+query optimizer, TTT loop, the eval runner) talks to a backbone only through
+the members below; nothing reads a private attribute or duck-types a config.
 
 1. **A TensorDictModule forward** reading its ``in_keys`` (by default image,
    state, instruction tokens and the adaptation slot) and writing K action
-   samples ``[*B, K, chunk, action_dim]`` at ``ACTION_SAMPLES_KEY`` from *one*
-   backbone pass. Samples are random under ``ExplorationType.RANDOM`` and
-   collapse to the mode under ``DETERMINISTIC``. It may also write a detached
-   prefix cache (``PREFIX_CACHE_KEY``) and the foresight (``FORESIGHT_KEY``).
-2. **Per-slot adapted parameters**: :meth:`adapted_parameters` returns the
+   samples ``[*B, K, chunk_size, action_dim]`` at ``ACTION_SAMPLES_KEY`` from
+   *one* backbone pass. Samples are random under ``ExplorationType.RANDOM``
+   and collapse to the mode under ``DETERMINISTIC``; ``interaction_type()``
+   may also be ``None`` (e.g. the Collector's first probing call, or a plain
+   ``module(td)``): treat it as random. It may also write a detached prefix
+   cache (``PREFIX_CACHE_KEY``) and the foresight (``FORESIGHT_KEY``).
+2. **Shapes** the env side and the evaluator need: :attr:`image_size` (the
+   square side of the uint8 image it reads; ``None``: any size),
+   :attr:`chunk_size`, :attr:`action_dim`, :attr:`num_samples` (K) with
+   :meth:`set_num_samples`, and :attr:`action_noise_shape` (the per-env
+   standard-normal noise ``[K, chunk_size * action_dim]`` a backbone with
+   ``reads_action_noise = True`` takes at ``ACTION_NOISE_KEY`` instead of
+   drawing its own, so an evaluator can seed every episode).
+3. **Per-slot adapted parameters**: :meth:`adapted_parameters` returns the
    parameters of one named group, each with a leading slot dimension
    ``[num_slots, ...]``; sample i of a batch uses slot ``slot[i]``, and slots never
    mix (so a batched update of S slots equals S separate updates).
-   :meth:`set_num_slots` replicates the checkpoint's values into S slots.
-3. **An image loss on stored pairs**: :meth:`image_loss` takes the stored inputs
-   of step t (a tensordict with the same layout as the forward's input) and
-   the attained ``o_{t+n}`` and returns one loss per pair, differentiable with
-   respect to the adapted parameters (the frozen ones are excluded by the
-   optimizer, not by the backbone).
-4. :attr:`pair_input_keys`: which keys of step t the pairing transform must
+   :meth:`set_num_slots` replicates the checkpoint's values into S slots;
+   :func:`~t3vf_rl.ttt.recipe.make_t3vf_env` calls it (S = number of envs, or 1
+   with a shared slot), so optimizers must be built after it. Queries that live
+   as extra rows of a token-embedding table (Mantis' meta queries) become a group
+   through :class:`~t3vf_rl.modules.queries.EmbeddingRowQueries`: per-slot copies
+   of the selected rows, the rest of the table frozen and shared.
+4. **An image loss on stored pairs**: :meth:`image_loss` takes the stored inputs
+   of step t (a tensordict with the same layout as the forward's input, batch
+   ``[P]``) and the attained ``o_{t+n}`` (uint8 ``[P, 3, H, W]``, exactly as the
+   env emits ``IMAGE_KEY``) and returns one loss per pair ``[P]``,
+   differentiable with respect to the adapted parameters (the frozen ones are
+   excluded by the optimizer, not by the backbone). The loss may be of any form
+   the model was trained with: pixel MSE (the reference model), flow matching
+   on latents with a random timestep (Mantis), token cross-entropy (F1-VLA).
+   Randomness inside it (timesteps, noise) is the backbone's business.
+5. :attr:`pair_input_keys`: which keys of step t the pairing transform must
    keep for the loss (raw inputs, or a prefix cache for exact cached updates).
+   ``SLOT_KEY`` is needed by the loss (which slot a pair adapts):
+   :func:`pairing_keys` adds it when a backbone leaves it out, and
+   ``make_t3vf_env`` uses that.
 
 :class:`VFBackbone` is the abstract base; ``tests/`` hold a tiny backbone that
-satisfies it, :mod:`t3vf_rl.modules.reference` the Mantis-shaped model.
+satisfies it (and ``tests/contract_backbone.py`` one written only against this
+docstring), :mod:`t3vf_rl.modules.reference` the Mantis-shaped model and
+:mod:`t3vf_rl.modules.adapters` the wrapper for Mantis-class models.
 """
 
 from __future__ import annotations
@@ -44,7 +67,7 @@ from torchrl.data import TensorSpec
 
 from t3vf_rl import keys as K
 
-__all__ = ["VFBackbone", "DEFAULT_GROUP"]
+__all__ = ["VFBackbone", "DEFAULT_GROUP", "pairing_keys", "check_input_keys", "default_in_keys"]
 
 #: The parameter group adapted by default: the paper's learnable image queries.
 DEFAULT_GROUP = "image_queries"
@@ -54,8 +77,10 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     """Abstract Visual-Foresight backbone (see the module docstring for the contract).
 
     Subclasses set ``in_keys``/``out_keys`` and implement :meth:`forward`,
-    :meth:`adapted_parameters`, :meth:`set_num_slots`, :meth:`image_loss` and
-    the properties ``num_slots``, ``num_samples`` and ``adaptable_groups``.
+    :meth:`adapted_parameters`, :meth:`set_num_slots`, :meth:`set_num_samples`,
+    :meth:`image_loss` and the properties ``num_slots``, ``num_samples``,
+    ``chunk_size``, ``action_dim`` and ``adaptable_groups``; ``image_size``,
+    ``action_noise_shape``, ``pair_input_keys`` and ``pair_input_specs`` have defaults.
     """
 
     in_keys: list[NestedKey]
@@ -83,6 +108,30 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     @abc.abstractmethod
     def num_samples(self) -> int:
         """K, the number of action samples drawn per forward."""
+
+    @abc.abstractmethod
+    def set_num_samples(self, num_samples: int) -> None:
+        """Draw ``num_samples`` (K) action samples per forward from now on (raise ``ValueError`` if unsupported)."""
+
+    @property
+    @abc.abstractmethod
+    def chunk_size(self) -> int:
+        """Actions per predicted chunk (the samples' third-last dimension)."""
+
+    @property
+    @abc.abstractmethod
+    def action_dim(self) -> int:
+        """Size of one action."""
+
+    @property
+    def image_size(self) -> int | None:
+        """Side of the square uint8 image ``[3, H, H]`` the forward reads; ``None``: any size."""
+        return None
+
+    @property
+    def action_noise_shape(self) -> tuple[int, int]:
+        """Per-env shape ``(K, chunk_size * action_dim)`` of the noise read at ``ACTION_NOISE_KEY``."""
+        return (int(self.num_samples), int(self.chunk_size) * int(self.action_dim))
 
     @property
     @abc.abstractmethod
@@ -130,3 +179,18 @@ def check_input_keys(td: TensorDictBase, keys: Sequence[NestedKey], who: str) ->
 def default_in_keys() -> list[NestedKey]:
     """The default backbone inputs: image, state, instruction tokens, slot."""
     return [K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY]
+
+
+def pairing_keys(backbone: VFBackbone) -> list[NestedKey]:
+    """``backbone.pair_input_keys`` with ``SLOT_KEY`` added when missing (the loss needs each pair's slot).
+
+    Examples:
+        >>> import sys; sys.path.insert(0, "tests")
+        >>> from mocks import TinyBackbone
+        >>> K.SLOT_KEY in pairing_keys(TinyBackbone())
+        True
+    """
+    keys = list(backbone.pair_input_keys)
+    if K.SLOT_KEY not in keys:
+        keys.append(K.SLOT_KEY)
+    return keys

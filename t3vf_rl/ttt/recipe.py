@@ -10,7 +10,7 @@ from torchrl.data import TensorSpec
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from t3vf_rl.modules.action_variance import ActionVariance
-from t3vf_rl.modules.contract import VFBackbone
+from t3vf_rl.modules.contract import VFBackbone, pairing_keys
 from t3vf_rl.transforms import (
     AdaptationSlot,
     DelayedPairing,
@@ -81,6 +81,10 @@ def make_t3vf_env(
 ) -> TransformedEnv:
     """Wrap a batched env with tokens, slots, the gate and the pairing, in that order.
 
+    Calls ``backbone.set_num_slots`` (``num_envs`` slots, or 1 with ``shared_slot``)
+    when the count differs, so build optimizers after this call. The pairing
+    stores :func:`~t3vf_rl.modules.contract.pairing_keys` (``SLOT_KEY`` added).
+
     The order matters: the pairing stores the slot and tokens of step t and
     reads the gate's decision for step t from the same step's ``next``.
 
@@ -111,7 +115,7 @@ def make_t3vf_env(
                 threshold=gate.threshold,
                 interpolation=gate.interpolation,
             ),
-            DelayedPairing(num_envs, gap=gap, input_keys=backbone.pair_input_keys, input_specs=specs),
+            DelayedPairing(num_envs, gap=gap, input_keys=pairing_keys(backbone), input_specs=specs),
         ),
     )
 

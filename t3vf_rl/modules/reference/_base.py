@@ -343,6 +343,21 @@ class ForesightVLABase(VFBackbone):
             raise ValueError(f"num_samples={value} must be >= 1")
         self.config.num_samples = int(value)
 
+    def set_num_samples(self, num_samples: int) -> None:
+        self.num_samples = num_samples
+
+    @property
+    def chunk_size(self) -> int:
+        return self.config.chunk_size
+
+    @property
+    def action_dim(self) -> int:
+        return self.config.action_dim
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
     @property
     def adaptable_groups(self) -> Sequence[str]:
         return ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
