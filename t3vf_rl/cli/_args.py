@@ -55,8 +55,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [ConfigError]
     if "t3vf_rl.modules.checkpoint" in sys.modules:  # only if already imported: never pulls in torch
         errors.append(sys.modules["t3vf_rl.modules.checkpoint"].CheckpointError)
-    if "t3vf_rl.eval.runner" in sys.modules:
-        errors.append(getattr(sys.modules["t3vf_rl.eval.runner"], "NonFiniteError", ConfigError))
+    if "t3vf_rl.eval.guard" in sys.modules:
+        errors.append(sys.modules["t3vf_rl.eval.guard"].NonFiniteError)
     return tuple(errors)
 
 

@@ -66,7 +66,7 @@ logger = logging.getLogger(__name__)
 #: Fields of every per-episode record (one JSON object per line of ``episodes.jsonl``).
 RECORD_FIELDS: tuple[str, ...] = (
     "method", "key", "task", "dimension", "level", "seed", "success", "steps", "wall_time",
-    "updates", "accept_rate", "ttt_loss", "update_time", "env", "index",
+    "updates", "skipped_updates", "accept_rate", "ttt_loss", "update_time", "env", "index",
 )
 
 
@@ -446,7 +446,10 @@ class MethodRun:
         if torch.device(config.device).type != "cpu":
             # the envs stay on CPU; the policy and the stored pairs (TTT data) live on the model's device
             devices = {"policy_device": config.device, "storing_device": config.device}
-        self.collector = Collector(self.env, policy, frames_per_batch=n, total_frames=-1,
+        from t3vf_rl.eval.guard import FiniteGuard
+
+        # a NaN/inf observation or action: a named error before the env steps, never an env crash
+        self.collector = Collector(self.env, FiniteGuard(policy), frames_per_batch=n, total_frames=-1,
                                    auto_register_policy_transforms=False, **devices)
         self.trainer = None
         if method.adapt:
@@ -467,10 +470,18 @@ class MethodRun:
         """Run until ``count`` more real episodes finished (or all); returns (episode, stats, frames)."""
         out = []
         start = time.perf_counter()
+        from t3vf_rl.eval.guard import NonFiniteError
+
         self.tracker.resume()
         try:
             while len(out) < count and not self.done:
-                rec = next(self._records)
+                try:
+                    rec = next(self._records)
+                except NonFiniteError as err:
+                    lst = self.lists[err.env] if 0 <= err.env < len(self.lists) else []
+                    key = lst[err.episode_id].key if 0 <= err.episode_id < len(lst) else "?"
+                    raise NonFiniteError(f"method {self.name!r}, episode {key}: {err}", env=err.env,
+                                         episode_id=err.episode_id, key=err.key) from None
                 if rec.episode_id < 0 or rec.episode_id >= len(self.lists[rec.env]):
                     continue  # an env past its list replays its last episode: not counted
                 ep = self.lists[rec.env][rec.episode_id]

@@ -30,6 +30,8 @@ class EpisodeRecord:
     """Seconds between the env's previous episode end (or the loop start) and this one's end."""
     updates: int
     """Query updates applied to this env's slot during the episode."""
+    skipped_updates: int
+    """Updates of this env's slot skipped (non-finite loss, gradient or result; q kept as before)."""
     accept_rate: float
     """Fraction of the episode's steps the gate accepted."""
     ttt_loss: float
@@ -67,6 +69,7 @@ class EpisodeTracker:
         self.accepts = torch.zeros(num_envs, dtype=torch.long)
         self.success = torch.zeros(num_envs, dtype=torch.bool)
         self.updates = torch.zeros(num_envs, dtype=torch.long)
+        self.skipped = torch.zeros(num_envs, dtype=torch.long)
         self.loss_sum = torch.zeros(num_envs, dtype=torch.float64)
         self.update_time = torch.zeros(num_envs, dtype=torch.float64)
         self.start = torch.full((num_envs,), time.perf_counter(), dtype=torch.float64)
@@ -104,6 +107,11 @@ class EpisodeTracker:
         self.loss_sum += (hit.double() * losses.double().unsqueeze(0)).sum(1)
         self.update_time += per_env.double() * (seconds / slots.numel())
 
+    def record_skipped(self, env_slots: torch.Tensor, slots: torch.Tensor) -> None:
+        """Count a skipped update of ``slots`` for the envs using them."""
+        if slots.numel():
+            self.skipped += (env_slots.unsqueeze(1) == slots.unsqueeze(0)).any(1).long()
+
     def finish(self, step: TensorDictBase, done: torch.Tensor) -> list[EpisodeRecord]:
         """Close the episodes of the envs in ``done`` and reset their counters."""
         envs = done.nonzero().squeeze(-1).tolist()
@@ -124,12 +132,13 @@ class EpisodeTracker:
                     steps=steps,
                     wall_time=now - float(self.start[i]),
                     updates=updates,
+                    skipped_updates=int(self.skipped[i]),
                     accept_rate=int(self.accepts[i]) / max(steps, 1),
                     ttt_loss=float(self.loss_sum[i]) / updates if updates else float("nan"),
                     update_time=float(self.update_time[i]),
                 )
             )
-        for buf in (self.steps, self.accepts, self.updates):
+        for buf in (self.steps, self.accepts, self.updates, self.skipped):
             buf[done] = 0
         self.success[done] = False
         self.loss_sum[done] = 0
@@ -186,6 +195,7 @@ def run_ttt(
                 result = trainer.update()
                 env_slots = step.get(slot_key).reshape(num_envs)
                 tracker.record_update(env_slots, result.slots, result.losses, result.seconds)
+                tracker.record_skipped(env_slots, result.skipped)
                 if done.any():
                     trainer.end_episodes(env_slots[done])
             for record in tracker.finish(step, done):

@@ -160,6 +160,47 @@ class SlotQueryOptimizer:
                 self.exp_avg_sq[name][idx] = 0
         self.steps[slots] = 0
 
+    @torch.no_grad()
+    def snapshot(self, slots: torch.Tensor | None = None) -> dict:
+        """Copies of the rows of ``slots`` (all when ``None``): parameters, moments and step counts.
+
+        :meth:`restore` puts them back, making a multi-step update all-or-nothing.
+
+        Examples:
+            >>> q = nn.Parameter(torch.zeros(2, 1))
+            >>> opt = SlotQueryOptimizer({"q": q}, lr=0.5)
+            >>> snap = opt.snapshot(torch.tensor([0, 1]))
+            >>> q.grad = torch.ones(2, 1); opt.step()
+            >>> opt.restore(snap, torch.tensor([1]))
+            >>> q.data.reshape(-1).tolist(), opt.steps.tolist()
+            ([-0.5, 0.0], [1, 0])
+        """
+        slots = self._slots(slots)
+        rows = {k: slots.to(p.device) for k, p in self.params.items()}
+        return {
+            "slots": slots.clone(),
+            "params": {k: p.data[rows[k]].clone() for k, p in self.params.items()},
+            "exp_avg": {k: v[rows[k]].clone() for k, v in self.exp_avg.items()},
+            "exp_avg_sq": {k: v[rows[k]].clone() for k, v in self.exp_avg_sq.items()},
+            "steps": self.steps[slots].clone(),
+        }
+
+    @torch.no_grad()
+    def restore(self, snapshot: dict, slots: torch.Tensor | None = None) -> None:
+        """Put back the :meth:`snapshot` rows of ``slots`` (a subset of the snapshot's; all when ``None``)."""
+        taken = snapshot["slots"]
+        keep = torch.ones_like(taken, dtype=torch.bool) if slots is None else torch.isin(taken, self._slots(slots))
+        if not keep.any():
+            return
+        which = taken[keep]
+        for name, p in self.params.items():
+            idx, sel = which.to(p.device), keep.to(p.device)
+            p.data[idx] = snapshot["params"][name][sel]
+            self.exp_avg[name][idx] = snapshot["exp_avg"][name][sel]
+            if name in self.exp_avg_sq:
+                self.exp_avg_sq[name][idx] = snapshot["exp_avg_sq"][name][sel]
+        self.steps[which] = snapshot["steps"][keep]
+
     def state_dict(self) -> dict:
         return {
             "steps": self.steps.clone(),

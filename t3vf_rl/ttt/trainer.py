@@ -64,7 +64,7 @@ class UpdateResult:
     losses: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
     """L_TTT of each updated slot (first gradient step)."""
     skipped: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
-    """Slots whose update was skipped for a non-finite loss or gradient."""
+    """Slots whose update was skipped (non-finite loss, gradient or result); their state is as before it."""
     seconds: float = 0.0
     """Wall time of the update."""
 
@@ -78,8 +78,11 @@ class TTTTrainer:
     in one batched forward/backward (slots never mix, so this equals separate
     per-slot updates). Only ``backbone.adapted_parameters(group)`` receive
     gradients (``torch.autograd.grad`` with those inputs), everything else stays
-    bit-identical. A slot with a non-finite loss or gradient is skipped and its
-    q left untouched. :meth:`end_episodes` applies the reset policy.
+    bit-identical. An update is all-or-nothing per slot: a slot with a
+    non-finite loss or gradient at any of its ``grad_steps`` steps, or with
+    non-finite adapted tensors after them, is skipped and its q and optimizer
+    state are restored to what they were before the update's first step.
+    :meth:`end_episodes` applies the reset policy.
 
     Args:
         backbone: the VF backbone (its slots must already be allocated).
@@ -173,6 +176,8 @@ class TTTTrainer:
         skipped = torch.zeros(self.num_slots, dtype=torch.bool)
         was_training = self.backbone.training
         self.backbone.eval()
+        # all-or-nothing per slot: a slot skipped at any step (or ending non-finite) gets these back
+        snapshot = self.optimizer.snapshot(slots)
         with torch.enable_grad():
             for _ in range(self.config.grad_steps):
                 losses = self._slot_losses(batch, slots.numel())
@@ -195,6 +200,11 @@ class TTTTrainer:
                 skipped[slots[~ok]] = True
                 self.optimizer.step(slots[ok])
                 self.optimizer.zero_grad()
+        for name in names:  # the result must be finite too (a huge step can overflow)
+            res_ok = torch.isfinite(self.params[name].detach()[slots].flatten(1)).all(1).to(skipped.device)
+            skipped[slots[~res_ok]] = True
+        if skipped.any():
+            self.optimizer.restore(snapshot, skipped.nonzero().squeeze(-1))
         self.backbone.train(was_training)
         done = slots[~skipped[slots]]
         self.num_updates[done] += 1
