@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -199,6 +200,8 @@ class EvalConfig:
                 if value != default:
                     raise ConfigError(f"{opt}: got {value!r} with --backend {self.backend}; "
                                       "it applies to --backend ray only")
+        elif importlib.util.find_spec("ray") is None:  # last: bad values are named first
+            raise ConfigError('--backend ray: needs the optional extra ray (pip install -e ".[ray]")')
         for name in ("num_envs", "gap", "batch_size", "window", "grad_steps"):
             check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
         if self.num_samples < 2:

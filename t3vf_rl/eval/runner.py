@@ -58,6 +58,7 @@ __all__ = [
     "method_for",
     "calibrate_threshold",
     "evaluate",
+    "iter_records",
     "RECORD_FIELDS",
 ]
 
@@ -545,6 +546,56 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def iter_records(
+    config: EvalConfig,
+    episodes: Sequence[EvalEpisode],
+    *,
+    suite: Suite,
+    backbone: nn.Module,
+    done: set[tuple[str, str]] = frozenset(),
+    fixed_threshold: float | None = None,
+    method_episodes: dict[str, Sequence[EvalEpisode]] | None = None,
+    video_keys: Sequence[str] | None = None,
+    seconds: dict[str, float] | None = None,
+) -> Iterator[tuple[dict[str, Any], Any]]:
+    """Yield ``(record, frames)`` for every finished episode not in ``done``, methods interleaved.
+
+    The rollout layer shared by :func:`evaluate` (which stores the records) and
+    the Ray workers of :mod:`t3vf_rl.eval.ray_backend` (which stream them to
+    the driver). ``seconds`` (if given) receives each method's active seconds.
+    ``video_keys`` defaults to the first ``config.videos`` episodes.
+    """
+    num_envs = config.num_envs
+    chunk = config.chunk or num_envs
+    runs: list[MethodRun] = []
+    seconds = {} if seconds is None else seconds
+    if video_keys is None:
+        video_keys = [e.key for e in episodes[: config.videos]]
+    try:
+        for name in config.methods:
+            eps = list(method_episodes.get(name, episodes)) if method_episodes else list(episodes)
+            lists = [[e for e in lst if (name, e.key) not in done] for lst in assign_episodes(eps, num_envs)]
+            if not any(lists):
+                continue
+            runs.append(MethodRun(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
+                                  config, video_targets=video_keys))
+        while runs:
+            for run in list(runs):
+                for ep, stats, frames in run.take(chunk):
+                    record = {"method": run.name, **ep.info(),
+                              **{k: _clean(v) for k, v in stats.items() if k != "episode_id"}}
+                    record["success"] = bool(record["success"])
+                    yield record, frames
+                seconds[run.name] = run.active_seconds
+                if run.done:
+                    run.close()
+                    runs.remove(run)
+    finally:
+        for run in runs:
+            seconds[run.name] = run.active_seconds
+            run.close()
+
+
 def evaluate(
     config: EvalConfig,
     episodes: Sequence[EvalEpisode],
@@ -580,41 +631,20 @@ def evaluate(
     Returns:
         method -> active seconds spent in this call (its share of the interleaved run).
     """
-    done = store.done()
-    num_envs = config.num_envs
-    chunk = config.chunk or num_envs
-    runs: list[MethodRun] = []
     seconds: dict[str, float] = defaultdict(float)
-    video_keys = [e.key for e in episodes[: config.videos]]
+    records = iter_records(config, episodes, suite=suite, backbone=backbone, done=store.done(),
+                           fixed_threshold=fixed_threshold, method_episodes=method_episodes, seconds=seconds)
+    new = 0
     try:
-        for name in config.methods:
-            eps = list(method_episodes.get(name, episodes)) if method_episodes else list(episodes)
-            lists = [[e for e in lst if (name, e.key) not in done] for lst in assign_episodes(eps, num_envs)]
-            if not any(lists):
-                continue
-            runs.append(MethodRun(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
-                                  config, video_targets=video_keys))
-        new = 0
-        while runs:
-            for run in list(runs):
-                for ep, stats, frames in run.take(chunk):
-                    record = {"method": run.name, **ep.info(),
-                              **{k: _clean(v) for k, v in stats.items() if k != "episode_id"}}
-                    record["success"] = bool(record["success"])
-                    store.append(record)
-                    new += 1
-                    if on_record is not None:
-                        on_record(record)
-                    if frames is not None and on_video is not None:
-                        on_video(record, frames)
-                    if stop_after is not None and new >= stop_after:
-                        return dict(seconds)
-                seconds[run.name] = run.active_seconds
-                if run.done:
-                    run.close()
-                    runs.remove(run)
+        for record, frames in records:
+            store.append(record)
+            new += 1
+            if on_record is not None:
+                on_record(record)
+            if frames is not None and on_video is not None:
+                on_video(record, frames)
+            if stop_after is not None and new >= stop_after:
+                break
     finally:
-        for run in runs:
-            seconds[run.name] = run.active_seconds
-            run.close()
+        records.close()  # closes the still-running methods' collectors and envs
     return dict(seconds)

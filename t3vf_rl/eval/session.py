@@ -347,6 +347,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
                 method_episodes: dict[str, Sequence[EvalEpisode]] | None, backbone: torch.nn.Module | None,
                 stop_after: int | None, on_record: Callable[[dict[str, Any]], None] | None,
                 estimate: float) -> RunResult:
+    given_backbone = backbone
     if backbone is None:
         backbone = load_backbone(config.checkpoint, config.device)
     if any(m != "base" for m in config.methods) and hasattr(backbone, "check_group"):
@@ -399,15 +400,24 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
     before = len(store)
     start = time.perf_counter()
     try:
-        seconds = evaluate(config, episodes, suite=suite, backbone=backbone, store=store, fixed_threshold=tau,
-                           on_record=on_rec, on_video=on_video, method_episodes=method_episodes,
-                           stop_after=stop_after)
+        if config.backend == "ray":
+            from t3vf_rl.eval.ray_backend import evaluate_ray
+
+            # workers load the checkpoint themselves, unless the caller handed in a model of its own
+            seconds = evaluate_ray(config, episodes, store=store, backbone=given_backbone,
+                                   fixed_threshold=tau, on_record=on_rec, on_video=on_video,
+                                   method_episodes=method_episodes, stop_after=stop_after)
+        else:
+            seconds = evaluate(config, episodes, suite=suite, backbone=backbone, store=store,
+                               fixed_threshold=tau, on_record=on_rec, on_video=on_video,
+                               method_episodes=method_episodes, stop_after=stop_after)
     finally:
         progress.close()
     timing_path = run_dir / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else []
     timing.append({"wall_seconds": time.perf_counter() - start, "method_seconds": seconds,
-                   "new_records": len(store) - before, "num_envs": config.num_envs})
+                   "new_records": len(store) - before, "num_envs": config.num_envs,
+                   "backend": config.backend, "workers": config.workers})
     timing_path.write_text(json.dumps(timing, indent=1))
     records = [r for r in store.all() if (r["method"], r["key"]) in wanted]
     records.sort(key=lambda r: (config.methods.index(r["method"]) if r["method"] in config.methods else 99,

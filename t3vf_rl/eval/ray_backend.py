@@ -1,0 +1,298 @@
+"""``--backend ray``: the evaluation sharded over Ray actors, records streamed to the driver.
+
+Each worker is a Ray actor that loads the suite and the checkpoint once and
+runs the library's own rollout layer (:func:`~t3vf_rl.eval.runner.iter_records`,
+``--num-envs`` envs, methods interleaved) over its shard. The driver only
+stores what arrives:
+
+* **Deterministic assignment**: episode ``j`` of each method's selection goes
+  to worker ``j % W`` (:func:`shard_episodes`), whatever the cluster's speed.
+* **Streaming**: ``run`` is a Ray streaming generator
+  (``num_returns="streaming"``); the driver ``ray.wait``\\ s on all workers'
+  generators and appends every record to the run's ``episodes.jsonl`` (the
+  same resumable :class:`~t3vf_rl.eval.runner.RecordStore` as the local
+  backend) the moment it arrives. Videos are written by the driver.
+* **Fault tolerance**: actors are created with ``max_restarts``; when one dies
+  (killed, OOM, node lost) its generator raises ``RayActorError``, Ray
+  restarts the actor (which reloads the checkpoint), and the driver resubmits
+  the worker's shard minus the episodes already stored. Records are keyed by
+  ``(method, episode)``, so none is lost or counted twice.
+
+Why results do not depend on the sharding: an episode's action noise is keyed
+by the episode (:mod:`t3vf_rl.eval.seeding`), and q, its optimizer state and
+the gate's window are reset at every episode start. ``--reset-policy never``
+(q carried from episode to episode) would make results depend on which worker
+ran what before, so it is refused (:meth:`EvalConfig.validate`).
+
+Examples:
+    >>> shard_episodes(list(range(5)), 2)
+    [[0, 2, 4], [1, 3]]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from t3vf_rl.eval.config import ConfigError, EvalConfig
+
+__all__ = ["RayEvaluator", "evaluate_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS"]
+
+logger = logging.getLogger(__name__)
+
+#: Restarts Ray grants each worker before the run gives up (the records so far stay stored: rerun to resume).
+DEFAULT_MAX_RESTARTS: int = 3
+
+
+def require_ray():
+    """Import :mod:`ray`, or raise a :class:`ConfigError` naming the extra to install."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError('--backend ray: needs the optional extra ray (pip install -e ".[ray]")') from None
+    return ray
+
+
+def shard_episodes(episodes: Sequence[Any], workers: int) -> list[list[Any]]:
+    """Episode ``j`` -> worker ``j % workers`` (order kept within a shard)."""
+    return [list(episodes[w::workers]) for w in range(workers)]
+
+
+class EvalWorker:
+    """One Ray worker: the suite and the checkpoint, loaded once; runs shards and streams their records.
+
+    Wrapped by ``ray.remote`` in :class:`RayEvaluator` (plain here, so importing this module needs no Ray).
+    """
+
+    def __init__(self, config: EvalConfig, backbone: Any = None, sys_path: Sequence[str] = ()) -> None:
+        for p in reversed(list(sys_path)):  # the driver's import path (module:object suites/checkpoints)
+            if p not in sys.path:
+                sys.path.insert(0, p)
+        import torch
+
+        from t3vf_rl.eval.runner import load_backbone, load_suite
+
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.config = config
+        self.suite = load_suite(config.suite)
+        self.backbone = backbone if backbone is not None else load_backbone(config.checkpoint, config.device)
+        self.backbone = self.backbone.to(config.device).eval()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run(self, episodes: Sequence[Any], method_episodes: dict[str, Sequence[Any]] | None,
+            done: set[tuple[str, str]], fixed_threshold: float | None, video_keys: Sequence[str]):
+        """Yield ``("record", record, frames)`` per finished episode, then ``("seconds", {method: s}, None)``."""
+        from t3vf_rl.eval.runner import iter_records
+
+        seconds: dict[str, float] = {}
+        for record, frames in iter_records(self.config, episodes, suite=self.suite, backbone=self.backbone,
+                                           done=done, fixed_threshold=fixed_threshold,
+                                           method_episodes=method_episodes, video_keys=video_keys,
+                                           seconds=seconds):
+            yield "record", record, frames
+        yield "seconds", seconds, None
+
+
+class RayEvaluator:
+    """Ray workers for :func:`evaluate_ray`: joins (``config.address``) or starts a Ray cluster.
+
+    Args:
+        config: the run's config (``workers``, ``address``, ``gpus_per_worker``, ``device``, ...).
+        backbone: ship this model to the workers (``None``: each loads ``config.checkpoint`` itself).
+        max_restarts: restarts of a dead worker before the run fails.
+
+    Workers are created on first use (:meth:`start`), at most one per shard
+    that has episodes. With GPUs in the cluster each worker reserves
+    ``gpus_per_worker`` of one (default: the cluster's GPUs / workers, at most
+    1) and runs its model on ``cuda``; the envs always stay on the CPU.
+
+    Examples:
+        >>> import sys; sys.path.insert(0, "tests")
+        >>> import tempfile
+        >>> from t3vf_rl.eval.runner import RecordStore
+        >>> from eval.fakes import FakeSuite
+        >>> cfg = EvalConfig(backend="ray", workers=2, num_envs=2, suite="eval.fakes:FakeSuite",
+        ...                  checkpoint="eval.fakes:tiny_backbone", videos=0).validate()
+        >>> store = RecordStore(tempfile.mkdtemp() + "/episodes.jsonl")
+        >>> with RayEvaluator(cfg) as ev:  # doctest: +SKIP
+        ...     _ = ev.evaluate(FakeSuite().episodes("eval")[:4], store=store)
+        >>> len(store)  # doctest: +SKIP
+        8
+    """
+
+    def __init__(self, config: EvalConfig, *, backbone: Any = None,
+                 max_restarts: int = DEFAULT_MAX_RESTARTS) -> None:
+        ray = require_ray()
+        self.ray = ray
+        self.config = config
+        self.max_restarts = int(max_restarts)
+        self.started_ray = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                      "logging_level": logging.WARNING}
+            if config.address:
+                kwargs["address"] = config.address
+            else:
+                # a local cluster: workers import what the driver can (module:object suites in tests)
+                path = os.pathsep.join(os.path.abspath(p or ".") for p in sys.path if os.path.isdir(p or "."))
+                kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": path}}
+            try:
+                ray.init(**kwargs)
+            except ConnectionError as err:
+                raise ConfigError(f"--address: cannot join Ray cluster {config.address!r} ({err})") from None
+            self.started_ray = True
+        resources = ray.cluster_resources()
+        self.cluster_cpus = float(resources.get("CPU", 1.0))
+        self.cluster_gpus = float(resources.get("GPU", 0.0))
+        default = int(self.cluster_gpus) if self.cluster_gpus >= 1 else int(self.cluster_cpus)
+        self.workers = config.workers or max(1, default)
+        self._backbone_ref = ray.put(backbone) if backbone is not None else None
+        self.actors: list[Any] = []
+        self.restarts = 0
+
+    def _actor_options(self, workers: int) -> tuple[dict[str, Any], str]:
+        gpus = self.config.gpus_per_worker
+        if gpus is None:
+            gpus = min(1.0, self.cluster_gpus / workers) if self.cluster_gpus > 0 else 0.0
+        if gpus > 0 and self.cluster_gpus == 0:
+            raise ConfigError(f"--gpus-per-worker: got {gpus} but the Ray cluster has no GPU")
+        # one CPU each, or an even share when there are more workers than CPUs (else some never start)
+        cpus = min(1.0, self.cluster_cpus / workers)
+        device = "cuda" if gpus > 0 else self.config.device
+        return {"num_cpus": cpus, "num_gpus": gpus, "max_restarts": self.max_restarts,
+                "max_task_retries": 0}, device
+
+    def start(self, workers: int | None = None) -> list[Any]:
+        """Create the worker actors (``workers``, default ``self.workers``); returns their handles."""
+        n = self.workers if workers is None else min(int(workers), self.workers)
+        if len(self.actors) >= n:
+            return self.actors
+        options, device = self._actor_options(self.workers)
+        config = dataclasses.replace(self.config, device=device)
+        remote = self.ray.remote(EvalWorker).options(**options)
+        path = [os.path.abspath(p or ".") for p in sys.path if os.path.isdir(p or ".")]
+        while len(self.actors) < n:
+            self.actors.append(remote.remote(config, self._backbone_ref, path))
+        logger.info("Ray: %d workers (%.2g CPU, %.2g GPU each, model on %s)", n, options["num_cpus"],
+                    options["num_gpus"], device)
+        return self.actors
+
+    def pids(self) -> list[int]:
+        """The process id of every worker (blocks until each has loaded its checkpoint)."""
+        return self.ray.get([a.pid.remote() for a in self.actors])
+
+    def evaluate(
+        self,
+        episodes: Sequence[Any],
+        *,
+        store: Any,
+        fixed_threshold: float | None = None,
+        on_record: Callable[[dict[str, Any]], None] | None = None,
+        on_video: Callable[[dict[str, Any], Any], None] | None = None,
+        method_episodes: dict[str, Sequence[Any]] | None = None,
+        stop_after: int | None = None,
+    ) -> dict[str, float]:
+        """Like :func:`~t3vf_rl.eval.runner.evaluate`, over the workers; returns method -> active seconds (summed)."""
+        ray = self.ray
+        config = self.config
+        selections = {m: list(method_episodes.get(m, episodes)) if method_episodes else list(episodes)
+                      for m in config.methods}
+        longest = max((len(v) for v in selections.values()), default=0)
+        workers = min(self.workers, longest)
+        if workers == 0:
+            return {}
+        shards = {m: shard_episodes(v, workers) for m, v in selections.items()}
+        base_shards = shard_episodes(list(episodes), workers)
+        video_keys = [e.key for e in list(episodes)[: config.videos]]
+        self.start(workers)
+
+        def submit(w: int):
+            """Start (or restart) worker ``w`` on its shard minus what is stored; ``None`` if nothing is left."""
+            keys = {(m, e.key) for m, s in shards.items() for e in s[w]}
+            done = keys & store.done()
+            if done == keys:
+                return None
+            own = {m: s[w] for m, s in shards.items()}
+            return self.actors[w].run.options(num_returns="streaming").remote(
+                base_shards[w], own, done, fixed_threshold, video_keys)
+
+        gens = {w: g for w in range(workers) if (g := submit(w)) is not None}
+        failures = [0] * workers
+        seconds: dict[str, float] = {}
+        new = 0
+        try:
+            while gens:
+                ready, _ = ray.wait(list(gens.values()), num_returns=1)
+                for gen in ready:
+                    w = next(k for k, v in gens.items() if v is gen)
+                    try:
+                        kind, payload, frames = ray.get(next(gen))
+                    except StopIteration:
+                        del gens[w]
+                        continue
+                    except ray.exceptions.RayActorError as err:
+                        failures[w] += 1
+                        self.restarts += 1
+                        if failures[w] > self.max_restarts:
+                            raise RuntimeError(
+                                f"Ray worker {w} died {failures[w]} times ({type(err).__name__}); the "
+                                f"{len(store)} records so far are stored: rerun the command to resume"
+                            ) from err
+                        logger.warning("Ray worker %d died (%s); rerunning its unfinished episodes",
+                                       w, type(err).__name__)
+                        g = submit(w)
+                        if g is None:
+                            del gens[w]
+                        else:
+                            gens[w] = g
+                        continue
+                    if kind == "seconds":
+                        for m, s in payload.items():
+                            seconds[m] = seconds.get(m, 0.0) + s
+                        continue
+                    if (payload["method"], payload["key"]) in store.done():
+                        continue  # re-sent after a restart: already stored, never counted twice
+                    store.append(payload)
+                    new += 1
+                    if on_record is not None:
+                        on_record(payload)
+                    if frames is not None and on_video is not None:
+                        on_video(payload, frames)
+                    if stop_after is not None and new >= stop_after:
+                        return seconds
+        finally:
+            for gen in gens.values():  # stopped early or failed: the shards still running are abandoned
+                try:
+                    ray.cancel(gen)
+                except Exception as err:  # cancelling is best effort; shutdown() kills the actors anyway
+                    logger.debug("could not cancel a Ray generator: %s", err)
+        return seconds
+
+    def shutdown(self) -> None:
+        """Kill the workers, and the local Ray instance if this evaluator started it."""
+        for a in self.actors:
+            self.ray.kill(a, no_restart=True)
+        self.actors = []
+        if self.started_ray:
+            self.ray.shutdown()
+            self.started_ray = False
+
+    def __enter__(self) -> RayEvaluator:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.shutdown()
+
+
+def evaluate_ray(config: EvalConfig, episodes: Sequence[Any], *, store: Any, backbone: Any = None,
+                 **kwargs: Any) -> dict[str, float]:
+    """Run :class:`RayEvaluator` once (start, evaluate, shut down); ``kwargs`` as :func:`~t3vf_rl.eval.runner.evaluate`."""
+    with RayEvaluator(config, backbone=backbone) as ev:
+        return ev.evaluate(episodes, store=store, **kwargs)
