@@ -10,6 +10,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("t3vf_rl.cli.reproduce", "re-measure the paper's Table 1, Table 2 and efficiency"),
     "collect": ("t3vf_rl.cli.collect", "collect scripted demonstrations to a memory-mapped dataset"),
     "train": ("t3vf_rl.cli.train", "behaviour-clone the reference VF-VLA on a dataset"),
+    "diagnose": ("t3vf_rl.cli.diagnose", "adaptation diagnostics: held-out gain, flips, oracle ceiling"),
 }
 
 

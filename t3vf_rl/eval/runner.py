@@ -151,6 +151,15 @@ class TabletopSuite:
 
         return tuple(DIMENSIONS)
 
+    def expert_actions(self, env) -> torch.Tensor:
+        """The scripted experts' actions ``[N, A]`` for the current state of every sub-env of ``env``.
+
+        Optional part of a :class:`Suite` (the oracle ceiling of ``t3vf-rl diagnose`` needs it).
+        """
+        from t3vf_rl.envs import expert_actions
+
+        return expert_actions(env)
+
 
 def _import_object(spec: str, arg: str) -> Any:
     module, _, attr = spec.partition(":")
@@ -392,6 +401,8 @@ class MethodRun:
         suite: the env suite.
         config: the :class:`EvalConfig` (TTT hyperparameters, seed).
         video_targets: episode keys to record frames of.
+        wrap_policy: optional ``wrap_policy(policy, backbone, env) -> policy`` applied last (diagnostics:
+            per-step recorders, the expert oracle of ``t3vf-rl diagnose``).
 
     Examples:
         >>> import sys; sys.path.insert(0, "tests")
@@ -405,7 +416,8 @@ class MethodRun:
     """
 
     def __init__(self, name: str, method, lists: Sequence[Sequence[EvalEpisode]], backbone: nn.Module,
-                 suite: Suite, config: EvalConfig, video_targets: Sequence[str] = ()):
+                 suite: Suite, config: EvalConfig, video_targets: Sequence[str] = (),
+                 wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None = None):
         from torchrl.collectors import Collector
         from torchrl.envs import SerialEnv, StepCounter
 
@@ -443,6 +455,8 @@ class MethodRun:
             self.recorder = FrameRecorder(policy, self.backbone, n, longest, targets,
                                           reference=backbone if method.adapt else None)
             policy = self.recorder
+        if wrap_policy is not None:
+            policy = wrap_policy(policy, self.backbone, self.env)
         devices = {}
         if torch.device(config.device).type != "cpu":
             # the envs stay on CPU; the policy and the stored pairs (TTT data) live on the model's device

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -90,6 +91,11 @@ class TTTTrainer:
         pair_inputs_key: inside a pair, the sub-tensordict of stored inputs.
         pair_target_key: inside a pair, the attained image.
         slot_key: the slot key (inside the stored inputs).
+        loss_fn: optional replacement of L_img: ``loss_fn(backbone, pairs, group) -> [P]``, one loss
+            per pair of the flat batch ``pairs`` (which holds whatever :meth:`observe` was given, e.g.
+            expert action labels). ``None`` (default, the paper): ``backbone.image_loss`` on
+            ``pair_inputs_key`` / ``pair_target_key``. Used by ``t3vf-rl diagnose`` for the oracle
+            ceiling (the expert's action loss in place of L_img).
 
     Examples:
         >>> import sys; sys.path.insert(0, "tests")
@@ -112,8 +118,10 @@ class TTTTrainer:
         pair_inputs_key: NestedKey = "inputs",
         pair_target_key: NestedKey = "target_image",
         slot_key: NestedKey = K.SLOT_KEY,
+        loss_fn: Callable[[VFBackbone, TensorDictBase, str], torch.Tensor] | None = None,
     ):
         self.backbone = backbone
+        self.loss_fn = loss_fn
         self.config = config or TTTConfig()
         backbone.check_group(self.config.group)
         self.params = backbone.adapted_parameters(self.config.group)
@@ -149,12 +157,16 @@ class TTTTrainer:
     # -- the update --------------------------------------------------------------------------
     def _slot_losses(self, batch: TensorDictBase, num_ready: int) -> torch.Tensor:
         flat = batch.reshape(-1)
-        losses = self.backbone.image_loss(
-            flat.get(self.pair_inputs_key), flat.get(self.pair_target_key), group=self.config.group
-        )
+        if self.loss_fn is None:
+            losses = self.backbone.image_loss(
+                flat.get(self.pair_inputs_key), flat.get(self.pair_target_key), group=self.config.group
+            )
+        else:
+            losses = self.loss_fn(self.backbone, flat, self.config.group)
         if losses.shape != (flat.shape[0],):
+            who = "image_loss" if self.loss_fn is None else "loss_fn"
             raise ValueError(
-                f"{type(self.backbone).__name__}.image_loss returned shape {tuple(losses.shape)}; "
+                f"{type(self.backbone).__name__}.{who} returned shape {tuple(losses.shape)}; "
                 f"expected one loss per pair [{flat.shape[0]}]"
             )
         return losses.reshape(num_ready, self.config.batch_size).mean(1)

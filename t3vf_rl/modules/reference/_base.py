@@ -793,9 +793,14 @@ class ForesightVLABase(VFBackbone):
             self.check_group(group)
         has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
         cached = c.cache_prefix and has_cache if use_cache is None else use_cache
+        if use_cache is None and group in PREFIX_GROUPS:
+            cached = False  # as in image_loss: the detached cache is constant in a prefix group
         with self._grad_only(group):
             inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
-            prefix = self._unpack(inp["cache"]) if cached else self._prefix(inp["image"], inp["state"], inp["tokens"])
+            if cached:
+                prefix = self._unpack(inp["cache"])
+            else:
+                prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
             b = prefix.context.shape[0]
             if actions.numel() != b * c.chunk_size * c.action_dim:
                 raise ValueError(

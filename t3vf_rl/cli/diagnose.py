@@ -1,0 +1,59 @@
+"""``t3vf-rl diagnose``: adaptation diagnostics of a checkpoint on a validation split.
+
+Writes ``diagnose.json``, ``diagnose.md``, ``episodes.jsonl`` and plots to the
+output directory and prints the report. ``--help`` lists every option (from
+:class:`~t3vf_rl.eval.diagnose.DiagnoseConfig`). Arguments are parsed and checked
+before torch is imported; eval* splits are refused (exit code 2): the diagnosis
+is what hyperparameters are chosen with.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.eval.config import ConfigError, config_from_args
+from t3vf_rl.eval.diagnose._config import EXCLUDED_OPTIONS, DiagnoseConfig
+
+PROG = "t3vf-rl diagnose"
+
+
+def parse(argv: list[str]) -> DiagnoseConfig | int:
+    """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
+    try:
+        return config_from_args(argv, DiagnoseConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+    except ConfigError as err:
+        print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
+        return 2
+    except SystemExit as exit_:  # --help
+        return int(exit_.code or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``t3vf-rl diagnose``; returns the exit code."""
+    config = parse(list(sys.argv[1:] if argv is None else argv))
+    if isinstance(config, int):
+        return config
+    configure_logging(config.verbose)
+    return run_command(PROG, lambda: _run(config))
+
+
+def _run(config: DiagnoseConfig) -> int:
+    from t3vf_rl.eval.diagnose import run_diagnose
+
+    start = time.perf_counter()
+    tty = sys.stderr.isatty()
+
+    def stage(message: str) -> None:
+        if config.progress and tty:
+            print(f"[{time.perf_counter() - start:5.0f}s] {message}", file=sys.stderr, flush=True)
+
+    result = run_diagnose(config, on_stage=stage)
+    print(result.markdown)
+    print(f"\nwall time {result.seconds:.0f} s; output directory: {result.output_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,216 @@
+"""The diagnosis end to end: three closed-loop runs, the offline replays, aggregation, outputs."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from t3vf_rl.eval.config import ConfigError
+from t3vf_rl.eval.diagnose._config import DiagnoseConfig
+from t3vf_rl.eval.diagnose._record import Trajectory, run_method
+from t3vf_rl.eval.diagnose._replay import action_shifts, heldout_gains, replay_versions
+from t3vf_rl.eval.diagnose._report import aggregate_cell, markdown_report, write_plots
+from t3vf_rl.eval.foresight_quality import quality_table, summarize_quality, trajectory_quality
+from t3vf_rl.eval.runner import EvalEpisode, load_backbone, load_suite, method_for, select_episodes
+from t3vf_rl.ttt.recipe import GateConfig, Method
+from t3vf_rl.ttt.trainer import TTTConfig
+
+__all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "base_foresight_quality", "default_output_dir"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class DiagnoseResult:
+    """What :func:`run_diagnose` wrote: the output directory, the diagnose.json dict and the markdown."""
+
+    output_dir: Path
+    data: dict[str, Any]
+    markdown: str
+    seconds: float
+
+
+def default_output_dir(config: DiagnoseConfig) -> Path:
+    name = Path(config.checkpoint).name.replace(":", "_")
+    return Path("runs") / f"diagnose-{name}-{config.split}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _ttt_config(config: DiagnoseConfig) -> TTTConfig:
+    return TTTConfig(batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
+                     weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
+                     reset_policy=config.reset_policy)
+
+
+def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    suite = load_suite(config.suite)
+    backbone = load_backbone(config.checkpoint, config.device)
+    try:
+        backbone.check_group(config.group)
+    except ValueError as err:
+        raise ConfigError(f"--group: {err}") from None
+    episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions, levels=config.levels,
+                               tasks=config.tasks, per_dimension=config.episodes)
+    if not episodes:
+        raise ConfigError(f"--split: no episode of {config.split!r} matches the selection")
+    return suite, backbone, episodes
+
+
+def base_foresight_quality(config: DiagnoseConfig) -> tuple[dict[str, Any], dict[str, Any], int]:
+    """Run the base policy on ``config``'s episodes; foresight quality per dimension, overall, episode count."""
+    suite, backbone, episodes = _setup(config)
+    base = run_method("base", method_for("base", config), episodes, backbone, suite, config)
+    per_dim, overall = _quality(backbone, base, config)
+    return per_dim, overall, len(base)
+
+
+def _quality(backbone: nn.Module, trajs: Sequence[Trajectory], config: DiagnoseConfig):
+    sums: dict[str, dict[str, float]] = {}
+    total: dict[str, float] = {}
+    for t in trajs:
+        s = trajectory_quality(backbone, t.inputs, gap=config.gap, threshold=config.change_threshold)
+        acc = sums.setdefault(t.episode.dimension, {})
+        for k, v in s.items():
+            acc[k] = acc.get(k, 0.0) + v
+            total[k] = total.get(k, 0.0) + v
+    per_dim = {d: summarize_quality(s) for d, s in sums.items()}
+    return per_dim, summarize_quality(total) if total else {}
+
+
+def diagnose_episodes(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: Sequence[EvalEpisode],
+                      on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-episode diagnostics of ``episodes`` (the rows the cells aggregate) and the foresight quality.
+
+    Runs base, the method (closed loop, versions recorded) and, where possible,
+    the expert oracle; then replays test-time training on the base trajectories
+    and evaluates every version offline.
+    """
+    stage = on_stage or (lambda msg: logger.info("%s", msg))
+    ks = list(config.updates)
+    ttt_cfg = _ttt_config(config)
+    t0 = time.perf_counter()
+    stage(f"base: {len(episodes)} episodes")
+    base = run_method("base", method_for("base", config), episodes, backbone, suite, config)
+    stage(f"{config.method}: closed loop ({time.perf_counter() - t0:.0f}s)")
+    method = method_for(config.method, config)
+    adapted = run_method(config.method, method, episodes, backbone, suite, config, record_group=config.group)
+    oracle: list[Trajectory] | None = None
+    has_expert = hasattr(suite, "expert_actions")
+    has_loss = hasattr(backbone, "action_loss")
+    if config.oracle and has_expert and has_loss:
+        stage(f"oracle: expert action loss in place of L_img ({time.perf_counter() - t0:.0f}s)")
+        torch.manual_seed(config.seed)  # the action loss draws its (noise, time) from the global RNG
+        oracle = run_method("oracle", Method("oracle", adapt=False, gate=GateConfig(mode="off")), episodes,
+                            backbone, suite, config, oracle=ttt_cfg)
+    elif config.oracle:
+        logger.warning("oracle ceiling skipped: %s", "the suite has no expert_actions" if not has_expert
+                       else f"{type(backbone).__name__} has no action_loss")
+    stage(f"replay on the base trajectories ({time.perf_counter() - t0:.0f}s)")
+    use_gate = method.gate.mode != "off"
+    replayed = replay_versions(backbone, base, ttt_cfg, gap=config.gap, max_updates=max(ks), use_gate=use_gate)
+    stage(f"held-out losses and action shifts ({time.perf_counter() - t0:.0f}s)")
+    gains = heldout_gains(backbone, base, replayed, group=config.group, gap=config.gap, ks=ks,
+                          early_steps=config.early_steps)
+    shifts = action_shifts(backbone, base, replayed, group=config.group, ks=ks, window=config.shift_steps,
+                           run_seed=config.seed)
+    closed = heldout_gains(backbone, adapted, [t.versions for t in adapted], group=config.group, gap=config.gap,
+                           ks=ks, early_steps=config.early_steps)
+    stage(f"foresight quality ({time.perf_counter() - t0:.0f}s)")
+    quality = _quality(backbone, base, config)
+    by_key = {t.episode.key: t for t in adapted}
+    by_key_closed = {t.episode.key: g for t, g in zip(adapted, closed, strict=True)}
+    oracle_by_key = {t.episode.key: t for t in oracle} if oracle is not None else {}
+    rows = []
+    for traj, g, s in zip(base, gains, shifts, strict=True):
+        ep = traj.episode
+        run = by_key[ep.key]
+        rows.append({
+            **ep.info(),
+            "base_success": traj.success,
+            "method_success": run.success,
+            "oracle_success": oracle_by_key[ep.key].success if ep.key in oracle_by_key else None,
+            "steps_base": traj.length, "steps_method": run.length, "updates_method": run.updates,
+            "gain_replay": g["gain"], "heldout_pairs_replay": g["pairs"],
+            "gain_closed": by_key_closed[ep.key]["gain"], "heldout_pairs_closed": by_key_closed[ep.key]["pairs"],
+            "early_error": g["early_error"],
+            "action_shift": s["action_shift"], "noise_shift": s["noise_shift"],
+        })
+    order = {e.key: i for i, e in enumerate(episodes)}
+    rows.sort(key=lambda r: order[r["key"]])
+    return rows, {"per_dimension": quality[0], "overall": quality[1]}
+
+
+def _cells(rows: Sequence[dict[str, Any]], ks: Sequence[int], quality: dict[str, Any]) -> dict[str, Any]:
+    dims = list(dict.fromkeys(r["dimension"] for r in rows))
+    per_dim, per_level = {}, {}
+    for d in dims:
+        sub = [r for r in rows if r["dimension"] == d]
+        per_dim[d] = aggregate_cell(sub, ks, stratum=lambda r: r["level"])
+        per_dim[d]["foresight_quality"] = quality["per_dimension"].get(d)
+        per_level[d] = {str(lv): aggregate_cell([r for r in sub if r["level"] == lv], ks, stratum=lambda r: 0)
+                        for lv in sorted({r["level"] for r in sub})}
+    overall = aggregate_cell(rows, ks, stratum=lambda r: (r["dimension"], r["level"]))
+    overall["foresight_quality"] = quality["overall"]
+    return {"per_dimension": per_dim, "overall": overall, "per_level": per_level}
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return None
+    return value
+
+
+def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None = None) -> DiagnoseResult:
+    """Run the whole diagnosis of ``config`` and write ``diagnose.json``, ``diagnose.md``, ``episodes.jsonl``, plots.
+
+    Examples:
+        >>> import sys, tempfile; sys.path.insert(0, "tests")
+        >>> cfg = DiagnoseConfig(checkpoint="eval.fakes:tiny_backbone", suite="eval.fakes:FakeSuite",
+        ...                      split="validation", episodes=1, num_envs=2, batch_size=2, updates=(1, 2),
+        ...                      plots=False, output_dir=tempfile.mkdtemp()).validate()
+        >>> res = run_diagnose(cfg)
+        >>> sorted(res.data["per_dimension"]), res.data["overall"]["episodes"]
+        (['camera', 'light', 'robot'], 3)
+    """
+    config.validate()
+    start = time.perf_counter()
+    suite, backbone, episodes = _setup(config)
+    out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ks = list(config.updates)
+    rows, quality = diagnose_episodes(config, suite, backbone, episodes, on_stage)
+    cells = _cells(rows, ks, quality)
+    seconds = time.perf_counter() - start
+    data = _json_ready({
+        "checkpoint": config.checkpoint,
+        "split": config.split,
+        "per_dimension": cells["per_dimension"],
+        "overall": cells["overall"],
+        "per_level": cells["per_level"],
+        "method": config.method,
+        "config": config.to_dict(),
+        "seconds": seconds,
+    })
+    (out_dir / "diagnose.json").write_text(json.dumps(data, indent=2))
+    with (out_dir / "episodes.jsonl").open("w") as f:
+        for r in rows:
+            f.write(json.dumps(_json_ready(r)) + "\n")
+    table = quality_table(quality["per_dimension"], quality["overall"])
+    md = markdown_report(data, table)
+    (out_dir / "diagnose.md").write_text(md + f"\nWall time: {seconds:.0f} s.\n")
+    if config.plots:
+        write_plots(data, out_dir / "plots")
+    return DiagnoseResult(out_dir, data, md, seconds)
