@@ -1,30 +1,107 @@
-"""``t3vf-rl collect``: scripted demonstrations -> a memory-mapped dataset (see ``docs/training.md``)."""
+"""``t3vf-rl collect``: scripted demonstrations -> a memory-mapped dataset (see ``docs/training.md``).
+
+Options are parsed and checked before torch is imported; a bad one exits with
+code 2 and one line naming it. The collection's memory and disk needs are
+estimated before anything is built (``--max-memory-gb``).
+"""
 
 from __future__ import annotations
 
 import json
-import logging
+import shutil
 import sys
+from pathlib import Path
+from typing import Any
 
-from t3vf_rl.train._cli import parse_config
-from t3vf_rl.train.collect import CollectConfig, collect
+from t3vf_rl.cli._args import (
+    DEFAULT_MAX_MEMORY_GB,
+    ConfigError,
+    check_choice,
+    check_float,
+    check_int,
+    check_memory,
+    check_output_dir,
+    configure_logging,
+    did_you_mean,
+    run_command,
+)
+from t3vf_rl.train._cli import VERBOSE, FieldSpec, parse_values
+
+PROG = "t3vf-rl collect"
+DESCRIPTION = ("Run the scripted experts in batched tabletop envs and write a demonstration dataset "
+               "(only successful episodes are kept; the dataset appears atomically when complete).")
+MAX_MEMORY = FieldSpec("max_memory_gb", "float", DEFAULT_MAX_MEMORY_GB,
+                       "Refuse to start when the estimated memory of the envs and the episode list exceeds this (GB).")
+#: Image sides the tabletop renderer accepts (``t3vf_rl.envs.tabletop.MAX_IMAGE_SIZE``).
+IMAGE_SIZES: tuple[int, int] = (8, 1024)
+#: Measured: one tabletop env ~20 MB; one planned episode (spec, env list, noise flag) well under 1 KB.
+ENV_MB, EPISODE_KB = 20.0, 1.0
+
+
+def check(values: dict[str, Any]) -> None:
+    """Every option of ``t3vf-rl collect`` (no torch needed); raises :class:`ConfigError`."""
+    check_int("--episodes-per-task", values["episodes_per_task"], min=1)
+    check_choice("--pool", values["pool"], ("none", "train"))
+    check_float("--clean-fraction", values["clean_fraction"], min=0.0, max=1.0)
+    check_int("--seed", values["seed"], min=0)
+    check_int("--num-envs", values["num_envs"], min=1)
+    check_int("--image-size", values["image_size"], min=IMAGE_SIZES[0], max=IMAGE_SIZES[1])
+    check_float("--noise-std", values["noise_std"], min=0.0, what=" (action units)")
+    check_float("--noise-fraction", values["noise_fraction"], min=0.0, max=1.0)
+    check_float("--max-memory-gb", values["max_memory_gb"], min=0.0, min_open=True)
+    if not values["tasks"]:
+        raise ConfigError("--tasks: needs at least one task name, or 'all'")
+    check_output_dir("--output", values["output"], must_not_exist=not values["overwrite"],
+                     hint=" (pass --overwrite true to replace it)")
+
+
+def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
+    """Known task names, memory within ``--max-memory-gb`` and the dataset within the free disk space."""
+    names = list(tasks) if values["tasks"] in (["all"], "all") else values["tasks"]
+    for t in names:
+        if t not in tasks:
+            raise ConfigError(f"--tasks: invalid value {t!r}{did_you_mean(t, list(tasks))} "
+                              f"(expected 'all' or some of {list(tasks)})")
+    episodes = len(names) * values["episodes_per_task"]
+    envs = min(values["num_envs"], episodes)
+    check_memory("--max-memory-gb", {f"{envs} envs x {ENV_MB:g} MB": envs * ENV_MB / 1024,
+                                     f"{episodes} planned episodes x {EPISODE_KB:g} KB": episodes * EPISODE_KB / 1024**2},
+                 values["max_memory_gb"])
+    side = values["image_size"]
+    rows = sum(tasks[t].horizon + 1 for t in names) * values["episodes_per_task"]
+    need = rows * (3 * side * side + 256) / 1024**3  # image + state/action/tokens/indices per row
+    out = Path(values["output"]).expanduser()
+    root = out if out.exists() else out.parent
+    while not root.exists():
+        root = root.parent
+    free = shutil.disk_usage(root).free / 1024**3
+    if need > free:
+        raise ConfigError(f"--episodes-per-task: the dataset can take up to {need:.1f} GB ({rows} frames of "
+                          f"{side}x{side}), but {root} has {free:.1f} GB free")
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_config(
-        CollectConfig,
-        list(sys.argv[1:] if argv is None else argv),
-        prog="t3vf-rl collect",
-        description="Run the scripted experts in batched tabletop envs and write a demonstration dataset "
-        "(only successful episodes are kept; the dataset appears atomically when complete).",
-    )
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return run_command(PROG, lambda: _main(argv))
+
+
+def _main(argv: list[str]) -> int:
+    values = parse_values("t3vf_rl.train.collect", "CollectConfig", argv, PROG, DESCRIPTION,
+                          extra=[MAX_MEMORY, VERBOSE])
+    check(values)
+    verbose = values.pop("verbose")
+    configure_logging(verbose)
+    from t3vf_rl.envs import TASKS
+    from t3vf_rl.train.collect import CollectConfig, collect
+
+    check_resources(values, TASKS)
+    values.pop("max_memory_gb")
+    cfg = CollectConfig(**values)
     cfg.progress = cfg.progress and sys.stderr.isatty()
     try:
         meta = collect(cfg)
     except FileExistsError as err:
-        print(f"t3vf-rl collect: {err}", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--output: {err}") from None
     print(json.dumps({k: meta[k] for k in ("num_episodes", "num_dropped", "num_transitions", "wall_time_s")}))
     print(f"dataset written to {cfg.output}")
     return 0

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 import shlex
 import sys
 import time
@@ -24,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from t3vf_rl.cli._args import configure_logging, run_command
 from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice, config_from_args
 
 PROG = "t3vf-rl reproduce"
@@ -72,8 +72,14 @@ class ReproduceConfig(EvalConfig):
 def _apply_hparams(config: ReproduceConfig) -> dict[str, Any]:
     if not config.hparams:
         return {}
-    data = json.loads(Path(config.hparams).read_text())
-    chosen = data.get("hparams", data)
+    try:
+        data = json.loads(Path(config.hparams).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"--hparams: {config.hparams} is not valid JSON ({err})") from None
+    chosen = data.get("hparams", data) if isinstance(data, dict) else data
+    if not isinstance(chosen, dict):
+        raise ConfigError(f"--hparams: {config.hparams} holds a JSON {type(chosen).__name__}; expected an object "
+                          f"of TTT fields such as {{\"lr\": 0.05}} (or {{\"hparams\": {{...}}}})")
     unknown = sorted(set(chosen) - set(HPARAM_FIELDS))
     if unknown:
         raise ConfigError(f"--hparams: {config.hparams} sets unknown fields {unknown}; expected {list(HPARAM_FIELDS)}")
@@ -129,16 +135,12 @@ def main(argv: list[str] | None = None) -> int:
                                   exclude=("methods", "checkpoint"))
         chosen = _apply_hparams(config)
     except ConfigError as err:
-        print(f"{PROG}: error: {err}\n(see '{PROG} --help')", file=sys.stderr)
+        print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
         return 2
     except SystemExit as exit_:
         return int(exit_.code or 0)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return _reproduce(config, argv, chosen)
-    except ConfigError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
+    configure_logging(config.verbose)
+    return run_command(PROG, lambda: _reproduce(config, argv, chosen))
 
 
 def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any]) -> int:

@@ -101,6 +101,10 @@ class _Structure:
         self.renderer.close()
 
 
+#: Largest image side: the offscreen GL buffer is allocated at this size (larger ones fail inside MuJoCo).
+MAX_IMAGE_SIZE = 1024
+
+
 class TabletopSim:
     """MuJoCo tabletop simulator: scene, tasks, perturbations, rendering.
 
@@ -119,8 +123,8 @@ class TabletopSim:
     renders: int = 0
 
     def __init__(self, image_size: int = 64, pool: str = "eval") -> None:
-        if not isinstance(image_size, (int, np.integer)) or image_size < 8:
-            raise ValueError(f"image_size must be an int >= 8, got {image_size!r}.")
+        if not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"image_size must be an int in 8..{MAX_IMAGE_SIZE}, got {image_size!r}.")
         if pool not in ("train", "eval"):
             raise ValueError(f"pool must be 'train' or 'eval', got {pool!r}.")
         ensure_gl_backend()

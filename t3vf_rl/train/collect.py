@@ -483,5 +483,6 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         )
     finally:
         bar.close()
-        env.close()
+        if not env.is_closed:  # a failed write may have closed it; closing twice would hide the real error
+            env.close()
     return meta

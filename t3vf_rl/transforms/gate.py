@@ -136,14 +136,24 @@ class RollingQuantileGate(Transform):
             out.set(self.accept_key, torch.zeros(batch, dtype=torch.bool, device=self.values.device))
             return out
         var = flat_per_env(variance, self.num_envs, "RollingQuantileGate", self.variance_key)
-        var = var.to(self.values)
+        var = var.to(self.values.device)  # the dtype is handled by update (it follows the input's precision)
         accept = self.update(var)
         out.set(self.accept_key, accept.reshape(batch))
         return out
 
     @torch.no_grad()
     def update(self, variance: torch.Tensor) -> torch.Tensor:
-        """Push one variance per env ``[N]`` and return the decision ``bool [N]`` (vectorised)."""
+        """Push one variance per env ``[N]`` and return the decision ``bool [N]`` (vectorised).
+
+        The window follows the input's precision: float64 variances promote the
+        (float32 by default) buffer to float64 once, so values that differ below
+        float32 precision are still ranked apart instead of becoming ties.
+        """
+        if variance.is_floating_point() and variance.dtype != self.values.dtype:
+            wider = torch.promote_types(self.values.dtype, variance.dtype)
+            if wider != self.values.dtype:
+                self.values = self.values.to(wider)  # registered buffer: stays in the state dict
+            variance = variance.to(wider)
         if self.mode == "off":
             return torch.ones_like(variance, dtype=torch.bool)
         if self.mode == "fixed":
