@@ -1,14 +1,18 @@
 """Episode videos: attained frames beside the model's foresight, before and after adaptation.
 
-Layout of every frame at step t (left to right):
+Layout of every frame at step t (left to right), each panel labelled above:
 
-1. the attained observation o_t;
-2. the foresight o_hat_t predicted n steps earlier by the *adapted* queries
-   (what the method actually used);
-3. for adapting methods, the foresight of the same inputs under the
-   checkpoint's unadapted queries (what the base model would have predicted).
+1. "observation o_t": the attained observation o_t;
+2. "foresight of o_t / adapted q (t-n)": the foresight o_hat_t predicted n steps
+   earlier by the *adapted* queries (what the method actually used); for the
+   base method, "foresight of o_t / checkpoint q (t-n)";
+3. for adapting methods, "foresight of o_t / checkpoint q (t-n)": the foresight
+   of the same inputs under the checkpoint's unadapted queries (what the base
+   model would have predicted).
 
-Low-resolution foresight is upsampled (nearest) to the frame size. Files are
+Low-resolution foresight is upsampled (nearest) to the frame size. Labels are
+drawn with Pillow (a dependency of imageio; without it the panels stay
+unlabelled, with a warning). Files are
 mp4 through imageio-ffmpeg, or GIF when no ffmpeg is available; imageio is
 imported only when a video is written (``pip install 't3vf-rl[video]'``).
 """
@@ -20,6 +24,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -27,7 +32,7 @@ from torch import nn
 
 from t3vf_rl import keys as K
 
-__all__ = ["FrameRecorder", "compose_frames", "write_video"]
+__all__ = ["FrameRecorder", "compose_frames", "panel_labels", "write_video"]
 
 logger = logging.getLogger(__name__)
 
@@ -128,17 +133,68 @@ def _resize(frames: torch.Tensor, size: int) -> torch.Tensor:
     return nn.functional.interpolate(frames.float(), size=(size, size), mode="nearest").to(torch.uint8)
 
 
-def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2, sep: int = 8) -> torch.Tensor:
+def panel_labels(frames: dict[str, torch.Tensor]) -> list[tuple[str, str]]:
+    """Two-line labels of the panels :func:`compose_frames` draws for ``frames`` (see the module docstring).
+
+    Examples:
+        >>> panel_labels({"attained": None, "foresight": None, "foresight_before": None})[1]
+        ('foresight of o_t', 'adapted q (t-n)')
+        >>> panel_labels({"attained": None, "foresight": None})[1]
+        ('foresight of o_t', 'checkpoint q (t-n)')
+    """
+    adapted = "foresight_before" in frames
+    labels = [("observation o_t", "(attained)")]
+    if "foresight" in frames:
+        labels.append(("foresight of o_t", "adapted q (t-n)" if adapted else "checkpoint q (t-n)"))
+    if adapted:
+        labels.append(("foresight of o_t", "checkpoint q (t-n)"))
+    return labels
+
+
+_warned_no_pil = False
+
+
+def _label_strip(lines: tuple[str, ...], width: int, height: int) -> torch.Tensor:
+    """A white-on-black ``[3, height, width]`` uint8 strip with ``lines`` centred (Pillow's default font)."""
+    global _warned_no_pil
+    strip = torch.zeros(3, height, width, dtype=torch.uint8)
+    try:
+        from PIL import Image, ImageDraw, ImageFont
+    except ImportError:
+        if not _warned_no_pil:
+            logger.warning("video labels need Pillow (pip install 't3vf-rl[video]'); panels left unlabelled")
+            _warned_no_pil = True
+        return strip
+    image = Image.new("RGB", (width, height))
+    draw = ImageDraw.Draw(image)
+    size = max(6, min(11, height // max(len(lines), 1) - 1))
+    font = ImageFont.load_default(size=size)
+    while size > 6 and max(draw.textlength(t, font=font) for t in lines) > width - 2:
+        size -= 1  # shrink until the longest line fits the panel
+        font = ImageFont.load_default(size=size)
+    line_h = height / max(len(lines), 1)
+    for i, text in enumerate(lines):
+        w = draw.textlength(text, font=font)
+        draw.text(((width - w) / 2, i * line_h + (line_h - size) / 2 - 1), text, fill=(255, 255, 255), font=font)
+    return torch.from_numpy(np.asarray(image).copy()).permute(2, 0, 1).contiguous()
+
+
+def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2, sep: int = 8,
+                   labels: bool = True, label_height: int = 26) -> torch.Tensor:
     """Side-by-side video frames ``[T, H, W, 3]`` uint8 (see the module docstring for the layout).
 
     The foresight made at step t predicts o_{t+gap}, so it is shown ``gap``
-    steps later, beside the frame it predicted (black before that).
+    steps later, beside the frame it predicted (black before that). With
+    ``labels`` a ``label_height`` strip above the panels names each of them
+    (:func:`panel_labels`).
 
     Examples:
         >>> f = {"attained": torch.zeros(6, 3, 8, 8, dtype=torch.uint8),
         ...      "foresight": torch.zeros(6, 3, 4, 4, dtype=torch.uint8)}
-        >>> compose_frames(f, gap=2, scale=1, sep=2).shape
+        >>> compose_frames(f, gap=2, scale=1, sep=2, labels=False).shape
         torch.Size([6, 8, 18, 3])
+        >>> compose_frames(f, gap=2, scale=4, sep=2).shape  # a 26-pixel label strip on top
+        torch.Size([6, 58, 66, 3])
     """
     attained = frames["attained"]
     t, _, h, _ = attained.shape
@@ -152,7 +208,11 @@ def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2,
         if t > gap:
             shifted[gap:] = pred[: t - gap]
         cols.append(shifted)
-    bar = torch.full((t, 3, size, sep), 255, dtype=torch.uint8)
+    if labels:
+        names = panel_labels(frames)
+        cols = [torch.cat([_label_strip(lines, size, label_height).expand(t, -1, -1, -1), c], dim=2)
+                for lines, c in zip(names, cols, strict=True)]
+    bar = torch.full((t, 3, cols[0].shape[2], sep), 255, dtype=torch.uint8)
     parts = []
     for i, c in enumerate(cols):
         if i:
