@@ -9,6 +9,8 @@ MODULES = [
     "t3vf_rl._fields",
     "t3vf_rl.keys",
     "t3vf_rl.modules.action_variance",
+    "t3vf_rl.modules.contract",
+    "t3vf_rl.eval.report",
     "t3vf_rl.modules.queries",
     "t3vf_rl.tokenizer",
     "t3vf_rl.transforms.gate",

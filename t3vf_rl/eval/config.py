@@ -151,7 +151,7 @@ class EvalConfig:
     progress: bool = True
     """Show a progress bar (only on a terminal)."""
     suite: str = "tabletop"
-    """Environment suite: tabletop, or ``module:object`` with episodes(split) and make_env(episodes, ...)."""
+    """Environment suite: tabletop, libero_spatial/_object/_goal/_10/_90 (``libero`` extra), or ``module:object`` with episodes(split) and make_env(episodes, ...)."""
     threads: int = 1
     """torch intra-op threads (1 avoids stalls on small shared CPU machines; 0: torch's default)."""
     max_memory_gb: float = DEFAULT_MAX_MEMORY_GB

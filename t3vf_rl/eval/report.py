@@ -7,8 +7,9 @@
   the cells are equally sized, as in the shipped eval set).
 * :func:`ablation_table` — Table 2's layout (TTT / Var. filter / Adap. buffer).
 * :func:`efficiency_table` — time per episode as a ratio to base.
-* :func:`eval_info` — LeRobot-style ``eval_info.json``: ``per_episode`` and
-  ``aggregated`` (per method: overall, per dimension, level, task).
+* :func:`eval_info` — ``eval_info.json``: LeRobot's own keys (``per_episode``,
+  ``aggregated``, ``per_task``, ``per_group``, ``overall``) beside ours
+  (per method: overall, per dimension, level, task; paired tests).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "efficiency",
     "efficiency_table",
     "eval_info",
+    "lerobot_view",
     "rows_to_csv",
 ]
 
@@ -166,7 +168,9 @@ def efficiency(records: Sequence[Mapping[str, Any]], *, methods: Sequence[str] =
         out[m] = {"episodes": n, "time_per_episode": wall / n if n else math.nan,
                   "time_per_step": wall / steps if steps else math.nan,
                   "update_share": upd / wall if wall else math.nan,
-                  "updates_per_episode": sum(r["updates"] for r in rs) / n if n else math.nan}
+                  "updates_per_episode": sum(r["updates"] for r in rs) / n if n else math.nan,
+                  # updates refused as non-finite (q kept as before; absent in runs older than the field)
+                  "skipped_per_episode": sum(r.get("skipped_updates") or 0 for r in rs) / n if n else math.nan}
     if baseline in out:
         for m in out:
             b = out[baseline]
@@ -179,14 +183,76 @@ def efficiency_table(eff: Mapping[str, Mapping[str, float]]) -> str:
     """Markdown of :func:`efficiency`."""
     rows = [[METHOD_LABELS.get(m, m), str(int(e["episodes"])), f"{e['time_per_episode']:.2f}",
              f"{1000 * e['time_per_step']:.1f}", f"{e.get('ratio', math.nan):.2f}×",
-             f"{e.get('ratio_per_step', math.nan):.2f}×", f"{e['updates_per_episode']:.1f}"]
+             f"{e.get('ratio_per_step', math.nan):.2f}×", f"{e['updates_per_episode']:.1f}",
+             f"{e.get('skipped_per_episode', 0.0):.1f}"]
             for m, e in eff.items()]
     return _markdown(["Method", "Episodes", "s / episode", "ms / step", "× base (episode)", "× base (step)",
-                      "Updates / episode"], rows)
+                      "Updates / episode", "Skipped / episode"], rows)
+
+
+def _lerobot_block(rs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    n = len(rs)
+    # our suites reward 1.0 on the success step only: sum and max reward both equal success
+    rewards = [float(bool(r["success"])) for r in rs]
+    eval_s = float(sum(r.get("wall_time") or 0.0 for r in rs))
+    mean = sum(rewards) / n if n else math.nan
+    return {"avg_sum_reward": mean, "avg_max_reward": mean, "pc_success": 100.0 * mean, "n_episodes": n,
+            "eval_s": eval_s, "eval_ep_s": eval_s / n if n else math.nan, "video_paths": []}
+
+
+def lerobot_view(records: Sequence[Mapping[str, Any]], method: str) -> dict[str, Any]:
+    """``lerobot-eval``'s own keys for ``method``'s episodes (LeRobot 0.6 ``eval_info.json`` layout).
+
+    ``per_episode`` entries ``{episode_ix, success, seed, sum_reward, max_reward}``,
+    ``aggregated`` ``{pc_success, avg_sum_reward, avg_max_reward, eval_s, eval_ep_s}``
+    (single-task layout) and the multi-task ``per_task`` (one entry per
+    (dimension, task), LeRobot's ``task_group``/``task_id``), ``per_group`` (per
+    dimension) and ``overall``. Rewards: our suites give 1.0 on the success step
+    only, so ``sum_reward == max_reward == success``. ``eval_s`` sums the
+    episodes' wall time (methods run interleaved in one process).
+
+    Examples:
+        >>> recs = [{"method": "t3vf", "key": str(i), "task": "t", "dimension": "light", "seed": i,
+        ...          "index": i, "success": i < 1, "wall_time": 2.0} for i in range(4)]
+        >>> v = lerobot_view(recs, "t3vf")
+        >>> v["aggregated"]["pc_success"], v["per_episode"][1]["episode_ix"], v["per_group"]["light"]["n_episodes"]
+        (25.0, 1, 4)
+    """
+    rs = sorted((r for r in records if r["method"] == method), key=lambda r: r.get("index", 0))
+    block = _lerobot_block(rs)
+    per_episode = [{"episode_ix": i, "success": bool(r["success"]), "seed": r.get("seed"),
+                    "sum_reward": float(bool(r["success"])), "max_reward": float(bool(r["success"]))}
+                   for i, r in enumerate(rs)]
+    tasks = list(dict.fromkeys(r["task"] for r in rs))
+    per_task = []
+    for (dim, task) in dict.fromkeys((r["dimension"], r["task"]) for r in rs):
+        sub = [r for r in rs if r["dimension"] == dim and r["task"] == task]
+        wins = [float(bool(r["success"])) for r in sub]
+        per_task.append({"task_group": dim, "task_id": tasks.index(task), "task": task,
+                         "metrics": {"sum_rewards": wins, "max_rewards": wins,
+                                     "successes": [bool(w) for w in wins], "video_paths": []}})
+    per_group = {}
+    for dim in dict.fromkeys(r["dimension"] for r in rs):
+        g = _lerobot_block([r for r in rs if r["dimension"] == dim])
+        per_group[dim] = {k: g[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes",
+                                             "video_paths")}
+    return {"per_episode": per_episode,
+            "aggregated": {k: block[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s",
+                                                  "eval_ep_s")},
+            "per_task": per_task, "per_group": per_group, "overall": block}
 
 
 def eval_info(records: Sequence[Mapping[str, Any]], *, config: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """LeRobot-style evaluation summary: ``per_episode`` records and ``aggregated`` groups per method."""
+    """LeRobot-readable evaluation summary: ``lerobot-eval``'s keys and ours side by side.
+
+    * ours: ``per_episode`` (every method's records, each with LeRobot's
+      ``episode_ix``/``sum_reward``/``max_reward`` added), ``aggregated[method]``
+      (overall, per dimension, level, task, dimension/level), ``summary``;
+    * LeRobot's, for one method (``lerobot_method``: the last of the run's methods,
+      the one under test): ``aggregated.{pc_success, avg_sum_reward, avg_max_reward,
+      eval_s, eval_ep_s}``, ``per_task``, ``per_group``, ``overall``; the same
+      views for every method under ``lerobot_per_method`` (see :func:`lerobot_view`).
+    """
     aggregated: dict[str, Any] = {}
     for m in _methods(records):
         rs = [r for r in records if r["method"] == m]
@@ -197,8 +263,21 @@ def eval_info(records: Sequence[Mapping[str, Any]], *, config: Mapping[str, Any]
             "per_task": {str(k): v for k, v in aggregate(rs, "task").items()},
             "per_dimension_level": {f"{k[0]}/{k[1]}": v for k, v in aggregate(rs, ("dimension", "level")).items()},
         }
-    return {"config": dict(config or {}), "per_episode": list(records), "aggregated": aggregated,
-            "summary": summarize(records)}
+    methods = _methods(records)
+    views = {m: lerobot_view(records, m) for m in methods}
+    main = methods[-1] if methods else None
+    ix = {(m, r["key"]): e["episode_ix"] for m in methods
+          for r, e in zip(sorted((r for r in records if r["method"] == m), key=lambda r: r.get("index", 0)),
+                          views[m]["per_episode"], strict=True)}
+    per_episode = [{**r, "episode_ix": ix[(r["method"], r["key"])], "sum_reward": float(bool(r["success"])),
+                    "max_reward": float(bool(r["success"]))} for r in records]
+    info: dict[str, Any] = {"config": dict(config or {}), "per_episode": per_episode,
+                            "aggregated": {**(views[main]["aggregated"] if main else {}), **aggregated},
+                            "summary": summarize(records), "lerobot_method": main,
+                            "lerobot_per_method": views}
+    if main:
+        info.update({k: views[main][k] for k in ("per_task", "per_group", "overall")})
+    return info
 
 
 def rows_to_csv(rows: Sequence[Mapping[str, Any]], fields: Sequence[str] | None = None) -> str:
