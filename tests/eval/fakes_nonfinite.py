@@ -35,3 +35,19 @@ class _InfStateEnv(_BadStateEnv):
 
 class InfStateSuite(NaNStateSuite):
     env_class = _InfStateEnv
+
+
+def nan_loss_backbone():
+    """The test checkpoint with a NaN image loss: every query update is skipped."""
+    import torch
+
+    from eval.fakes import tiny_backbone
+
+    model = tiny_backbone()
+    original = model.image_loss
+
+    def image_loss(inputs, target, group=None):
+        return original(inputs, target, group) * torch.nan
+
+    model.image_loss = image_loss
+    return model

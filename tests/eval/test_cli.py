@@ -41,6 +41,15 @@ def test_smoke_writes_the_run_directory(tmp_path, capsys):
     assert "p_value" in info["summary"]["deltas"]["t3vf"]["avg"]
     assert (out / "results.md").read_text().count("|") > 10
     assert (out / "results.csv").read_text().startswith("method,dimension,n,")
+
+
+def test_smoke_writes_plots_and_videos(tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="needs the plots extra")
+    pytest.importorskip("imageio", reason="needs the video extra")
+    out = tmp_path / "run"
+    rc = cli_eval.main([*FAKE, "--episodes", "1", "--dimensions", "robot", "--num-envs", "1",
+                        "--methods", "base", "t3vf", "--batch-size", "2", "--output-dir", str(out)])
+    assert rc == 0
     assert (out / "plots" / "success_by_dimension.png").stat().st_size > 0
     assert (out / "plots" / "adaptation.png").stat().st_size > 0
     videos = sorted(p.parent.name for p in (out / "videos").rglob("*.*"))
