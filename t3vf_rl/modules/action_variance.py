@@ -9,6 +9,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from t3vf_rl import keys as K
+from t3vf_rl._variance import check_options, executed_and_variance
 
 __all__ = ["ActionVariance"]
 
@@ -36,6 +37,8 @@ class ActionVariance(TensorDictModuleBase):
         execute_index: which chunk step is executed now (0: receding horizon).
         has_chunk: whether the samples carry a chunk dimension.
 
+    :class:`~t3vf_rl.transforms.ActionVarianceTransform` computes the same on the env side.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -59,12 +62,7 @@ class ActionVariance(TensorDictModuleBase):
         has_chunk: bool = True,
     ):
         super().__init__()
-        if select not in ("mean", "first"):
-            raise ValueError(f"select={select!r} is not supported; expected 'mean' or 'first'")
-        if reduction not in ("sum", "mean"):
-            raise ValueError(f"reduction={reduction!r} is not supported; expected 'sum' or 'mean'")
-        if execute_index < 0:
-            raise ValueError(f"execute_index={execute_index} must be >= 0")
+        check_options(select, reduction, execute_index)
         self.samples_key = samples_key
         self.action_key = action_key
         self.chunk_key = chunk_key if has_chunk else None
@@ -80,33 +78,11 @@ class ActionVariance(TensorDictModuleBase):
         samples = tensordict.get(self.samples_key, None)
         if samples is None:
             raise KeyError(f"ActionVariance: missing samples key {self.samples_key!r}")
-        event_dims = 3 if self.has_chunk else 2  # K, (chunk,) action_dim
-        if samples.dim() < event_dims:
-            raise ValueError(
-                f"ActionVariance: samples at {self.samples_key!r} have shape {tuple(samples.shape)}; "
-                f"expected [*B, K, {'chunk, ' if self.has_chunk else ''}action_dim]"
-            )
-        k_dim = samples.dim() - event_dims
-        num_k = samples.shape[k_dim]
-        if num_k < 2:
-            raise ValueError(
-                f"ActionVariance: K={num_k} samples at {self.samples_key!r}; the variance needs K >= 2"
-            )
-        mean = samples.mean(k_dim)
-        sq = (samples - mean.unsqueeze(k_dim)).pow(2).flatten(k_dim + 1)  # [*B, K, chunk*A]
-        per_sample = sq.sum(-1) if self.reduction == "sum" else sq.mean(-1)
-        variance = per_sample.mean(-1)
-        chunk = mean if self.select == "mean" else samples.select(k_dim, 0)
-        if self.has_chunk:
-            if self.execute_index >= chunk.shape[-2]:
-                raise ValueError(
-                    f"execute_index={self.execute_index} is outside the chunk of length {chunk.shape[-2]}"
-                )
-            action = chunk[..., self.execute_index, :]
-            if self.chunk_key is not None:
-                tensordict.set(self.chunk_key, chunk)
-        else:
-            action = chunk
+        action, chunk, variance = executed_and_variance(
+            samples, key=self.samples_key, who="ActionVariance", has_chunk=self.has_chunk, select=self.select,
+            reduction=self.reduction, execute_index=self.execute_index)
+        if self.chunk_key is not None:
+            tensordict.set(self.chunk_key, chunk)
         tensordict.set(self.action_key, action)
         tensordict.set(self.variance_key, variance)
         return tensordict

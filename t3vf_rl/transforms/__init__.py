@@ -1,8 +1,16 @@
-"""TorchRL transforms of T3VF: the gate, the delayed pairing, slots and instruction tokens."""
+"""TorchRL transforms of T3VF: the action variance, the gate, the delayed pairing, slots and instruction tokens."""
 
+from t3vf_rl.transforms.action_variance import ActionVarianceTransform
 from t3vf_rl.transforms.gate import GATE_MODES, RollingQuantileGate
 from t3vf_rl.transforms.pairing import DelayedPairing
 from t3vf_rl.transforms.slot import AdaptationSlot
 from t3vf_rl.transforms.tokenize import TokenizeInstruction
 
-__all__ = ["RollingQuantileGate", "GATE_MODES", "DelayedPairing", "AdaptationSlot", "TokenizeInstruction"]
+__all__ = [
+    "ActionVarianceTransform",
+    "RollingQuantileGate",
+    "GATE_MODES",
+    "DelayedPairing",
+    "AdaptationSlot",
+    "TokenizeInstruction",
+]
