@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from eval.fakes import IMG, FakeListEnv, FakeSuite
-
 from t3vf_rl import keys as K
 from t3vf_rl.eval.runner import EvalEpisode
 
