@@ -224,10 +224,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     from t3vf_rl.eval.config import ConfigError
 
+    threshold = args.threshold
     try:
         if args.from_diagnose:
             per_dim, overall, data = _from_diagnose(Path(args.from_diagnose))
             checkpoint, split = data["checkpoint"], data["split"]
+            threshold = data.get("config", {}).get("change_threshold", threshold)
             episodes = data["overall"]["episodes"]
         else:
             if args.episodes < 1 or args.num_envs < 1:
@@ -248,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.model_card:
         note = (f"Measured on `{split}` ({episodes} base-policy episodes of `{checkpoint}`): MSE per pixel and "
                 f"channel on the pixels that change between o_t and o_{{t+n}} (channel-mean change > "
-                f"{args.threshold}), for the foresight, copying o_t, and the blurred o_t the image head starts "
+                f"{threshold}), for the foresight, copying o_t, and the blurred o_t the image head starts "
                 "from; ratios > 1 mean the foresight is better. "
                 "`python -m t3vf_rl.eval.foresight_quality --checkpoint <name> --model-card <card>`.")
         path = write_model_card_section(args.model_card, table, title="Foresight quality on changing pixels",

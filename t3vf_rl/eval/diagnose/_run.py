@@ -27,6 +27,9 @@ __all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "base_foresigh
 
 logger = logging.getLogger(__name__)
 
+#: Steps per episode assumed by the memory estimate when the suite has no ``max_episode_steps``.
+MAX_STEPS_GUESS = 200
+
 
 @dataclass
 class DiagnoseResult:
@@ -62,7 +65,23 @@ def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
                                tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
         raise ConfigError(f"--split: no episode of {config.split!r} matches the selection")
+    _check_memory(config, suite, backbone, len(episodes))
     return suite, backbone, episodes
+
+
+def _check_memory(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: int) -> None:
+    """Refuse a selection whose recorded trajectories would exceed ``--max-memory-gb`` (estimated up front)."""
+    from t3vf_rl.cli._args import check_memory
+
+    size = int(getattr(backbone, "image_size", None) or 64)
+    tokens = int(getattr(getattr(backbone, "config", None), "max_instruction_length", 64))
+    steps = int(getattr(suite, "max_episode_steps", MAX_STEPS_GUESS))
+    per_step = 3 * size * size + 8 * tokens + 64  # uint8 image, int64 tokens, state/action/bookkeeping
+    runs = 3 if config.oracle else 2
+    # x2: the per-call records are stacked once at the end of each run
+    gb = 2 * episodes * runs * steps * per_step / 1e9
+    check_memory("--episodes", {f"{episodes} episodes x {runs} runs x <= {steps} steps of recorded inputs": gb},
+                 config.max_memory_gb)
 
 
 def base_foresight_quality(config: DiagnoseConfig) -> tuple[dict[str, Any], dict[str, Any], int]:
