@@ -310,3 +310,16 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert json.loads((tmp_path / "diagnose.json").read_text())["overall"]["episodes"] == 1
     assert cli_main(["diagnose", "--group", "nope", *[a for k, v in FAKE.items() for a in (f"--{k}", v)],
                      "--output-dir", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize("name", ["t3vf_rl.eval.foresight_quality", "t3vf_rl.eval.diagnose._replay",
+                                  "t3vf_rl.eval.diagnose._report", "t3vf_rl.eval.diagnose._run",
+                                  "t3vf_rl.eval.video"])
+def test_doctests(name, monkeypatch):
+    import doctest
+    import importlib
+    import pathlib
+
+    monkeypatch.chdir(pathlib.Path(__file__).resolve().parents[2])  # examples import tests/...
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
