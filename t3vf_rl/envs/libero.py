@@ -168,8 +168,8 @@ _NOUNS = (("bowl", "dish"), ("plate", "platter"), ("ramekin", "small ceramic cup
           ("drawer", "compartment"), ("stove", "cooktop"), ("basket", "bin"), ("mug", "cup"),
           ("book", "volume"), ("caddy", "organizer"), ("microwave", "microwave oven"), ("rack", "holder"))
 _POLITE = ("could you {}?", "please {}.", "i need you to {}.")
-_VERBOSE = ("without knocking anything else over, carefully {} and then stop", "your job right now is to {}, "
-            "moving slowly and deliberately", "take your time and {}, keeping the gripper steady")
+_VERBOSE = ("{}, moving slowly and without knocking anything over", "carefully {} and then stop",
+            "{}, taking your time and keeping the gripper steady")
 _DISTRACT = ("; ignore the other objects on the table", "; the rest of the scene does not matter",
              "; do not touch anything else")
 
@@ -187,7 +187,7 @@ def rewrite_instruction(text: str, level: int, rng: np.random.Generator) -> str:
 
     Examples:
         >>> rewrite_instruction("put the bowl on the plate", 3, np.random.default_rng(0))
-        'please set the dish on the platter.'
+        'could you place the dish on the platter?'
     """
     if not 1 <= level <= 5:
         raise ValueError(f"level={level} must lie in [1, 5]")
@@ -460,6 +460,8 @@ class LiberoEnv(EnvBase):
         # MjData holds more than the flattened state (solver warm start, actuator activations): clear it,
         # so the same initial state gives the same episode whatever ran before.
         self._sim.sim.reset()
+        for robot in self._sim.robots:  # robosuite's gripper keeps its last command (only a hard reset clears it)
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         obs = self._sim.set_init_state(self._init_states[ep.init_state])
         self._perturb_robot(ep)
         for _ in range(self.settle_steps):
