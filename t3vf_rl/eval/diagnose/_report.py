@@ -224,6 +224,11 @@ def write_plots(result: Mapping[str, Any], directory: str | Path) -> list[Path]:
             xs = [int(k) for k, y in zip(ks, ys, strict=True) if y is not None]
             ys = [100 * y for y in ys if y is not None]
             ax.plot(xs, ys, marker="o", label=name, linewidth=2.5 if name == "overall" else 1.2)
+            if name == "overall":  # later k: fewer (longer) episodes reach it
+                counts = c[field + "_n"]
+                for x, y in zip(xs, ys, strict=True):
+                    ax.annotate(f"n={counts[str(x)]}", (x, y), textcoords="offset points", xytext=(4, -10),
+                                fontsize=7)
         ax.axhline(0, color="black", linewidth=0.8)
         ax.set_xticks([int(k) for k in ks], [str(k) for k in ks])
         ax.set_xlabel("update k")
