@@ -51,7 +51,7 @@ logger = logging.getLogger(__name__)
 
 #: A pixel changes when its channel-mean absolute change exceeds this (images in [0, 1]; ~13/255).
 DEFAULT_THRESHOLD = 0.05
-#: Context resolution assumed for backbones without ``config.context_size``.
+#: Context resolution assumed for backbones without ``foresight_context_size``.
 DEFAULT_CONTEXT = 8
 BASELINES = ("foresight", "copy", "blur")
 MARK_BEGIN = "<!-- foresight-quality:begin -->"
@@ -124,8 +124,13 @@ def summarize_quality(sums: Mapping[str, float]) -> dict[str, Any]:
 
 
 def context_size_of(backbone: nn.Module) -> int:
-    config = getattr(backbone, "config", None)
-    return int(getattr(config, "context_size", DEFAULT_CONTEXT))
+    """The blur baseline's resolution: the backbone's optional ``foresight_context_size`` (else 8, the reference's)."""
+    size = getattr(backbone, "foresight_context_size", None)
+    if size is None:
+        logger.info("%s has no foresight_context_size; the blurred-o_t baseline uses %d x %d",
+                    type(backbone).__name__, DEFAULT_CONTEXT, DEFAULT_CONTEXT)
+        return DEFAULT_CONTEXT
+    return int(size)
 
 
 @torch.no_grad()

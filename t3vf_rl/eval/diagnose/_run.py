@@ -73,10 +73,9 @@ def _check_memory(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episo
     """Refuse a selection whose recorded trajectories would exceed ``--max-memory-gb`` (estimated up front)."""
     from t3vf_rl.cli._args import check_memory
 
-    size = int(getattr(backbone, "image_size", None) or 64)
-    tokens = int(getattr(getattr(backbone, "config", None), "max_instruction_length", 64))
+    size = int(backbone.image_size or 64)
     steps = int(getattr(suite, "max_episode_steps", MAX_STEPS_GUESS))
-    per_step = 3 * size * size + 8 * tokens + 64  # uint8 image, int64 tokens, state/action/bookkeeping
+    per_step = 3 * size * size + 1024  # uint8 image; tokens, state, action, bookkeeping
     runs = 3 if config.oracle else 2
     # x2: the per-call records are stacked once at the end of each run
     gb = 2 * episodes * runs * steps * per_step / 1e9

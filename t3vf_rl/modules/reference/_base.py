@@ -766,6 +766,11 @@ class ForesightVLABase(VFBackbone):
                 loss = loss + sum(p.sum() for p in self._group_params(group).values()) * 0.0
             return loss.reshape(lead)
 
+    @property
+    def foresight_context_size(self) -> int:
+        """Resolution of the low-res o_t the image head starts from (the blurred-o_t baseline of the diagnostics)."""
+        return int(self.config.context_size)
+
     def action_loss(
         self,
         inputs: TensorDictBase,
