@@ -58,7 +58,7 @@ _TTT_DEFAULTS: dict[str, Any] = {"batch_size": 4, "lr": 5e-2, "optimizer": "adam
                                  "grad_steps": 1, "group": "image_queries", "reset_policy": "episode"}
 _GATE_DEFAULTS: dict[str, Any] = {"window": 10, "warmup": 10}
 #: Choices of ``--optimizer`` / ``--reset-policy`` (``ttt.query_optimizer.OPTIMIZERS``, ``ttt.trainer.RESET_POLICIES``).
-OPTIMIZER_CHOICES: tuple[str, ...] = ("adam", "adamw", "sgd")
+OPTIMIZER_CHOICES: tuple[str, ...] = ("adam", "adamw", "sgd", "nsgd")
 RESET_CHOICES: tuple[str, ...] = ("episode", "never")
 #: Largest accepted learning rate / weight decay: beyond, one Adam step moves q by more than any
 #: activation scale of the backbones and the next forward overflows.

@@ -448,6 +448,8 @@ class MethodRun:
         # instead of one per worker (each tabletop env costs ~0.2 s to build).
         base_env = SerialEnv(n, functools.partial(_make_env, suite, image_size),
                              create_env_kwargs=[{"episodes": lst} for lst in self.lists])
+        if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
+            self.backbone.prepare_group(config.group)
         self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)
         self.env.append_transform(StepCounter())  # the per-episode step t of the noise key
         longest = max(len(lst) for lst in self.lists)

@@ -157,6 +157,12 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
         ``None`` lets gradient reach everything.
         """
 
+    def prepare_group(self, group: str) -> None:
+        """Called before the env is built to adapt ``group``: a backbone may change
+        :attr:`pair_input_keys` (e.g. store raw inputs for a group inside a cached prefix).
+        The default only checks the name."""
+        self.check_group(group)
+
     def check_group(self, group: str) -> None:
         """Raise a clear error for an unknown parameter group."""
         if group not in self.adaptable_groups:

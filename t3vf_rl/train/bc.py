@@ -119,6 +119,33 @@ class TrainConfig:
     """Also write TensorBoard logs (if tensorboard is installed)."""
     progress: bool = True
     """Show a progress bar."""
+    objective: str = "bc"
+    """``bc`` (paper Eq. 3, the default) or ``ttt-meta`` (train for test-time training: an inner
+    image-loss step on q from early pairs, then BC + L_img on later steps; ``t3vf_rl.train.meta``)."""
+    init_checkpoint: str = ""
+    """Start from this checkpoint (name or directory) instead of a fresh model (preset is then
+    ignored; model_overrides may change loss fields such as change_weight, not shapes)."""
+    meta_group: str = "image_queries"
+    """ttt-meta: adapted group of the inner step."""
+    meta_inner_rule: str = "nsgd"
+    """ttt-meta: inner step, ``nsgd`` (normalised SGD: alpha per coordinate, like Adam's first
+    step) or ``sgd``; evaluate with ``--optimizer`` set to the same rule."""
+    meta_inner_lr: float = 0.05
+    """ttt-meta: initial step size alpha of the inner step (learned when meta_learn_lr)."""
+    meta_learn_lr: bool = True
+    """ttt-meta: learn alpha with the other parameters."""
+    meta_inner_steps: int = 1
+    """ttt-meta: inner SGD steps."""
+    meta_first_order: bool = False
+    """ttt-meta: first-order (no back-propagation through the inner gradient)."""
+    meta_episodes: int = 8
+    """ttt-meta: episodes (slots) per meta-batch; batch_size is then the plain-loss batch."""
+    meta_inner_pairs: int = 4
+    """ttt-meta: early pairs per episode for the inner step (B at test time)."""
+    meta_outer_steps: int = 4
+    """ttt-meta: later steps per episode in the outer loss."""
+    meta_base_weight: float = 1.0
+    """ttt-meta: weight of the plain Eq.-3 loss at the unadapted q."""
 
 
 def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) -> float:
@@ -135,7 +162,14 @@ def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) 
 
 
 def build_model(cfg: TrainConfig) -> ReferenceVF:
-    """The model the run trains (seeded by ``cfg.seed``)."""
+    """The model the run trains (seeded by ``cfg.seed``; or ``cfg.init_checkpoint``'s weights)."""
+    if cfg.init_checkpoint:
+        init = load_checkpoint(cfg.init_checkpoint)
+        overrides = json.loads(cfg.model_overrides) if cfg.model_overrides else {}
+        overrides.update(action_loss_weight=cfg.action_weight, image_loss_weight=cfg.image_weight)
+        model = type(init)(type(init.config)(**{**init.config.to_dict(), **overrides}))
+        model.load_state_dict(init.state_dict())  # an override that changes a shape fails here
+        return model.train()
     if cfg.preset == "default":
         mcfg = ReferenceVFConfig()
     elif cfg.preset == "tiny":
@@ -285,9 +319,14 @@ def foresight_loss_report(
 class _Logger:
     """CSV (always) + TensorBoard (optional) scalar logger; resuming truncates rows past the resumed step."""
 
-    def __init__(self, run_dir: Path, start_step: int, tensorboard: bool):
+    META_FIELDS = ["loss_inner_image", "loss_outer_image", "loss_outer_image_base", "loss_outer_action",
+                   "loss_outer_action_base", "inner_lr"]
+
+    def __init__(self, run_dir: Path, start_step: int, tensorboard: bool, meta: bool = False):
         self.path = run_dir / "metrics.csv"
         self.fields = ["step", "loss", "loss_image", "loss_action", "lr", "grad_norm", "elapsed_s"]
+        if meta:
+            self.fields[-1:-1] = self.META_FIELDS
         rows = []
         if self.path.exists() and start_step > 0:
             with open(self.path) as f:
@@ -340,7 +379,25 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     model = build_model(cfg)
     gap = model.config.foresight_gap if cfg.gap < 0 else cfg.gap
     chunk = model.config.chunk_size
-    optimizer = torch.optim.AdamW(model.parameter_groups(cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    groups = model.parameter_groups(cfg.weight_decay)
+    meta = None
+    if cfg.objective == "ttt-meta":
+        from t3vf_rl.train.meta import MetaConfig, MetaObjective, MetaSampler, meta_batch
+
+        meta_cfg = MetaConfig(
+            group=cfg.meta_group, inner_rule=cfg.meta_inner_rule, inner_steps=cfg.meta_inner_steps,
+            inner_lr=cfg.meta_inner_lr,
+            learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
+            episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
+            outer_steps=cfg.meta_outer_steps, base_batch=cfg.batch_size, base_weight=cfg.meta_base_weight,
+        )
+        meta = MetaObjective(model, meta_cfg)
+        meta_sampler = MetaSampler(data, meta_cfg, gap=gap, seed=cfg.seed)
+        if cfg.meta_learn_lr:
+            groups.append({"params": [meta.log_inner_lr], "weight_decay": 0.0})
+    elif cfg.objective != "bc":
+        raise ValueError(f"objective={cfg.objective!r} is unknown; expected 'bc' or 'ttt-meta'")
+    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer,
         lambda s: cosine_with_warmup(s, total=cfg.steps, warmup=cfg.warmup_steps, min_ratio=cfg.min_lr_ratio),
@@ -353,10 +410,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     ckpt = latest_checkpoint(run_dir) if cfg.resume else None
     if ckpt is not None:
         start = load_train_state(ckpt, model, optimizer, scheduler)
-        prior_elapsed = float(json.loads((ckpt / "trainer_state.json").read_text())["extra"].get("elapsed_s", 0))
+        extra = json.loads((ckpt / "trainer_state.json").read_text())["extra"]
+        prior_elapsed = float(extra.get("elapsed_s", 0))
+        if meta is not None and "log_inner_lr" in extra:
+            with torch.no_grad():
+                meta.log_inner_lr.fill_(float(extra["log_inner_lr"]))
         logger.info("resumed from %s (step %d)", ckpt, start)
     sampler = EpisodeSampler(data, cfg.batch_size, seed=cfg.seed)
-    log = _Logger(run_dir, start, cfg.tensorboard)
+    log = _Logger(run_dir, start, cfg.tensorboard, meta=meta is not None)
 
     from tqdm.auto import tqdm
 
@@ -373,7 +434,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     def checkpoint(at: int) -> None:
         save_train_state(
             run_dir / "checkpoints" / f"step_{at:07d}", model, optimizer, scheduler, at,
-            extra={"elapsed_s": elapsed()},
+            extra={"elapsed_s": elapsed(), **({} if meta is None else {"log_inner_lr": float(meta.log_inner_lr)})},
         )
         done = sorted((run_dir / "checkpoints").glob("step_*"), key=lambda p: int(p.name.split("_")[1]))
         for old in done[: -cfg.keep_checkpoints]:
@@ -381,10 +442,15 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     while step < cfg.steps:
         batch = data.batch(sampler.rows(step), gap=gap, chunk=chunk)
-        loss, info = model.training_loss(batch)
+        if meta is None:
+            loss, info = model.training_loss(batch)
+        else:
+            inner, outer = meta_batch(data, meta_sampler, step, gap=gap, chunk=chunk)
+            loss, info = meta(inner, outer, batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+        clipped = list(model.parameters()) + ([] if meta is None else [meta.log_inner_lr])
+        gnorm = nn.utils.clip_grad_norm_(clipped, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
         optimizer.step()
         scheduler.step()
         step += 1
@@ -427,7 +493,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if stopped_early and cfg.stop_after:
         return summary
     model.eval()
-    final_dir = save_checkpoint(model, run_dir / "model", metadata={"steps": step, "train_config": dataclasses.asdict(cfg)})
+    metadata: dict[str, Any] = {"steps": step, "train_config": dataclasses.asdict(cfg)}
+    if meta is not None:
+        # the test-time rule the objective trained for (choose on validation around it)
+        metadata["ttt"] = summary["ttt"] = {
+            "optimizer": cfg.meta_inner_rule, "lr": meta.inner_lr, "batch_size": cfg.meta_inner_pairs,
+            "grad_steps": cfg.meta_inner_steps, "group": cfg.meta_group,
+        }
+    final_dir = save_checkpoint(model, run_dir / "model", metadata=metadata)
     if held is not None and len(held):
         summary["held_out_foresight"] = foresight_loss_report(model, held, gap=gap)
         logger.info("held-out foresight: %s", summary["held_out_foresight"])

@@ -12,7 +12,7 @@ from t3vf_rl.transforms._utils import check_positive_int
 
 __all__ = ["SlotQueryOptimizer", "OPTIMIZERS"]
 
-OPTIMIZERS: tuple[str, ...] = ("adam", "adamw", "sgd")
+OPTIMIZERS: tuple[str, ...] = ("adam", "adamw", "sgd", "nsgd")
 
 
 class SlotQueryOptimizer:
@@ -33,7 +33,10 @@ class SlotQueryOptimizer:
 
     Args:
         params: name -> parameter, each with leading slot dim S (``backbone.adapted_parameters()``).
-        optimizer: ``"adam"`` (default), ``"adamw"`` or ``"sgd"``.
+        optimizer: ``"adam"`` (default), ``"adamw"``, ``"sgd"`` or ``"nsgd"`` (normalised SGD:
+            ``q - lr * g / rms(g)``, one RMS per slot over all of the group's tensors, so every step
+            moves the slot by ``lr`` per coordinate on average, as Adam's first step does; the inner
+            step of ``t3vf-rl train --objective ttt-meta``).
         lr: learning rate alpha.
         betas: Adam(W) moment decays.
         eps: Adam(W) epsilon.
@@ -55,7 +58,7 @@ class SlotQueryOptimizer:
         self,
         params: Mapping[str, nn.Parameter],
         *,
-        optimizer: Literal["adam", "adamw", "sgd"] = "adam",
+        optimizer: Literal["adam", "adamw", "sgd", "nsgd"] = "adam",
         lr: float = 1e-2,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
@@ -85,7 +88,8 @@ class SlotQueryOptimizer:
         self.momentum = momentum
         self.initial = {k: p.detach().clone() for k, p in self.params.items()}
         self.exp_avg = {k: torch.zeros_like(p) for k, p in self.params.items()}
-        self.exp_avg_sq = {k: torch.zeros_like(p) for k, p in self.params.items()} if optimizer != "sgd" else {}
+        adam = optimizer in ("adam", "adamw")
+        self.exp_avg_sq = {k: torch.zeros_like(p) for k, p in self.params.items()} if adam else {}
         self.steps = torch.zeros(self.num_slots, dtype=torch.long)
 
     def zero_grad(self) -> None:
@@ -113,6 +117,14 @@ class SlotQueryOptimizer:
             return
         self.steps[slots] += 1
         step = self.steps[slots].to(torch.float64)
+        rms = None
+        if self.kind == "nsgd":
+            sq = sum(
+                p.grad[slots.to(p.device)].pow(2).flatten(1).sum(1).cpu()
+                for p in self.params.values() if p.grad is not None
+            )
+            count = sum(p[0].numel() for p in self.params.values() if p.grad is not None)
+            rms = (torch.as_tensor(sq) / max(count, 1) + 1e-12).sqrt()
         for name, p in self.params.items():
             if p.grad is None:
                 continue
@@ -120,6 +132,11 @@ class SlotQueryOptimizer:
             grad = p.grad[idx]
             value = p.data[idx]
             shape = (-1,) + (1,) * (p.dim() - 1)
+            if self.kind == "nsgd":
+                if self.weight_decay:
+                    grad = grad + self.weight_decay * value
+                p.data[idx] = value - self.lr * grad / rms.to(p.device, p.dtype).reshape(shape)
+                continue
             if self.kind == "sgd":
                 if self.weight_decay:
                     grad = grad + self.weight_decay * value

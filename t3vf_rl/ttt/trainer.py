@@ -33,7 +33,7 @@ class TTTConfig:
     """B: accepted pairs per update (per slot)."""
     lr: float = 5e-2
     """Learning rate of the query optimizer."""
-    optimizer: Literal["adam", "adamw", "sgd"] = "adam"
+    optimizer: Literal["adam", "adamw", "sgd", "nsgd"] = "adam"
     """Query optimizer."""
     weight_decay: float = 0.0
     """Weight decay (AdamW: decoupled). The official code uses AdamW's default 1e-2 on all embeddings."""

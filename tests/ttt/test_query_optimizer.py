@@ -78,3 +78,21 @@ def test_bad_slots_and_empty():
         opt.step(torch.tensor([2]))
     with pytest.raises(ValueError, match="duplicates"):
         opt.step(torch.tensor([1, 1]))
+
+
+def test_nsgd_moves_each_slot_by_lr_per_coordinate_along_the_gradient():
+    q = torch.nn.Parameter(torch.zeros(3, 4))
+    b = torch.nn.Parameter(torch.zeros(3, 2))
+    opt = SlotQueryOptimizer({"q": q, "b": b}, optimizer="nsgd", lr=0.1)
+    q.grad = torch.arange(12.0).reshape(3, 4)
+    b.grad = torch.ones(3, 2) * 5
+    opt.step(torch.tensor([0, 2]))
+    for s in (0, 2):
+        g = torch.cat([q.grad[s], b.grad[s]])
+        step = -torch.cat([q.data[s], b.data[s]])
+        # one RMS over the slot's whole group: the step's RMS is lr, its direction the gradient's
+        torch.testing.assert_close(step.pow(2).mean().sqrt(), torch.tensor(0.1))
+        torch.testing.assert_close(step / step.norm(), g / g.norm())
+    assert q.data[1].abs().sum() == 0 and b.data[1].abs().sum() == 0
+    opt.reset()
+    assert q.data.abs().sum() == 0

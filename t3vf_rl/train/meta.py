@@ -1,0 +1,289 @@
+"""Training *for* test-time training: the inner image-loss step is part of the training objective.
+
+Plain behaviour cloning (paper Eq. 3) never asks what one test-time step on q
+does to the actions, and on the tabletop suite it does nothing useful
+(``docs/diagnose.md``). This objective, in the spirit of CAVIA (Zintgraf et al.
+2019: adapt only a small context vector, meta-train the rest so that the
+adaptation works) and MT3 / meta test-time training, trains the backbone so that
+the T3VF update is a lever:
+
+1. sample E demonstration episodes and, in each, an adaptation time ``tau``;
+2. **inner loop** (per episode, batched over episodes as adaptation slots):
+   ``q'_e = q - alpha * grad_q (1/B) sum_i L_img(o_{t_i} -> o_{t_i + n})`` on B pairs
+   of the *early* segment ``t_i + n <= tau`` — exactly the update T3VF makes at
+   test time with SGD (``--optimizer sgd --lr alpha``), ``inner_steps`` times;
+3. **outer loss** on C *later* steps ``t >= tau`` of the same episode, with the
+   adapted ``q'_e``: behaviour cloning ``L_act`` plus the foresight ``L_img``
+   (so a step on the early pairs must also lower the later foresight error:
+   the diagnostics' held-out gain), plus the plain Eq.-3 loss on a random batch
+   at the unadapted q (so the base policy stays as good as plain training);
+4. back-propagate through the inner step (second order, the default: q is
+   small, so the Hessian-vector products are cheap) or treat the inner
+   gradient as a constant (``first_order``); the step size ``alpha`` is learned
+   with everything else (``learn_inner_lr``, Meta-SGD with one scalar).
+
+Every episode's perturbation is drawn from the train pools, so the inner step
+has something to infer; the prefix (encoder, instruction, state) is shared by
+the inner and outer rows of a step and computed once per row.
+
+Departures: the paper trains with Eq. 3 only and adapts q with Adam at test
+time; here the inner rule is SGD with a learned step, and the test-time rule
+that matches training is ``--optimizer sgd --lr <alpha>`` (written to the run's
+``summary.json`` and the checkpoint metadata as ``"ttt"``). The episodes of a
+meta-batch are expert demonstrations (with DART noise), not on-policy rollouts.
+
+Cost per step (default sizes, E=8, B=4, C=4, base batch 16): about 3x a
+plain-BC step of batch 32 (measured by ``benchmarks/bench_meta.py``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY
+from t3vf_rl.modules.reference._base import ForesightVLABase
+from t3vf_rl.train.dataset import DemoDataset
+
+__all__ = ["MetaConfig", "MetaSampler", "MetaObjective", "per_slot_parameters"]
+
+#: Per-slot parameter groups of the reference backbones (leading slot dim).
+_SLOT_MODULES = ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
+
+
+@dataclass
+class MetaConfig:
+    """Hyperparameters of the test-time-training-aware objective (``t3vf-rl train --objective ttt-meta``)."""
+
+    group: str = "image_queries"
+    """Adapted group of the inner step (what T3VF adapts at test time)."""
+    inner_rule: str = "nsgd"
+    """Inner step: ``nsgd`` (normalised SGD, ``q - alpha g / rms(g)`` per slot: the step's size is
+    alpha per coordinate, as Adam's first step, its direction the gradient's) or ``sgd``."""
+    inner_steps: int = 1
+    """Steps of the inner loop (test time: ``grad_steps``)."""
+    inner_lr: float = 0.05
+    """Initial inner step size alpha (test time: ``--optimizer <inner_rule> --lr alpha``)."""
+    learn_inner_lr: bool = True
+    """Learn alpha (one scalar, Meta-SGD style) with the other parameters."""
+    first_order: bool = False
+    """Treat the inner gradient as a constant (first-order MAML): cheaper, no Hessian terms."""
+    episodes: int = 8
+    """E, episodes (adaptation slots) per meta-batch."""
+    inner_pairs: int = 4
+    """B, early pairs per episode for the inner step (test time: ``batch_size``)."""
+    outer_steps: int = 4
+    """C, later steps per episode for the outer loss."""
+    base_batch: int = 16
+    """Rows of the plain Eq.-3 loss at the unadapted q (0 disables it)."""
+    base_weight: float = 1.0
+    """Weight of that plain loss."""
+    outer_image_weight: float = 1.0
+    """Weight of L_img on the later steps with the adapted q (the held-out foresight term)."""
+
+
+class MetaSampler:
+    """Meta-batches as a pure function of ``(seed, step)`` (so a resumed run sees the same data).
+
+    For each of E episodes (uniform over episodes long enough): an adaptation
+    time ``tau``, B early rows with ``t + n <= tau`` and C later rows ``t >= tau``.
+    """
+
+    def __init__(self, data: DemoDataset, config: MetaConfig, *, gap: int, seed: int = 0):
+        self.data, self.config, self.gap, self.seed = data, config, gap, int(seed)
+        lengths = {e: data.all_episodes[e]["length"] for e in data.episode_indices}
+        self.episodes = [e for e, t in lengths.items() if t >= gap + 2]
+        if not self.episodes:
+            raise ValueError(f"no episode of {data.path} is longer than gap + 1 = {gap + 1} steps")
+
+    def rows(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(inner rows ``[E, B]``, outer rows ``[E, C]``) as indices into the dataset's steps."""
+        c = self.config
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
+        pick = torch.randint(len(self.episodes), (c.episodes,), generator=g)
+        inner, outer = [], []
+        for i in pick.tolist():
+            meta = self.data.all_episodes[self.episodes[i]]
+            start, length = meta["start"], meta["length"]
+            # tau: first step that may use the adapted q; the inner pairs end at tau (t + n <= tau)
+            tau = int(torch.randint(self.gap, length, (1,), generator=g))
+            early = torch.randint(0, tau - self.gap + 1, (c.inner_pairs,), generator=g)
+            late = torch.randint(tau, length, (c.outer_steps,), generator=g)
+            inner.append(start + early)
+            outer.append(start + late)
+        return torch.stack(inner), torch.stack(outer)
+
+
+def per_slot_parameters(model: nn.Module) -> dict[str, nn.Parameter]:
+    """The model's per-slot parameters (leading slot dim), by full name."""
+    return {
+        n: p for n, p in model.named_parameters() if n.split(".")[0] in _SLOT_MODULES
+    }
+
+
+@contextlib.contextmanager
+def _swap(model: nn.Module, tensors: dict[str, torch.Tensor]) -> Iterator[None]:
+    """Use ``tensors`` in place of the named parameters (differentiable), restoring them on exit."""
+    saved = []
+    for name, t in tensors.items():
+        mod_name, _, attr = name.rpartition(".")
+        mod = model.get_submodule(mod_name)
+        saved.append((mod, attr, mod._parameters[attr]))
+        del mod._parameters[attr]
+        setattr(mod, attr, t)
+    try:
+        yield
+    finally:
+        for mod, attr, p in saved:
+            delattr(mod, attr)
+            mod._parameters[attr] = p
+
+
+class MetaObjective(nn.Module):
+    """The loss of one meta-batch (see the module docstring); holds the learned step size.
+
+    Args:
+        model: a reference backbone with one slot (training).
+        config: :class:`MetaConfig`.
+
+    Examples:
+        >>> from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
+        >>> obj = MetaObjective(ReferenceVF(ReferenceVFConfig.tiny()), MetaConfig(inner_lr=0.5))
+        >>> round(obj.inner_lr, 3)
+        0.5
+    """
+
+    def __init__(self, model: ForesightVLABase, config: MetaConfig):
+        super().__init__()
+        model.check_group(config.group)
+        if model.num_slots != 1:
+            raise ValueError(f"MetaObjective needs a single-slot model, got num_slots={model.num_slots}")
+        if config.inner_rule not in ("sgd", "nsgd"):
+            raise ValueError(f"inner_rule={config.inner_rule!r}; expected 'sgd' or 'nsgd'")
+        if config.inner_lr <= 0 or not math.isfinite(config.inner_lr):
+            raise ValueError(f"inner_lr={config.inner_lr} must be a finite number > 0")
+        for name in ("inner_steps", "episodes", "inner_pairs", "outer_steps"):
+            if getattr(config, name) < 1:
+                raise ValueError(f"{name}={getattr(config, name)} must be >= 1")
+        self.model = model
+        self.config = config
+        self.log_inner_lr = nn.Parameter(
+            torch.tensor(math.log(config.inner_lr)), requires_grad=config.learn_inner_lr
+        )
+
+    @property
+    def inner_lr(self) -> float:
+        return float(self.log_inner_lr.exp())
+
+    def adapted_names(self) -> list[str]:
+        return list(self.model.adapted_parameters(self.config.group))
+
+    def inner_update(
+        self, pairs: TensorDictBase, target: torch.Tensor, num_slots: int
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Per-slot adapted tensors after ``inner_steps`` SGD steps on ``pairs`` (slot = episode).
+
+        Returns ``(tensors, inner loss before the first step [num_slots])``; every
+        per-slot parameter is expanded to ``num_slots`` (differentiably), the
+        adapted group moved by the inner steps.
+        """
+        c = self.config
+        expanded = {
+            n: p.expand(num_slots, *p.shape[1:]) for n, p in per_slot_parameters(self.model).items()
+        }
+        names = self.adapted_names()
+        alpha = self.log_inner_lr.exp()
+        slot = pairs.get(K.SLOT_KEY)
+        first = None
+        for _ in range(c.inner_steps):
+            with _swap(self.model, expanded):
+                losses = self.model.image_loss(pairs, target, group=None, use_cache=False)
+            per_slot = torch.zeros(num_slots, dtype=losses.dtype).index_add(0, slot, losses)
+            per_slot = per_slot / torch.bincount(slot, minlength=num_slots).clamp_min(1)
+            if first is None:
+                first = per_slot.detach()
+            grads = torch.autograd.grad(
+                per_slot.sum(), [expanded[n] for n in names], create_graph=not c.first_order
+            )
+            if c.first_order:
+                grads = [g.detach() for g in grads]
+            if c.inner_rule == "nsgd":  # one RMS over the slot's whole group (all its tensors)
+                sq = sum(g.pow(2).flatten(1).sum(1) for g in grads)
+                count = sum(g[0].numel() for g in grads)
+                rms = (sq / count + 1e-12).sqrt()
+                grads = [g / rms.view(-1, *([1] * (g.ndim - 1))) for g in grads]
+            for n, g in zip(names, grads, strict=True):
+                expanded[n] = expanded[n] - alpha * g
+        assert first is not None
+        return expanded, first
+
+    def forward(
+        self, inner: TensorDictBase, outer: TensorDictBase, base: TensorDictBase | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``inner`` ``[E, B]`` / ``outer`` ``[E, C]`` demo batches (``DemoDataset.batch``), ``base`` ``[R]``."""
+        # The fused CPU attention kernels have no double backward; the math kernel does.
+        ctx = contextlib.nullcontext() if self.config.first_order else sdpa_kernel(SDPBackend.MATH)
+        with ctx:
+            return self._forward(inner, outer, base)
+
+    def _forward(
+        self, inner: TensorDictBase, outer: TensorDictBase, base: TensorDictBase | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        c = self.config
+        e = inner.shape[0]
+        slots = torch.arange(e)
+        inner = inner.reshape(-1)
+        inner.set(K.SLOT_KEY, slots.repeat_interleave(inner.shape[0] // e))
+        adapted, inner_before = self.inner_update(
+            inner.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY),
+            inner.get(FUTURE_IMAGE_KEY),
+            e,
+        )
+        outer = outer.reshape(-1)
+        outer.set(K.SLOT_KEY, slots.repeat_interleave(outer.shape[0] // e))
+        w_img = self.model.config.image_loss_weight
+        with _swap(self.model, adapted):
+            self.model.config.image_loss_weight = c.outer_image_weight
+            try:
+                outer_loss, outer_info = self.model.training_loss(outer)
+            finally:
+                self.model.config.image_loss_weight = w_img
+        with torch.no_grad():  # the same later steps at the unadapted q: what the step bought
+            _, unadapted = self.model.training_loss(outer.exclude(K.SLOT_KEY))
+        loss = outer_loss
+        info = {
+            "loss_outer_action_base": unadapted["loss_action"],
+            "loss_outer_image_base": unadapted["loss_image"],
+            "loss_inner_image": inner_before.mean(),
+            "loss_outer_action": outer_info["loss_action"],
+            "loss_outer_image": outer_info["loss_image"],
+            "inner_lr": self.log_inner_lr.detach().exp(),
+        }
+        if base is not None and c.base_weight > 0:
+            base_loss, base_info = self.model.training_loss(base)
+            loss = loss + c.base_weight * base_loss
+            info["loss_action"] = base_info["loss_action"]
+            info["loss_image"] = base_info["loss_image"]
+        else:
+            info["loss_action"] = outer_info["loss_action"]
+            info["loss_image"] = outer_info["loss_image"]
+        info["loss"] = loss.detach()
+        return loss, {k: v.detach() for k, v in info.items()}
+
+
+def meta_batch(
+    data: DemoDataset, sampler: MetaSampler, step: int, *, gap: int, chunk: int
+) -> tuple[TensorDict, TensorDict]:
+    """The ``[E, B]`` inner and ``[E, C]`` outer demo batches of meta-step ``step``."""
+    inner_rows, outer_rows = sampler.rows(step)
+    inner = data.batch(inner_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*inner_rows.shape)
+    outer = data.batch(outer_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*outer_rows.shape)
+    return inner, outer
