@@ -101,7 +101,7 @@ class EvalConfig:
     num_envs: int = 8
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
     overlap: int = 0
-    """Env groups per method stepped in worker processes (TorchRL ParallelEnv), one group's env step overlapping another group's forward (0: off; >= 2 splits --num-envs into that many groups)."""
+    """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
     backend: str = "local"
     """Where episodes run: local (this process) or ray (--workers Ray actors; pip install -e ".[ray]")."""
     workers: int = 0

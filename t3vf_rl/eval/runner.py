@@ -602,8 +602,11 @@ def iter_records(
             lists = [[e for e in lst if (name, e.key) not in done] for lst in assign_episodes(eps, num_envs)]
             if not any(lists):
                 continue
-            runs.append(MethodRun(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
-                                  config, video_targets=video_keys))
+            run_cls = MethodRun
+            if config.overlap:  # env groups stepped concurrently (env steps beside the forwards)
+                from t3vf_rl.eval.overlap import OverlappedRun as run_cls
+            runs.append(run_cls(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
+                                config, video_targets=video_keys))
         while runs:
             for run in list(runs):
                 for ep, stats, frames in run.take(chunk):
