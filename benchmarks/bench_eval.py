@@ -6,9 +6,13 @@ Two measurements, both through the real evaluation pipeline (``run_evaluation``)
    interleaved in one run (methods alternate every ``--num-envs`` episodes),
    time per episode as a ratio to base. Bars (issue 6): T3VF <= 1.20x,
    TTT <= 1.50x.
-2. **Batching**: the same episodes with ``--num-envs 1`` and ``--batch-envs``
-   (default 8): episodes/hour and whether every episode's result (success,
-   steps, updates) is identical. Bar: >= 3x episodes/hour.
+2. **Scaling**: the same episodes in-process with 1 env and ``--batch-envs``
+   (default 8) envs, overlapped (``--overlap`` groups of those envs stepped
+   concurrently), and on Ray with ``--ray-workers`` (default 1 and 2) workers
+   of ``--batch-envs`` envs each: episodes/hour, the ratio to 1 env, and
+   whether every episode's result (success, steps, updates, accept rate) is
+   identical to the 1-env run. Goals (issue 12): best configuration >= 3x one
+   env, Ray W=2 >= 1.7x Ray W=1. The Ray rows are skipped without the extra.
 
 Usage::
 
@@ -48,27 +52,50 @@ def overhead(args, backbone, work: Path) -> dict:
             "active_seconds": res.seconds}
 
 
+def _scale_configs(args) -> list[tuple[str, dict]]:
+    n = args.batch_envs
+    configs = [("in-process, 1 env", {"num_envs": 1}),
+               (f"in-process, {n} envs", {"num_envs": n}),
+               (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap})]
+    for w in args.ray_workers:
+        configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w}))
+    return configs
+
+
 def batching(args, backbone, work: Path) -> dict:
+    """Every configuration of :func:`_scale_configs` on the same episodes, one after the other in this run."""
     suite = load_suite(args.suite)
     eps = _episodes(suite, args.split, args.dimension, args.episodes)
-    out = {}
-    results = {}
-    for n in (1, args.batch_envs):
-        cfg = EvalConfig(checkpoint=args.checkpoint, suite=args.suite, methods=tuple(args.methods), num_envs=n,
-                         videos=0, plots=False, progress=False, output_dir=str(work / f"envs{n}")).validate()
+    configs = _scale_configs(args)
+    if any(kw.get("backend") == "ray" for _, kw in configs):
+        try:
+            import ray
+        except ImportError:
+            print('ray not installed (pip install -e ".[ray]"): the Ray rows are skipped', file=sys.stderr)
+            configs = [(name, kw) for name, kw in configs if kw.get("backend") != "ray"]
+        else:
+            # the cluster itself starts before the clock (a real run joins one with --address); the
+            # workers' start, imports and checkpoint loading are timed
+            ray.init(num_cpus=args.ray_cpus or None, include_dashboard=False, log_to_driver=False,
+                     logging_level="WARNING")
+    out, results = {}, {}
+    for i, (name, kw) in enumerate(configs):
+        cfg = EvalConfig(checkpoint=args.checkpoint, suite=args.suite, methods=tuple(args.methods), videos=0,
+                         plots=False, progress=False, output_dir=str(work / f"run{i}"), **kw).validate()
         start = time.perf_counter()
-        res = run_evaluation(cfg, episodes=eps, backbone=backbone)
+        res = run_evaluation(cfg, episodes=eps, backbone=None if kw.get("backend") == "ray" else backbone)
         wall = time.perf_counter() - start
         count = len(res.records)
-        out[n] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall,
-                  "active_seconds": sum(res.seconds.values()),
-                  "episodes_per_hour_active": 3600 * count / max(sum(res.seconds.values()), 1e-9)}
-        results[n] = {(r["method"], r["key"]): (r["success"], r["steps"], r["updates"]) for r in res.records}
-    same = sum(results[1][k] == results[args.batch_envs].get(k) for k in results[1])
-    return {"runs": out, "speedup": out[args.batch_envs]["episodes_per_hour"] / out[1]["episodes_per_hour"],
-            "identical_results": same, "compared": len(results[1]),
-            "success_1": sum(v[0] for v in results[1].values()),
-            "success_n": sum(v[0] for v in results[args.batch_envs].values())}
+        out[name] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall, **kw}
+        results[name] = {(r["method"], r["key"]): (r["success"], r["steps"], r["updates"], r["accept_rate"])
+                         for r in res.records}
+        print(f"  {name}: {count} episodes in {wall:.1f} s", file=sys.stderr)
+    first = configs[0][0]
+    for name in out:
+        out[name]["ratio"] = out[name]["episodes_per_hour"] / out[first]["episodes_per_hour"]
+        out[name]["identical"] = sum(results[first][k] == results[name].get(k) for k in results[first])
+        out[name]["successes"] = sum(v[0] for v in results[name].values())
+    return {"runs": out, "compared": len(results[first])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16, help="episodes of the batching comparison")
     p.add_argument("--methods", nargs="+", default=["base", "t3vf"], help="methods of the batching comparison")
     p.add_argument("--batch-envs", type=int, default=8)
+    p.add_argument("--overlap", type=int, default=2, help="env groups of the overlapped configuration")
+    p.add_argument("--ray-workers", type=int, nargs="*", default=[1, 2], help="Ray configurations (workers)")
+    p.add_argument("--ray-cpus", type=int, default=0, help="CPUs of the local Ray cluster (0: all)")
     p.add_argument("--overhead-episodes", type=int, default=16)
     p.add_argument("--overhead-envs", type=int, default=8)
     p.add_argument("--skip", nargs="*", default=[], choices=["overhead", "batching"])
@@ -105,14 +135,23 @@ def main(argv: list[str] | None = None) -> int:
         if "batching" not in args.skip:
             b = batching(args, backbone, work)
             report["batching"] = b
-            r1, rn = b["runs"][1], b["runs"][args.batch_envs]
-            lines += [f"## Batched envs ({', '.join(args.methods)}; {args.episodes} episodes)\n",
-                      "| envs | episodes | wall s | episodes / hour |", "|---|---|---|---|",
-                      f"| 1 | {r1['episodes']} | {r1['wall_seconds']:.1f} | {r1['episodes_per_hour']:.0f} |",
-                      f"| {args.batch_envs} | {rn['episodes']} | {rn['wall_seconds']:.1f} | "
-                      f"{rn['episodes_per_hour']:.0f} |", "",
-                      f"Speed-up {b['speedup']:.2f}x (bar >= 3x); identical per-episode results "
-                      f"{b['identical_results']}/{b['compared']} (successes {b['success_1']} vs {b['success_n']}).\n"]
+            lines += [f"## Scaling ({', '.join(args.methods)}; {b['compared']} episodes per configuration, "
+                      "same episodes, one run)\n",
+                      "| configuration | episodes | wall s | episodes / hour | vs 1 env | identical results |"
+                      " successes |", "|---|---|---|---|---|---|---|"]
+            for name, r in b["runs"].items():
+                lines.append(f"| {name} | {r['episodes']} | {r['wall_seconds']:.1f} | {r['episodes_per_hour']:.0f} | "
+                             f"{r['ratio']:.2f}x | {r['identical']}/{b['compared']} | {r['successes']} |")
+            runs = b["runs"]
+            ray_rows = [r for r in runs.values() if r.get("backend") == "ray"]
+            best = max(runs, key=lambda k: runs[k]["episodes_per_hour"])
+            lines += ["", f"Best configuration: {best}, {runs[best]['ratio']:.2f}x one env (goal >= 3x)."]
+            if len(ray_rows) >= 2:
+                lines.append(f"Ray W={ray_rows[1]['workers']} / W={ray_rows[0]['workers']}: "
+                             f"{ray_rows[1]['episodes_per_hour'] / ray_rows[0]['episodes_per_hour']:.2f}x "
+                             "(goal >= 1.7x). Ray rows time worker start-up and checkpoint loading; the "
+                             "local Ray cluster is started before the clock.")
+            lines.append("Identical = same (success, steps, updates, accept rate) as the 1-env run.\n")
     text = "\n".join(lines)
     print(text)
     if args.out:
