@@ -323,3 +323,22 @@ def test_doctests(name, monkeypatch):
     monkeypatch.chdir(pathlib.Path(__file__).resolve().parents[2])  # examples import tests/...
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_oracle_adapts_with_expert_labels_and_resets_every_episode():
+    cfg = _cfg(episodes=4, num_envs=2, lr=0.5, suite="eval.test_diagnose:ExpertFakeSuite",
+               checkpoint="eval.test_diagnose:action_loss_tiny")
+    suite, backbone = load_suite(cfg.suite), load_backbone(cfg.checkpoint)
+    episodes = select_episodes(suite.episodes("validation"), per_dimension=4)
+    base = {t.episode.key: t for t in run_method("base", method_for("base", cfg), episodes, backbone, suite, cfg)}
+    torch.manual_seed(0)
+    oracle = run_method("oracle", method_for("base", cfg), episodes, backbone, suite, cfg,
+                        oracle=TTTConfig(batch_size=2, lr=0.5))
+    changed = 0
+    for traj in oracle:
+        ref = base[traj.episode.key]
+        # every episode starts from the checkpoint q (reset), with the same observation and noise as base
+        torch.testing.assert_close(traj.action[0], ref.action[0], atol=1e-6, rtol=0)
+        n = min(traj.length, ref.length)
+        changed += int(not torch.allclose(traj.action[:n], ref.action[:n], atol=1e-6))
+    assert changed > 0  # the expert-label updates moved the actions
