@@ -198,6 +198,19 @@ def markdown_report(result: Mapping[str, Any], quality_table: str) -> str:
             f"| {_num(c['noise_shift'])} | +{c['gained']} / −{c['lost']}{_p(c['flips_p'])} | {og} | "
             f"{_num(c['limg_fraction_of_oracle'], '.2f')} | {auc_s} |"
         )
+    per_level = result.get("per_level") or {}
+    if per_level:
+        lines += ["", "## Per level", "",
+                  "| dimension | level | episodes | base success | " + " | ".join(f"gain k={k}" for k in ks)
+                  + " | gained / lost | oracle gained / lost |",
+                  "|" + "---|" * (6 + len(ks))]
+        for dim, levels in per_level.items():
+            for level, c in levels.items():
+                b = c["base_success"]
+                og = "n/a" if c["oracle_gained"] is None else f"+{c['oracle_gained']} / −{c['oracle_lost']}"
+                gains = [f"{_pct(c['heldout_gain'][k])} (n={c['heldout_gain_n'][k]})" for k in ks]
+                lines.append(f"| {dim} | {level} | {c['episodes']} | {b['successes']}/{b['n']} | "
+                             + " | ".join(gains) + f" | +{c['gained']} / −{c['lost']} | {og} |")
     lines += ["", "## Foresight quality on changing pixels (checkpoint, base trajectories)", "",
               "MSE per pixel and channel on the pixels that change between o_t and o_{t+n} "
               f"(channel-mean change > {cfg.get('change_threshold')}); ratios > 1: the foresight beats the baseline.",
