@@ -82,17 +82,23 @@ def batching(args, backbone, work: Path) -> dict:
     for i, (name, kw) in enumerate(configs):
         cfg = EvalConfig(checkpoint=args.checkpoint, suite=args.suite, methods=tuple(args.methods), videos=0,
                          plots=False, progress=False, output_dir=str(work / f"run{i}"), **kw).validate()
+        stamps: list[float] = []
         start = time.perf_counter()
-        res = run_evaluation(cfg, episodes=eps, backbone=None if kw.get("backend") == "ray" else backbone)
+        res = run_evaluation(cfg, episodes=eps, backbone=None if kw.get("backend") == "ray" else backbone,
+                             on_record=lambda r, stamps=stamps: stamps.append(time.perf_counter()))
         wall = time.perf_counter() - start
         count = len(res.records)
-        out[name] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall, **kw}
+        # steady rate: first to last finished episode (excludes env/worker start-up and checkpoint loading)
+        span = stamps[-1] - stamps[0] if len(stamps) > 1 else float("nan")
+        out[name] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall,
+                     "steady_per_hour": 3600 * (len(stamps) - 1) / span, **kw}
         results[name] = {(r["method"], r["key"]): (r["success"], r["steps"], r["updates"], r["accept_rate"])
                          for r in res.records}
         print(f"  {name}: {count} episodes in {wall:.1f} s", file=sys.stderr)
     first = configs[0][0]
     for name in out:
         out[name]["ratio"] = out[name]["episodes_per_hour"] / out[first]["episodes_per_hour"]
+        out[name]["steady_ratio"] = out[name]["steady_per_hour"] / out[first]["steady_per_hour"]
         out[name]["identical"] = sum(results[first][k] == results[name].get(k) for k in results[first])
         out[name]["successes"] = sum(v[0] for v in results[name].values())
     return {"runs": out, "compared": len(results[first])}
@@ -137,21 +143,27 @@ def main(argv: list[str] | None = None) -> int:
             report["batching"] = b
             lines += [f"## Scaling ({', '.join(args.methods)}; {b['compared']} episodes per configuration, "
                       "same episodes, one run)\n",
-                      "| configuration | episodes | wall s | episodes / hour | vs 1 env | identical results |"
-                      " successes |", "|---|---|---|---|---|---|---|"]
+                      "| configuration | episodes | wall s | episodes / hour | vs 1 env | steady episodes / hour |"
+                      " steady vs 1 env | identical results | successes |",
+                      "|---|---|---|---|---|---|---|---|---|"]
             for name, r in b["runs"].items():
                 lines.append(f"| {name} | {r['episodes']} | {r['wall_seconds']:.1f} | {r['episodes_per_hour']:.0f} | "
-                             f"{r['ratio']:.2f}x | {r['identical']}/{b['compared']} | {r['successes']} |")
+                             f"{r['ratio']:.2f}x | {r['steady_per_hour']:.0f} | {r['steady_ratio']:.2f}x | "
+                             f"{r['identical']}/{b['compared']} | {r['successes']} |")
             runs = b["runs"]
             ray_rows = [r for r in runs.values() if r.get("backend") == "ray"]
             best = max(runs, key=lambda k: runs[k]["episodes_per_hour"])
-            lines += ["", f"Best configuration: {best}, {runs[best]['ratio']:.2f}x one env (goal >= 3x)."]
+            lines += ["", f"Best configuration: {best}, {runs[best]['ratio']:.2f}x one env "
+                      f"(steady {runs[best]['steady_ratio']:.2f}x; goal >= 3x)."]
             if len(ray_rows) >= 2:
-                lines.append(f"Ray W={ray_rows[1]['workers']} / W={ray_rows[0]['workers']}: "
-                             f"{ray_rows[1]['episodes_per_hour'] / ray_rows[0]['episodes_per_hour']:.2f}x "
-                             "(goal >= 1.7x). Ray rows time worker start-up and checkpoint loading; the "
-                             "local Ray cluster is started before the clock.")
-            lines.append("Identical = same (success, steps, updates, accept rate) as the 1-env run.\n")
+                a, z = ray_rows[0], ray_rows[1]
+                lines.append(f"Ray W={z['workers']} / W={a['workers']}: "
+                             f"{z['episodes_per_hour'] / a['episodes_per_hour']:.2f}x wall, "
+                             f"{z['steady_per_hour'] / a['steady_per_hour']:.2f}x steady (goal >= 1.7x).")
+            lines.append("Wall: the whole run_evaluation call (Ray rows include worker start-up and checkpoint "
+                         "loading; the local Ray cluster is started before the clock). Steady: first to last "
+                         "finished episode. Identical = same (success, steps, updates, accept rate) as the "
+                         "1-env run.\n")
     text = "\n".join(lines)
     print(text)
     if args.out:
