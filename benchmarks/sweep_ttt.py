@@ -11,6 +11,13 @@ McNemar p reported). The best variant is written to ``best.json``, which
 Usage::
 
     python benchmarks/sweep_ttt.py --checkpoint tabletop-perturbed --episodes 8 --out runs/sweep
+    python benchmarks/sweep_ttt.py --checkpoint tabletop-meta --around checkpoint --out runs/sweep-meta
+
+``--around checkpoint`` centres the sweep on the test-time rule a ``ttt-meta``
+checkpoint was trained for (its metadata ``"ttt"``: optimizer, lr, B, steps,
+group), tries lr x{1/4, 1/2, 2} around it, and adds the paper's Adam lr 5e-2 as
+one more variant; ``--around '{"optimizer": "sgd", "lr": 900}'`` gives the centre
+by hand.
 """
 
 from __future__ import annotations
@@ -29,12 +36,27 @@ from t3vf_rl.eval.session import run_evaluation
 from t3vf_rl.eval.stats import paired_test, rate
 
 #: The paper's defaults and the values tried for each factor.
-DEFAULTS = {"lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode",
+DEFAULTS = {"optimizer": "adam", "lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode",
             "group": "image_queries", "window": 10, "batch_size": 4}
 GRID = {"lr": [1e-2, 5e-2, 2e-1, 5e-1], "grad_steps": [1, 3], "gate_mode": ["rolling", "history"],
         "reset_policy": ["episode", "never"], "group": ["image_queries", "query_norm"],
         # short episodes: a smaller |V| starts gating (and updating) earlier, a smaller B updates more often
         "window": [4, 10], "batch_size": [2, 4]}
+
+
+def centre(spec: str, checkpoint: str) -> dict:
+    """The sweep's centre: the paper's defaults, or a checkpoint's trained-for rule (``--around``)."""
+    if not spec:
+        return {}
+    if spec == "checkpoint":
+        from t3vf_rl.modules.checkpoint import CONFIG_NAME, resolve_checkpoint
+
+        payload = json.loads((resolve_checkpoint(checkpoint) / CONFIG_NAME).read_text())
+        ttt = payload.get("metadata", {}).get("ttt")
+        if not ttt:
+            raise SystemExit(f"--around checkpoint: {checkpoint} has no 'ttt' metadata (not a ttt-meta run)")
+        return {k: ttt[k] for k in ("optimizer", "lr", "batch_size", "grad_steps", "group") if k in ttt}
+    return json.loads(spec)
 
 
 def variants(full: bool) -> list[dict]:
@@ -62,7 +84,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--full-grid", action="store_true")
     p.add_argument("--out", default="runs/sweep")
+    p.add_argument("--around", default="", help="'checkpoint' or a JSON object: centre of the sweep")
+    p.add_argument("--factors", nargs="*", default=[], help="only vary these factors (default: all)")
     args = p.parse_args(argv)
+    around = centre(args.around, args.checkpoint)
+    if around:
+        DEFAULTS.update(around)
+        lr = DEFAULTS["lr"]
+        GRID["lr"] = [lr / 4, lr / 2, lr, 2 * lr]
+    if args.factors:
+        for name in list(GRID):
+            if name not in args.factors:
+                GRID.pop(name)
     torch.set_num_threads(1)
     if args.split.startswith("eval"):
         p.error(f"--split {args.split!r} is the reported set; choose hyperparameters on a validation split")
@@ -78,7 +111,10 @@ def main(argv: list[str] | None = None) -> int:
                           episodes=eps, backbone=backbone)
     base_s = {r["key"]: r["success"] for r in base.records}
     rows = []
-    for v in variants(args.full_grid):
+    todo = variants(args.full_grid)
+    if around and DEFAULTS["optimizer"] != "adam":  # the paper's rule on the same checkpoint
+        todo.append({**DEFAULTS, "optimizer": "adam", "lr": 5e-2})
+    for v in todo:
         cfg = EvalConfig(methods=("t3vf",), output_dir=str(out / _name(v)), **common, **v).validate()
         res = run_evaluation(cfg, episodes=eps, backbone=backbone)
         s = {r["key"]: r["success"] for r in res.records}

@@ -53,7 +53,7 @@ from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY
 from t3vf_rl.modules.reference._base import ForesightVLABase
 from t3vf_rl.train.dataset import DemoDataset
 
-__all__ = ["MetaConfig", "MetaSampler", "MetaObjective", "per_slot_parameters"]
+__all__ = ["MetaConfig", "MetaSampler", "MetaObjective", "per_slot_parameters", "meta_batch", "heldout_adaptation"]
 
 #: Per-slot parameter groups of the reference backbones (leading slot dim).
 _SLOT_MODULES = ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
@@ -218,7 +218,7 @@ class MetaObjective(nn.Module):
             if c.inner_rule == "nsgd":  # one RMS over the slot's whole group (all its tensors)
                 sq = sum(g.pow(2).flatten(1).sum(1) for g in grads)
                 count = sum(g[0].numel() for g in grads)
-                rms = (sq / count + 1e-12).sqrt()
+                rms = (sq / count + 1e-30).sqrt()  # ~scale-free: tiny gradients keep their direction
                 grads = [g / rms.view(-1, *([1] * (g.ndim - 1))) for g in grads]
             for n, g in zip(names, grads, strict=True):
                 expanded[n] = expanded[n] - alpha * g
@@ -287,3 +287,53 @@ def meta_batch(
     inner = data.batch(inner_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*inner_rows.shape)
     outer = data.batch(outer_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*outer_rows.shape)
     return inner, outer
+
+
+def heldout_adaptation(
+    model: ForesightVLABase,
+    data: DemoDataset,
+    config: MetaConfig,
+    *,
+    inner_lr: float,
+    gap: int,
+    chunk: int,
+    batches: int = 20,
+    seed: int = 12345,
+) -> dict[str, float]:
+    """What one inner step buys on (held-out) demonstrations: later-step losses at q' vs q.
+
+    Returns the mean flow-matching action loss and foresight loss of the later
+    steps with the adapted and with the unadapted q (same rows, same noise
+    draws), and ``heldout_gain = 1 - L_img(q') / L_img(q)``.
+    """
+    obj = MetaObjective(model, MetaConfig(**{**config.__dict__, "inner_lr": inner_lr, "learn_inner_lr": False}))
+    sampler = MetaSampler(data, config, gap=gap, seed=seed)
+    sums = {"action_adapted": 0.0, "action_base": 0.0, "image_adapted": 0.0, "image_base": 0.0}
+    was_training = model.training
+    model.eval()
+    for step in range(batches):
+        inner, outer = meta_batch(data, sampler, step, gap=gap, chunk=chunk)
+        e = inner.shape[0]
+        flat = inner.reshape(-1)
+        flat.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(inner.shape[1]))
+        tensors, _ = obj.inner_update(
+            flat.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY),
+            flat.get(FUTURE_IMAGE_KEY),
+            e,
+        )
+        out = outer.reshape(-1)
+        with torch.no_grad():
+            torch.manual_seed(seed + step)
+            _, base = model.training_loss(out.clone())
+            out.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(outer.shape[1]))
+            torch.manual_seed(seed + step)
+            with _swap(model, {k: v.detach() for k, v in tensors.items()}):
+                _, adapted = model.training_loss(out)
+        sums["action_adapted"] += float(adapted["loss_action"]) / batches
+        sums["action_base"] += float(base["loss_action"]) / batches
+        sums["image_adapted"] += float(adapted["loss_image"]) / batches
+        sums["image_base"] += float(base["loss_image"]) / batches
+    model.train(was_training)
+    sums["heldout_gain"] = 1 - sums["image_adapted"] / max(sums["image_base"], 1e-12)
+    sums["action_gain"] = 1 - sums["action_adapted"] / max(sums["action_base"], 1e-12)
+    return sums

@@ -124,7 +124,7 @@ class SlotQueryOptimizer:
                 for p in self.params.values() if p.grad is not None
             )
             count = sum(p[0].numel() for p in self.params.values() if p.grad is not None)
-            rms = (torch.as_tensor(sq) / max(count, 1) + 1e-12).sqrt()
+            rms = (torch.as_tensor(sq) / max(count, 1) + 1e-30).sqrt()
         for name, p in self.params.items():
             if p.grad is None:
                 continue

@@ -1,0 +1,164 @@
+"""The test-time-training-aware objective (``t3vf_rl.train.meta``): its gradient and its point."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules.reference import (
+    CHUNK_MASK_KEY,
+    FUTURE_IMAGE_KEY,
+    ReferenceVF,
+    ReferenceVFConfig,
+)
+from t3vf_rl.tokenizer import ByteTokenizer
+from t3vf_rl.train.meta import MetaConfig, MetaObjective, _swap
+
+S = 32  # image side of the tiny config
+GAP = 2
+
+
+def tiny(**overrides) -> ReferenceVF:
+    torch.manual_seed(0)
+    cfg = dict(action_dim=1, state_dim=1, chunk_size=1, foresight_gap=GAP, flow_repeats=1, num_samples=2)
+    return ReferenceVF(ReferenceVFConfig.tiny(**{**cfg, **overrides})).train()
+
+
+def shift_episodes(n: int, steps: int, g: torch.Generator) -> tuple[TensorDict, torch.Tensor]:
+    """Episodes ``[n, steps]`` whose colour drifts by a hidden ``h = ±1`` (6 levels a step); label ``h``.
+
+    One frame cannot tell ``h`` (its colour is random); a pair (o_t, o_{t+n}) can: only the
+    image loss reveals it, which is the situation test-time training is for.
+    """
+    h = torch.randint(0, 2, (n,), generator=g) * 2 - 1
+    level = torch.randint(40, 216, (n, 1, 3), generator=g).float()  # a random colour per episode
+    t = torch.arange(steps + GAP).float()
+    value = level + 6.0 * (h[:, None] * t[None])[..., None]  # [n, steps + gap, 3]
+    frames = value[..., None, None].expand(-1, -1, -1, S, S).clamp(0, 255).to(torch.uint8)
+    tokens = ByteTokenizer(16)(["follow the drift"] * (n * steps)).reshape(n, steps, -1)
+    td = TensorDict(
+        {
+            K.IMAGE_KEY: frames[:, :steps],
+            K.STATE_KEY: torch.zeros(n, steps, 1),
+            K.INSTRUCTION_TOKENS_KEY: tokens,
+            K.ACTION_CHUNK_KEY: h[:, None, None, None].float().expand(n, steps, 1, 1).clone(),
+            CHUNK_MASK_KEY: torch.ones(n, steps, 1, dtype=torch.bool),
+            FUTURE_IMAGE_KEY: frames[:, GAP : steps + GAP],
+        },
+        batch_size=[n, steps],
+    )
+    return td, h
+
+
+def split(td: TensorDict, b: int) -> tuple[TensorDict, TensorDict]:
+    """(first ``b`` steps of each episode: inner pairs, the rest: outer steps)."""
+    return td[:, :b].clone(), td[:, b:].clone()
+
+
+def adapted_action_error(model: ReferenceVF, obj: MetaObjective, td: TensorDict, h: torch.Tensor, b: int) -> float:
+    """Mean squared error of the deterministic action on the later steps after one inner step."""
+    inner, outer = split(td, b)
+    e = inner.shape[0]
+    flat = inner.reshape(-1)
+    flat.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(b))
+    tensors, _ = obj.inner_update(
+        flat.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY), flat.get(FUTURE_IMAGE_KEY), e
+    )
+    out = outer.reshape(-1)
+    out.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(outer.shape[1]))
+    with torch.no_grad(), _swap(model, {k: v.detach() for k, v in tensors.items()}):
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            act = model(out.select(*model.in_keys))[K.ACTION_SAMPLES_KEY][:, 0, 0, 0]
+    target = h.repeat_interleave(outer.shape[1]).float()
+    return float((act - target).pow(2).mean())
+
+
+class TestInnerStepGradient:
+    @pytest.mark.parametrize("rule,lr", [("sgd", 30.0), ("nsgd", 0.2)])
+    @pytest.mark.parametrize("first_order", [False, True])
+    def test_matches_finite_differences(self, first_order, rule, lr):
+        model = tiny()
+        with torch.no_grad():  # a non-trivial image head so the inner gradient is O(1)
+            model.image_head.out.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(3))
+        obj = MetaObjective(model, MetaConfig(inner_rule=rule, inner_lr=lr, first_order=first_order))
+        td, _ = shift_episodes(3, 6, torch.Generator().manual_seed(1))
+        inner, outer = split(td, 3)
+        weight = model.image_head.fuse.weight  # reaches the outer loss directly and through q'
+        direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(5))
+
+        def loss_at(eps: float) -> torch.Tensor:
+            saved = weight.detach().clone()
+            if eps:
+                with torch.no_grad():
+                    weight.add_(eps * direction)
+            torch.manual_seed(11)  # the same flow-matching draws every call
+            loss, _ = obj(inner.clone(), outer.clone(), None)
+            if eps:
+                loss = loss.detach()
+                with torch.no_grad():
+                    weight.copy_(saved)
+            return loss
+
+        loss = loss_at(0.0)
+        (grad,) = torch.autograd.grad(loss, [weight])
+        analytic = float((grad * direction).sum())
+        eps = 1e-3
+        numeric = float((loss_at(eps) - loss_at(-eps)) / (2 * eps))
+        if first_order:  # first order drops the Hessian term: it must NOT match here
+            assert abs(analytic - numeric) > 0.02 * abs(numeric)
+        else:
+            assert analytic == pytest.approx(numeric, rel=0.03)
+
+    def test_only_the_group_moves_in_the_inner_step(self):
+        model = tiny()
+        obj = MetaObjective(model, MetaConfig(inner_lr=10.0))
+        td, _ = shift_episodes(2, 4, torch.Generator().manual_seed(0))
+        inner = td[:, :2].reshape(-1)
+        inner.set(K.SLOT_KEY, torch.arange(2).repeat_interleave(2))
+        tensors, first = obj.inner_update(inner, inner.get(FUTURE_IMAGE_KEY), 2)
+        assert first.shape == (2,)
+        for name, t in tensors.items():
+            base = dict(model.named_parameters())[name]
+            moved = not torch.equal(t.detach(), base.detach().expand_as(t))
+            assert moved == name.startswith("image_queries"), name
+
+
+def test_meta_training_beats_plain_training_after_one_step():
+    """A hidden per-episode drift only the image loss reveals. Both models are first
+    behaviour-cloned for 100 steps, then trained 150 more steps, plainly or with
+    ``ttt-meta``. After one inner step (normalised SGD) the meta-trained model's actions
+    follow the drift; the plainly trained model's cannot, at any step size of a grid."""
+    torch.set_num_threads(1)
+    steps, b = 6, 3
+    results = {}
+    for objective in ("bc", "ttt-meta"):
+        model = tiny()
+        obj = MetaObjective(model, MetaConfig(inner_lr=0.05))
+        opt = torch.optim.Adam(list(model.parameters()) + [obj.log_inner_lr], lr=3e-3)
+        g = torch.Generator().manual_seed(0)
+        for i in range(250):
+            td, _ = shift_episodes(8, steps, g)
+            if objective == "bc" or i < 100:
+                loss, _ = model.training_loss(td.reshape(-1))
+            else:
+                inner, outer = split(td, b)
+                loss, _ = obj(inner, outer, td[:, :2].reshape(-1))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        test_td, h = shift_episodes(64, steps, torch.Generator().manual_seed(1000))
+        if objective == "bc":  # fair to plain training: its best step size of a grid
+            errs = []
+            for lr in (0.01, 0.05, 0.2, 1.0):
+                with torch.no_grad():
+                    obj.log_inner_lr.fill_(float(torch.tensor(lr).log()))
+                errs.append(adapted_action_error(model, obj, test_td, h, b))
+            results[objective] = min(errs)
+        else:
+            results[objective] = adapted_action_error(model, obj, test_td, h, b)
+    # chance level is 1.0 (predicting 0 for h = ±1)
+    assert results["ttt-meta"] < 0.5 * results["bc"], results
+    assert results["ttt-meta"] < 0.5, results
