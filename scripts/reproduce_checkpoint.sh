@@ -3,6 +3,11 @@
 #
 #   scripts/reproduce_checkpoint.sh tabletop-clean       # clean demos only ("w/o perturbed train")
 #   scripts/reproduce_checkpoint.sh tabletop-perturbed   # + train-pool perturbations ("w/ perturbed train")
+#   scripts/reproduce_checkpoint.sh tabletop-meta        # tabletop-perturbed, then fine-tuned with --objective ttt-meta
+#
+# tabletop-meta starts from the tabletop-perturbed run of the same WORK directory (reproduced first when it is
+# missing: ~35 min more); INIT=tabletop-perturbed starts from the shipped checkpoint instead (the same weights
+# when the BC reproduction is byte-identical, as measured for tabletop-clean).
 #
 # Env vars: WORK (default runs/reproduce) holds the dataset and the run; INSTALL=1 copies the
 # final model into t3vf_rl/checkpoints/<name>/ (default 0: leave the shipped one alone).
@@ -13,8 +18,36 @@ work="${WORK:-runs/reproduce}"
 case "$name" in
   tabletop-clean)     pool=none;  seed=0 ;;
   tabletop-perturbed) pool=train; seed=0 ;;
-  *) echo "unknown checkpoint $name (expected tabletop-clean or tabletop-perturbed)" >&2; exit 2 ;;
+  tabletop-meta)      pool=train; seed=0 ;;
+  *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed or tabletop-meta)" >&2; exit 2 ;;
 esac
+if [ "$name" = "tabletop-meta" ]; then
+  init="${INIT:-$work/tabletop-perturbed/run/model}"
+  if [ -z "${INIT:-}" ] && [ ! -f "$init/model.safetensors" ]; then
+    WORK="$work" INSTALL=0 "$0" tabletop-perturbed
+  fi
+  data="$work/tabletop-perturbed/demos"
+  run="$work/$name/run"
+  mkdir -p "$work/$name"
+  start=$(date +%s)
+  t3vf-rl train --dataset "$data" --output "$run" --objective ttt-meta --init-checkpoint "$init" \
+    --model-overrides '{"change_weight": 2.0}' --steps "${STEPS:-1500}" --batch-size 16 --lr 2e-4 \
+    --warmup-steps 100 --min-lr-ratio 0.05 --weight-decay 0.01 --log-every 25 --checkpoint-every 250 \
+    --meta-inner-rule nsgd --meta-inner-lr 0.05 --seed "$seed" --held-out 0.05 --eval-episodes 10 \
+    --eval-mode random --max-minutes "${MAX_MINUTES:-55}"
+  end=$(date +%s)
+  echo "{\"collect_s\": 0, \"train_and_eval_s\": $((end - start)), \"total_s\": $((end - start))}" \
+    | tee "$work/$name/wall_time.json"
+  if [ "${INSTALL:-0}" = "1" ]; then
+    dest="t3vf_rl/checkpoints/$name"
+    mkdir -p "$dest"
+    cp "$run/model/model.safetensors" "$run/model/config.json" "$dest/"
+    cp "$run/train_config.json" "$dest/train_config.json"
+    cp "$data/meta.json" "$dest/dataset_meta.json"
+    echo "installed $dest"
+  fi
+  exit 0
+fi
 data="$work/$name/demos"
 run="$work/$name/run"
 mkdir -p "$work/$name"

@@ -29,7 +29,8 @@ from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice, config_fr
 PROG = "t3vf-rl reproduce"
 TABLES: tuple[str, ...] = ("table1", "table2", "efficiency")
 #: Paper setting names of the shipped checkpoints.
-SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train"}
+SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train",
+                            "tabletop-meta": "w/ Perturbed Train + ttt-meta"}
 #: TTT fields a sweep's ``best.json`` may set.
 HPARAM_FIELDS: tuple[str, ...] = ("lr", "optimizer", "weight_decay", "grad_steps", "group", "reset_policy",
                                   "gate_mode", "rho", "window", "batch_size", "warmup")

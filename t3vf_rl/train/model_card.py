@@ -28,6 +28,14 @@ _DESCRIPTIONS = {
         "*train* pools of the seven dimensions (levels 1-5) and 25% are clean: the paper's "
         "*w/ perturbed train* setting. Evaluation uses the disjoint *eval* pools."
     ),
+    "tabletop-meta": (
+        "`tabletop-perturbed` fine-tuned on the same perturbed demonstrations with the "
+        "test-time-training-aware objective (`t3vf-rl train --objective ttt-meta`, docs/training.md "
+        "section 3b): an inner image-loss step on the image queries q from early pairs of an episode, "
+        "then behaviour cloning and L_img on its later steps with the adapted q, back-propagated "
+        "through the inner step (second order), plus the plain loss at the unadapted q. L_img is "
+        "weighted toward the pixels that change (change_weight 2)."
+    ),
 }
 
 
@@ -77,6 +85,19 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
             if wall else ""
         )
         + ". Step time varied 0.3-0.9 s with the load of the other jobs.",
+        *(
+            [
+                f"- Objective `ttt-meta` from `{train_cfg['init_checkpoint']}`: inner rule "
+                f"`{summary['ttt']['optimizer']}`, learned step alpha = {summary['ttt']['lr']:.4f}, "
+                f"{train_cfg['meta_episodes']} episodes x {train_cfg['meta_inner_pairs']} inner pairs / "
+                f"{train_cfg['meta_outer_steps']} outer steps per meta-batch, plain batch "
+                f"{train_cfg['batch_size']}. Test-time rule it was trained for: "
+                f"`--optimizer {summary['ttt']['optimizer']} --lr {summary['ttt']['lr']:.4f} "
+                f"--batch-size {summary['ttt']['batch_size']} --group {summary['ttt']['group']}`.",
+            ]
+            if train_cfg.get("objective") == "ttt-meta" and "ttt" in summary
+            else []
+        ),
         f"- Reproduce: `{command}` (config in `train_config.json`, dataset meta in `dataset_meta.json`).",
         "",
         "## Results",
