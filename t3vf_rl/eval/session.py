@@ -123,13 +123,17 @@ class RunLock:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             holder = self._holder(fd)
             os.close(fd)
             raise ConfigError(
                 f"--output-dir: {self.path.parent} is in use by another run (pid {holder.get('pid', '?')} on "
                 f"{holder.get('host', '?')}, since {holder.get('started', '?')}); wait for it to finish or "
                 "use another --output-dir") from None
+        except OSError as err:  # a filesystem without locks: refuse rather than risk two writers
+            os.close(fd)
+            raise ConfigError(f"--output-dir: cannot lock {self.path} ({err.strerror or err}); "
+                              "use a directory on a local filesystem") from None
         previous = self._holder(fd)
         if previous.get("pid"):
             logger.info("%s: taking over the lock of pid %s on %s (that run is gone)", self.path.parent,
