@@ -34,8 +34,9 @@ MAX_MEMORY = FieldSpec("max_memory_gb", "float", DEFAULT_MAX_MEMORY_GB,
                        "Refuse to start when the estimated memory of the envs and the episode list exceeds this (GB).")
 #: Image sides the tabletop renderer accepts (``t3vf_rl.envs.tabletop.MAX_IMAGE_SIZE``).
 IMAGE_SIZES: tuple[int, int] = (8, 1024)
-#: Measured: one tabletop env ~20 MB; one planned episode (spec, env list, noise flag) well under 1 KB.
-ENV_MB, EPISODE_KB = 20.0, 1.0
+#: Measured: one tabletop env ~20 MB at 64x64 plus ~16 bytes per pixel of its render size (~+16 MB at
+#: 1024x1024); one planned episode (spec, env list, noise flag) well under 1 KB.
+ENV_MB, PIXEL_BYTES, EPISODE_KB = 20.0, 16.0, 1.0
 
 
 def check(values: dict[str, Any]) -> None:
@@ -64,7 +65,8 @@ def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
                               f"(expected 'all' or some of {list(tasks)})")
     episodes = len(names) * values["episodes_per_task"]
     envs = min(values["num_envs"], episodes)
-    check_memory("--max-memory-gb", {f"{envs} envs x {ENV_MB:g} MB": envs * ENV_MB / 1024,
+    env_mb = ENV_MB + PIXEL_BYTES * values["image_size"] ** 2 / 1024**2
+    check_memory("--max-memory-gb", {f"{envs} envs x {env_mb:.0f} MB": envs * env_mb / 1024,
                                      f"{episodes} planned episodes x {EPISODE_KB:g} KB": episodes * EPISODE_KB / 1024**2},
                  values["max_memory_gb"])
     side = values["image_size"]
