@@ -3,7 +3,12 @@
 Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
 
 * ``forward_ms``: one batched policy forward for ``--envs`` envs with K samples
-  (no grad, RANDOM exploration), including writing the prefix cache;
+  (no grad, RANDOM exploration), including writing the prefix cache, with the
+  act-time shortcuts (``act_time_caches``: the instruction pooled once per
+  episode, the Euler-time embeddings once, identity adapters skipped);
+  ``forward_old_ms`` the same forward without them, timed alternately in the same
+  run (``forward_speedup`` = old / new CPU time); ``forward_new_instruction_ms``
+  with a new instruction at every call (the first step of new episodes);
 * ``update_cached_ms`` / ``update_full_ms``: one TTT update on ``--pairs`` pairs,
   i.e. ``image_loss`` + ``autograd.grad`` w.r.t. the image queries, from the
   stored prefix cache or recomputing the prefix from the raw inputs, and their ratio;
@@ -44,6 +49,8 @@ class Args:
 
     backbone: str = "reference"
     """``reference`` or ``hf``."""
+    checkpoint: str = ""
+    """A shipped checkpoint name or directory to time instead of an untrained backbone."""
     envs: int = 8
     """Batched envs of the act-time forward."""
     samples: int = 5
@@ -101,16 +108,44 @@ def make_inputs(model, n: int) -> TensorDict:
 def run(args: Args) -> dict[str, float]:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model = make_backbone(args.backbone, args.samples).eval()
+    if args.checkpoint:
+        from t3vf_rl.modules.checkpoint import load_checkpoint
+
+        model = load_checkpoint(args.checkpoint).eval()
+        model.num_samples = args.samples
+    else:
+        model = make_backbone(args.backbone, args.samples).eval()
     model.set_num_slots(args.envs)
     td = make_inputs(model, args.envs)
     out: dict[str, float] = {"params_M": sum(p.numel() for p in model.parameters()) / 1e6}
 
-    def forward() -> None:
+    def forward(fast: bool = True, batch: TensorDict = td) -> None:
+        model.act_time_caches = fast
         with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
-            model(td.clone(False))
+            model(batch.clone(False))
 
-    out["forward_ms"], out["forward_cpu_ms"] = _median_ms(forward, args.repeats)
+    # new and old alternate in rounds so that a slow phase of a shared machine hits both alike
+    rounds = [(_median_ms(lambda: forward(False), max(3, args.repeats // 3)),
+               _median_ms(lambda: forward(True), max(3, args.repeats // 3))) for _ in range(3)]
+    out["forward_old_ms"] = statistics.median(r[0][0] for r in rounds)
+    out["forward_old_cpu_ms"] = statistics.median(r[0][1] for r in rounds)
+    out["forward_ms"] = statistics.median(r[1][0] for r in rounds)
+    out["forward_cpu_ms"] = statistics.median(r[1][1] for r in rounds)
+    out["forward_speedup"] = out["forward_old_cpu_ms"] / out["forward_cpu_ms"]
+    other = make_inputs(model, args.envs)
+    other[K.INSTRUCTION_TOKENS_KEY] = ByteTokenizer(model.config.max_instruction_length)(
+        ["push the blue block into the zone"] * args.envs
+    )
+    flip = [td, other]
+
+    def forward_new_instruction() -> None:
+        flip.reverse()
+        forward(True, flip[0])
+
+    out["forward_new_instruction_ms"], out["forward_new_instruction_cpu_ms"] = _median_ms(
+        forward_new_instruction, args.repeats
+    )
+    model.act_time_caches = True
 
     with torch.no_grad():
         acted = model(td.clone())

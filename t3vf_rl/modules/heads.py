@@ -194,10 +194,35 @@ class FlowMatchingActionHead(nn.Module):
     def _embed_cond(self, cond: torch.Tensor) -> torch.Tensor:
         return self.cond(cond.flatten(-2))
 
-    def velocity(self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """Velocity at flat actions ``x [..., chunk*A]``, times ``t [...]``, embedded condition ``c [..., hidden]``."""
-        h = self.inp(x) + self.time(_time_embedding(t, self.time_dim)) + c
+    def velocity(
+        self, x: torch.Tensor, t: torch.Tensor, c: torch.Tensor, time_term: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Velocity at flat actions ``x [..., chunk*A]``, times ``t [...]``, embedded condition ``c [..., hidden]``.
+
+        ``time_term``: the already embedded ``t`` (``self.time(...)``), e.g. from :meth:`_time_terms`.
+        """
+        if time_term is None:
+            time_term = self.time(_time_embedding(t, self.time_dim))
+        h = self.inp(x) + time_term + c
         return self.out(self.blocks(h))
+
+    def _time_terms(self, like: torch.Tensor) -> list[torch.Tensor]:
+        """The embedded sampling times ``i / num_steps``, computed once per weights (no-grad sampling only).
+
+        The Euler times are the same at every call, so their embedding MLP runs
+        once, with the same shapes as the per-step path (bit-identical). Keyed by
+        the time MLP's parameter versions (an optimizer step or ``load_state_dict``
+        invalidates it), ``num_steps``, dtype and device.
+        """
+        params = list(self.time.parameters())
+        key = (tuple((id(p), p.data_ptr(), p._version) for p in params), self.num_steps, like.dtype, like.device)
+        cached = self.__dict__.get("_time_cache")
+        if cached is None or cached[0] != key:
+            dt = 1.0 / self.num_steps
+            terms = [self.time(_time_embedding(like.new_full((1, 1), i * dt), self.time_dim))
+                     for i in range(self.num_steps)]
+            cached = self.__dict__["_time_cache"] = (key, terms)
+        return cached[1]
 
     def loss(
         self, cond: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
@@ -229,8 +254,13 @@ class FlowMatchingActionHead(nn.Module):
         deterministic: bool = False,
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
+        cache_time: bool = False,
     ) -> torch.Tensor:
-        """``num_samples`` action chunks per conditioning, ``[B, K, chunk, A]`` clipped to [-1, 1]."""
+        """``num_samples`` action chunks per conditioning, ``[B, K, chunk, A]`` clipped to [-1, 1].
+
+        ``cache_time``: reuse the embedded Euler times across calls (:meth:`_time_terms`;
+        only without autograd, same result).
+        """
         b = cond.shape[0]
         flat = self.chunk_size * self.action_dim
         c = self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
@@ -243,7 +273,8 @@ class FlowMatchingActionHead(nn.Module):
                 b, num_samples, flat, generator=generator, device=cond.device, dtype=cond.dtype
             )
         dt = 1.0 / self.num_steps
+        terms = self._time_terms(x) if cache_time and not torch.is_grad_enabled() else None
         for i in range(self.num_steps):
             t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast
-            x = x + dt * self.velocity(x, t, c)
+            x = x + dt * self.velocity(x, t, c, None if terms is None else terms[i])
         return x.clamp(-1, 1).reshape(b, num_samples, self.chunk_size, self.action_dim)

@@ -259,6 +259,12 @@ class ForesightVLABase(VFBackbone):
         )
         #: Optional generator for the action noise (None = torch's global RNG).
         self.generator: torch.Generator | None = None
+        #: Act-time shortcuts (no autograd only; outputs bit-identical): the pooled instruction
+        #: reused while the tokens and the pooler's weights are unchanged (the instruction is
+        #: constant within an episode), the action head's Euler-time embeddings computed once,
+        #: identity ``encoder_norm`` / ``query_lora`` adapters skipped. False: the plain path
+        #: (``benchmarks/bench_modules.py`` times both).
+        self.act_time_caches: bool = True
 
     # ------------------------------------------------------------------ subclass hooks
     @abc.abstractmethod
@@ -517,6 +523,47 @@ class ForesightVLABase(VFBackbone):
         assert lead is not None
         return out, lead
 
+    # ------------------------------------------------------------------ act-time shortcuts
+    def _shortcuts(self) -> bool:
+        """The act-time shortcuts apply: enabled, and no autograd graph is being recorded."""
+        return self.act_time_caches and not torch.is_grad_enabled()
+
+    def _instruction_modules(self) -> list[nn.Module]:
+        """Modules whose parameters the instruction embedding reads (its cache key); default: all."""
+        return [self]
+
+    def _instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`_embed_instruction`, reused while ``tokens`` and the embedding's weights are unchanged.
+
+        One entry (the last batch): a batch whose instruction tokens all equal
+        the previous call's (every step of the same episodes) skips the pooling.
+        Keyed by parameter versions, which every optimizer step and
+        ``load_state_dict`` bump (the instruction pooler is never adapted).
+        """
+        if not self._shortcuts():
+            return self._embed_instruction(tokens)
+        key = tuple((id(p), p.data_ptr(), p._version)
+                    for m in self._instruction_modules() for p in m.parameters())
+        cached = self.__dict__.get("_instruction_cache")
+        if (cached is not None and cached[0] == key and cached[1].shape == tokens.shape
+                and cached[1].device == tokens.device and torch.equal(cached[1], tokens)):
+            return cached[2]
+        out = self._embed_instruction(tokens)
+        self.__dict__["_instruction_cache"] = (key, tokens.clone(), out)
+        return out
+
+    def _encoder_norm(self) -> SlotChannelAffine | None:
+        """The ``encoder_norm`` adapter, or None when it is the identity and may be skipped."""
+        if self._shortcuts() and self.encoder_norm.is_identity():
+            return None
+        return self.encoder_norm
+
+    def _lora_slot(self, slot: torch.Tensor | None) -> torch.Tensor | None:
+        """``slot`` for the ``query_lora`` adapters, or None when they add nothing and may be skipped."""
+        if slot is not None and self._shortcuts() and self.query_lora.is_identity():
+            return None
+        return slot
+
     # ------------------------------------------------------------------ model
     def _prefix(
         self,
@@ -528,13 +575,13 @@ class ForesightVLABase(VFBackbone):
         b = image.shape[0]
         if slot is None:  # slot 0 (training, or a single-slot model)
             slot = torch.zeros(b, dtype=torch.long, device=image.device)
-        inst, inst_valid = self._embed_instruction(tokens)
+        inst, inst_valid = self._instruction(tokens)
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image, self.encoder_norm, slot),
+                self.image_tokens(image, self._encoder_norm(), slot),
             ],
             dim=1,
         )
@@ -640,6 +687,7 @@ class ForesightVLABase(VFBackbone):
             deterministic=deterministic,
             generator=self.generator,
             noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
+            cache_time=self._shortcuts(),
         )
         tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, *samples.shape[1:]))
         if c.cache_prefix:

@@ -251,6 +251,18 @@ class SlotChannelAffine(nn.Module):
         for name, p in list(self.named_parameters()):
             setattr(self, name, replicate_first_slot(p, num_slots))
 
+    def is_identity(self) -> bool:
+        """True when every slot is exactly the identity (weights 1, biases 0), checked by value on CPU.
+
+        Read by value, not cached: the per-slot optimizer writes through ``.data``,
+        which bumps no version counter. On an accelerator it returns False (the
+        check would be a device sync), so the affine always runs there.
+        """
+        params = [getattr(self, f"{n}{i}") for i in range(self.num_layers) for n in ("weight", "bias")]
+        if any(p.device.type != "cpu" for p in params):
+            return False
+        return all(bool((p == (1.0 if i % 2 == 0 else 0.0)).all()) for i, p in enumerate(params))
+
     def forward(self, i: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         w = getattr(self, f"weight{i}")[slot][:, :, None, None]
         b = getattr(self, f"bias{i}")[slot][:, :, None, None]
@@ -293,6 +305,17 @@ class SlotLoRA(nn.Module):
     def set_num_slots(self, num_slots: int) -> None:
         for name, p in list(self.named_parameters()):
             setattr(self, name, replicate_first_slot(p, num_slots))
+
+    def is_identity(self) -> bool:
+        """True when every ``B`` is exactly zero (the adapter adds nothing), checked by value on CPU.
+
+        Read by value, not cached (the per-slot optimizer writes through ``.data``);
+        False on an accelerator, where the check would be a device sync.
+        """
+        bs = [getattr(self, f"b{j}") for j in range(self.num_targets)]
+        if any(b.device.type != "cpu" for b in bs):
+            return False
+        return not any(bool(b.any()) for b in bs)
 
     def delta(self, j: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         """The adapter's output for target ``j``: ``x [B, T, in]`` -> ``[B, T, out]``."""

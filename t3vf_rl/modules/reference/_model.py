@@ -172,6 +172,9 @@ class ReferenceVF(ForesightVLABase):
     def _embed_instruction(self, tokens: torch.Tensor) -> tuple[torch.Tensor, None]:
         return self.instruction(tokens), None
 
+    def _instruction_modules(self) -> list[nn.Module]:
+        return [self.instruction]
+
     def _trunk(
         self,
         x: torch.Tensor,
@@ -184,6 +187,7 @@ class ReferenceVF(ForesightVLABase):
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         kv = []
         last = len(self.blocks) - 1
+        slot = self._lora_slot(slot)  # None: identity adapters, skipped at act time
         for i, block in enumerate(self.blocks):
             layer_past = None if past is None else past[i]
             adapter = None if slot is None else _Adapter(self.query_lora, i, slot, lora_from)

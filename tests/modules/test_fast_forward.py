@@ -1,0 +1,104 @@
+"""The act-time shortcuts of the reference backbone (``act_time_caches``) leave every output unchanged.
+
+Shortcuts: the pooled instruction reused while the instruction tokens and the
+pooler's weights stay the same, the action head's per-step time embeddings
+computed once, the identity ``query_lora`` / ``encoder_norm`` adapters skipped.
+Measured by ``benchmarks/bench_modules.py`` (``forward_old_ms`` vs ``forward_ms``).
+"""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+
+from t3vf_rl import keys as K
+from t3vf_rl.modules import load_checkpoint
+from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
+from t3vf_rl.tokenizer import ByteTokenizer
+
+TOL = 1e-5
+
+
+def _inputs(model, n: int, text: str, seed: int) -> TensorDict:
+    c = model.config
+    g = torch.Generator().manual_seed(seed)
+    s = c.image_size
+    return TensorDict({
+        K.IMAGE_KEY: torch.randint(0, 256, (n, 3, s, s), dtype=torch.uint8, generator=g),
+        K.STATE_KEY: torch.randn(n, c.state_dim, generator=g),
+        K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(c.max_instruction_length)([text] * n),
+        K.SLOT_KEY: torch.arange(n) % model.num_slots,
+        K.ACTION_NOISE_KEY: torch.randn(n, c.num_samples, c.chunk_size * c.action_dim, generator=g),
+    }, batch_size=[n])
+
+
+def _act(model, td: TensorDict, fast: bool) -> TensorDict:
+    model.act_time_caches = fast
+    with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
+        return model(td.clone())
+
+
+def _assert_same(model, td: TensorDict) -> None:
+    old, new = _act(model, td, False), _act(model, td, True)
+    for key in (K.ACTION_SAMPLES_KEY, K.PREFIX_CACHE_KEY):
+        if key in old.keys(True):
+            assert (new[key] - old[key]).abs().max().item() <= TOL, key
+
+
+@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean"])
+def test_shipped_checkpoints_unchanged_batch8_k5(name):
+    model = load_checkpoint(name).eval()
+    model.set_num_slots(8)
+    assert model.config.num_samples == 5
+    texts = ["put the red block on the plate"] * 3 + ["push the blue block to the zone"] * 2 + ["lift red"]
+    for step, text in enumerate(texts):  # the instruction changes mid-sequence: the cache must follow
+        _assert_same(model, _inputs(model, 8, text, seed=step))
+    # a different batch size with the same text: no stale reuse
+    _assert_same(model, _inputs(model, 3, texts[-1], seed=99))
+
+
+def test_cache_follows_weight_changes_and_adapter_values():
+    model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
+    model.set_num_slots(2)
+    td = _inputs(model, 2, "push the cube", seed=0)
+    _assert_same(model, td)
+    # trained weights change in place (an optimizer step, load_state_dict): the cached pooling follows
+    with torch.no_grad():
+        model.instruction.queries.add_(0.5)
+        model.action_head.time[0].weight.mul_(1.5)
+    _assert_same(model, td)
+    # adapters written through .data (as the per-slot query optimizer does, bumping no version) are seen at once
+    before = _act(model, td, True)
+    model.query_lora.b0.data[1] = 0.3
+    model.encoder_norm.bias0.data[0] = 0.2
+    _assert_same(model, td)
+    after = _act(model, td, True)
+    assert not torch.equal(before[K.PREFIX_CACHE_KEY][0], after[K.PREFIX_CACHE_KEY][0])  # encoder_norm, slot 0
+    assert not torch.equal(before[K.ACTION_SAMPLES_KEY][1], after[K.ACTION_SAMPLES_KEY][1])  # query_lora, slot 1
+
+
+def test_instruction_pooled_once_per_episode():
+    model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
+    calls = []
+    model.instruction.register_forward_hook(lambda *a: calls.append(1))
+    td = _inputs(model, 2, "push the cube", seed=0)
+    for seed in range(3):  # three steps of the same episodes: pooled once
+        _act(model, _inputs(model, 2, "push the cube", seed=seed), True)
+    assert len(calls) == 1
+    _act(model, _inputs(model, 2, "lift the cube", seed=0), True)  # a new instruction: pooled again
+    _act(model, td, False)  # the plain path always pools
+    assert len(calls) == 3
+
+
+def test_identity_adapters_still_get_gradients():
+    model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
+    model.set_num_slots(2)
+    model.act_time_caches = True
+    td = _inputs(model, 2, "push the cube", seed=0)
+    assert model.query_lora.b0.abs().max() == 0  # identity at init: skipped at act time
+    for group in ("query_lora", "encoder_norm"):
+        model.prepare_group(group)
+        params = list(model.adapted_parameters(group).values())
+        loss = model.image_loss(td.select(*model.in_keys), td[K.IMAGE_KEY], use_cache=False, group=group)
+        grads = torch.autograd.grad(loss.sum(), params)
+        assert any(g.abs().max() > 0 for g in grads), group
