@@ -146,6 +146,10 @@ class TrainConfig:
     """ttt-meta: later steps per episode in the outer loss."""
     meta_base_weight: float = 1.0
     """ttt-meta: weight of the plain Eq.-3 loss at the unadapted q."""
+    meta_oracle_weight: float = 0.0
+    """ttt-meta: weight of the oracle branch (inner step on the expert's action loss, then BC later)."""
+    meta_align_weight: float = 0.0
+    """ttt-meta: weight of 1 - cos(grad_q L_img, grad_q L_act) on the early steps."""
 
 
 def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) -> float:
@@ -320,7 +324,7 @@ class _Logger:
     """CSV (always) + TensorBoard (optional) scalar logger; resuming truncates rows past the resumed step."""
 
     META_FIELDS = ["loss_inner_image", "loss_outer_image", "loss_outer_image_base", "loss_outer_action",
-                   "loss_outer_action_base", "inner_lr"]
+                   "loss_outer_action_base", "loss_oracle_action", "grad_cosine", "inner_lr"]
 
     def __init__(self, run_dir: Path, start_step: int, tensorboard: bool, meta: bool = False):
         self.path = run_dir / "metrics.csv"
@@ -390,6 +394,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
             episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
             outer_steps=cfg.meta_outer_steps, base_batch=cfg.batch_size, base_weight=cfg.meta_base_weight,
+            oracle_weight=cfg.meta_oracle_weight, align_weight=cfg.meta_align_weight,
         )
         meta = MetaObjective(model, meta_cfg)
         meta_sampler = MetaSampler(data, meta_cfg, gap=gap, seed=cfg.seed)

@@ -22,6 +22,17 @@ the T3VF update is a lever:
    gradient as a constant (``first_order``); the step size ``alpha`` is learned
    with everything else (``learn_inner_lr``, Meta-SGD with one scalar).
 
+Two optional terms make q a lever in the direction the actions need:
+
+* the **oracle branch** (``oracle_weight``): the same inner step with the
+  expert's action loss on the early steps (the demonstrations carry the
+  labels) in place of L_img, then behaviour cloning on the later steps: what
+  ``t3vf-rl diagnose`` calls the oracle ceiling, trained for;
+* **gradient alignment** (``align_weight``): ``1 - cos(grad_q L_img, grad_q L_act)``
+  on the early steps, per episode: test-time training on L_img can only help
+  where its gradient on q points where the action loss's does (Sun et al. 2020);
+  on the shipped BC checkpoint the two are nearly orthogonal (cos ~ 0.06).
+
 Every episode's perturbation is drawn from the train pools, so the inner step
 has something to infer; the prefix (encoder, instruction, state) is shared by
 the inner and outer rows of a step and computed once per row.
@@ -49,7 +60,7 @@ from torch import nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from t3vf_rl import keys as K
-from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY
+from t3vf_rl.modules.reference import CHUNK_MASK_KEY, FUTURE_IMAGE_KEY
 from t3vf_rl.modules.reference._base import ForesightVLABase
 from t3vf_rl.train.dataset import DemoDataset
 
@@ -88,6 +99,13 @@ class MetaConfig:
     """Weight of that plain loss."""
     outer_image_weight: float = 1.0
     """Weight of L_img on the later steps with the adapted q (the held-out foresight term)."""
+    oracle_weight: float = 0.0
+    """Weight of the *oracle branch*: the same inner step with the expert's action loss on the early
+    steps in place of L_img, then behaviour cloning on the later steps (makes q a lever: the most
+    any test-time loss could give is what this step gives)."""
+    align_weight: float = 0.0
+    """Weight of ``1 - cos(grad_q L_img, grad_q L_act)`` on the early steps, per episode: trains the
+    image loss to move q the way the action loss would (the condition under which TTT helps)."""
 
 
 class MetaSampler:
@@ -168,6 +186,8 @@ class MetaObjective(nn.Module):
             raise ValueError(f"MetaObjective needs a single-slot model, got num_slots={model.num_slots}")
         if config.inner_rule not in ("sgd", "nsgd"):
             raise ValueError(f"inner_rule={config.inner_rule!r}; expected 'sgd' or 'nsgd'")
+        if config.align_weight > 0 and config.first_order:
+            raise ValueError("align_weight > 0 needs the second-order graph; set first_order=False")
         if config.inner_lr <= 0 or not math.isfinite(config.inner_lr):
             raise ValueError(f"inner_lr={config.inner_lr} must be a finite number > 0")
         for name in ("inner_steps", "episodes", "inner_pairs", "outer_steps"):
@@ -187,13 +207,21 @@ class MetaObjective(nn.Module):
         return list(self.model.adapted_parameters(self.config.group))
 
     def inner_update(
-        self, pairs: TensorDictBase, target: torch.Tensor, num_slots: int
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Per-slot adapted tensors after ``inner_steps`` SGD steps on ``pairs`` (slot = episode).
+        self,
+        pairs: TensorDictBase,
+        target: torch.Tensor,
+        num_slots: int,
+        *,
+        actions: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        with_grads: bool = False,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | tuple[dict[str, torch.Tensor], torch.Tensor, list]:
+        """Per-slot adapted tensors after ``inner_steps`` steps on ``pairs`` (slot = episode).
 
-        Returns ``(tensors, inner loss before the first step [num_slots])``; every
-        per-slot parameter is expanded to ``num_slots`` (differentiably), the
-        adapted group moved by the inner steps.
+        Returns ``(tensors, inner loss before the first step [num_slots])`` (and the first step's
+        raw per-slot gradients with ``with_grads``); every per-slot parameter is expanded to
+        ``num_slots`` (differentiably), the adapted group moved by the inner steps. The inner loss is
+        L_img against ``target``, or, given ``actions`` (``[P, chunk, A]``), the action loss (oracle).
         """
         c = self.config
         expanded = {
@@ -203,9 +231,13 @@ class MetaObjective(nn.Module):
         alpha = self.log_inner_lr.exp()
         slot = pairs.get(K.SLOT_KEY)
         first = None
+        first_grads: list = []
         for _ in range(c.inner_steps):
             with _swap(self.model, expanded):
-                losses = self.model.image_loss(pairs, target, group=None, use_cache=False)
+                if actions is None:
+                    losses = self.model.image_loss(pairs, target, group=None, use_cache=False)
+                else:
+                    losses = self.model.action_loss(pairs, actions, mask, group=None, use_cache=False)
             per_slot = torch.zeros(num_slots, dtype=losses.dtype).index_add(0, slot, losses)
             per_slot = per_slot / torch.bincount(slot, minlength=num_slots).clamp_min(1)
             if first is None:
@@ -215,6 +247,8 @@ class MetaObjective(nn.Module):
             )
             if c.first_order:
                 grads = [g.detach() for g in grads]
+            if not first_grads:
+                first_grads = list(grads)
             if c.inner_rule == "nsgd":  # one RMS over the slot's whole group (all its tensors)
                 sq = sum(g.pow(2).flatten(1).sum(1) for g in grads)
                 count = sum(g[0].numel() for g in grads)
@@ -223,6 +257,8 @@ class MetaObjective(nn.Module):
             for n, g in zip(names, grads, strict=True):
                 expanded[n] = expanded[n] - alpha * g
         assert first is not None
+        if with_grads:
+            return expanded, first, first_grads
         return expanded, first
 
     def forward(
@@ -242,11 +278,16 @@ class MetaObjective(nn.Module):
         slots = torch.arange(e)
         inner = inner.reshape(-1)
         inner.set(K.SLOT_KEY, slots.repeat_interleave(inner.shape[0] // e))
-        adapted, inner_before = self.inner_update(
-            inner.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY),
-            inner.get(FUTURE_IMAGE_KEY),
-            e,
+        pairs = inner.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
+        adapted, inner_before, g_img = self.inner_update(
+            pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True
         )
+        oracle = None
+        if c.oracle_weight > 0 or c.align_weight > 0:
+            oracle, _, g_act = self.inner_update(
+                pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True,
+                actions=inner.get(K.ACTION_CHUNK_KEY), mask=inner.get(CHUNK_MASK_KEY, None),
+            )
         outer = outer.reshape(-1)
         outer.set(K.SLOT_KEY, slots.repeat_interleave(outer.shape[0] // e))
         w_img = self.model.config.image_loss_weight
@@ -259,7 +300,23 @@ class MetaObjective(nn.Module):
         with torch.no_grad():  # the same later steps at the unadapted q: what the step bought
             _, unadapted = self.model.training_loss(outer.exclude(K.SLOT_KEY))
         loss = outer_loss
+        extra: dict[str, torch.Tensor] = {}
+        if oracle is not None and c.oracle_weight > 0:
+            with _swap(self.model, oracle):
+                oracle_act = self.model.action_loss(
+                    outer.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY),
+                    outer.get(K.ACTION_CHUNK_KEY), outer.get(CHUNK_MASK_KEY, None), group=None, use_cache=False,
+                ).mean()
+            loss = loss + c.oracle_weight * oracle_act
+            extra["loss_oracle_action"] = oracle_act
+        if c.align_weight > 0:
+            a = torch.cat([g.flatten(1) for g in g_img], 1)
+            b = torch.cat([g.flatten(1) for g in g_act], 1)
+            cos = torch.nn.functional.cosine_similarity(a, b, dim=1, eps=1e-30)
+            loss = loss + c.align_weight * (1 - cos).mean()
+            extra["grad_cosine"] = cos.mean()
         info = {
+            **extra,
             "loss_outer_action_base": unadapted["loss_action"],
             "loss_outer_image_base": unadapted["loss_image"],
             "loss_inner_image": inner_before.mean(),

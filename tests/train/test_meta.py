@@ -77,13 +77,18 @@ def adapted_action_error(model: ReferenceVF, obj: MetaObjective, td: TensorDict,
 
 
 class TestInnerStepGradient:
-    @pytest.mark.parametrize("rule,lr", [("sgd", 30.0), ("nsgd", 0.2)])
+    @pytest.mark.parametrize(
+        "rule,lr,oracle,align", [("sgd", 30.0, 0.0, 0.0), ("nsgd", 0.2, 0.0, 0.0), ("nsgd", 0.2, 1.0, 1.0)]
+    )
     @pytest.mark.parametrize("first_order", [False, True])
-    def test_matches_finite_differences(self, first_order, rule, lr):
+    def test_matches_finite_differences(self, first_order, rule, lr, oracle, align):
+        if first_order and align:
+            pytest.skip("the alignment term needs the second-order graph")
         model = tiny()
         with torch.no_grad():  # a non-trivial image head so the inner gradient is O(1)
             model.image_head.out.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(3))
-        obj = MetaObjective(model, MetaConfig(inner_rule=rule, inner_lr=lr, first_order=first_order))
+        cfg = MetaConfig(inner_rule=rule, inner_lr=lr, first_order=first_order, oracle_weight=oracle, align_weight=align)
+        obj = MetaObjective(model, cfg)
         td, _ = shift_episodes(3, 6, torch.Generator().manual_seed(1))
         inner, outer = split(td, 3)
         weight = model.image_head.fuse.weight  # reaches the outer loss directly and through q'
