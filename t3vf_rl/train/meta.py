@@ -359,13 +359,17 @@ def heldout_adaptation(
 ) -> dict[str, float]:
     """What one inner step buys on (held-out) demonstrations: later-step losses at q' vs q.
 
-    Returns the mean flow-matching action loss and foresight loss of the later
-    steps with the adapted and with the unadapted q (same rows, same noise
-    draws), and ``heldout_gain = 1 - L_img(q') / L_img(q)``.
+    Two inner steps from the same early steps: on L_img (what T3VF does) and on
+    the expert's action loss (the oracle). Returns the later steps' mean
+    flow-matching action loss and foresight loss with each adapted q and with the
+    unadapted q (same rows, same noise draws), the gains ``1 - L(q') / L(q)``, and
+    the mean cosine between the two inner gradients.
     """
-    obj = MetaObjective(model, MetaConfig(**{**config.__dict__, "inner_lr": inner_lr, "learn_inner_lr": False}))
+    obj = MetaObjective(model, MetaConfig(**{**config.__dict__, "inner_lr": inner_lr, "learn_inner_lr": False,
+                                             "first_order": True, "align_weight": 0.0}))
     sampler = MetaSampler(data, config, gap=gap, seed=seed)
-    sums = {"action_adapted": 0.0, "action_base": 0.0, "image_adapted": 0.0, "image_base": 0.0}
+    keys = ("action_adapted", "action_oracle", "action_base", "image_adapted", "image_base", "grad_cosine")
+    sums = dict.fromkeys(keys, 0.0)
     was_training = model.training
     model.eval()
     for step in range(batches):
@@ -373,10 +377,14 @@ def heldout_adaptation(
         e = inner.shape[0]
         flat = inner.reshape(-1)
         flat.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(inner.shape[1]))
-        tensors, _ = obj.inner_update(
-            flat.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY),
-            flat.get(FUTURE_IMAGE_KEY),
-            e,
+        pairs = flat.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
+        tensors, _, g_img = obj.inner_update(pairs, flat.get(FUTURE_IMAGE_KEY), e, with_grads=True)
+        oracle, _, g_act = obj.inner_update(
+            pairs, flat.get(FUTURE_IMAGE_KEY), e, with_grads=True,
+            actions=flat.get(K.ACTION_CHUNK_KEY), mask=flat.get(CHUNK_MASK_KEY, None),
+        )
+        cos = torch.nn.functional.cosine_similarity(
+            torch.cat([g.flatten(1) for g in g_img], 1), torch.cat([g.flatten(1) for g in g_act], 1), dim=1
         )
         out = outer.reshape(-1)
         with torch.no_grad():
@@ -385,12 +393,18 @@ def heldout_adaptation(
             out.set(K.SLOT_KEY, torch.arange(e).repeat_interleave(outer.shape[1]))
             torch.manual_seed(seed + step)
             with _swap(model, {k: v.detach() for k, v in tensors.items()}):
-                _, adapted = model.training_loss(out)
+                _, adapted = model.training_loss(out.clone())
+            torch.manual_seed(seed + step)
+            with _swap(model, {k: v.detach() for k, v in oracle.items()}):
+                _, orc = model.training_loss(out.clone())
         sums["action_adapted"] += float(adapted["loss_action"]) / batches
+        sums["action_oracle"] += float(orc["loss_action"]) / batches
         sums["action_base"] += float(base["loss_action"]) / batches
         sums["image_adapted"] += float(adapted["loss_image"]) / batches
         sums["image_base"] += float(base["loss_image"]) / batches
+        sums["grad_cosine"] += float(cos.mean()) / batches
     model.train(was_training)
     sums["heldout_gain"] = 1 - sums["image_adapted"] / max(sums["image_base"], 1e-12)
     sums["action_gain"] = 1 - sums["action_adapted"] / max(sums["action_base"], 1e-12)
+    sums["oracle_action_gain"] = 1 - sums["action_oracle"] / max(sums["action_base"], 1e-12)
     return sums
