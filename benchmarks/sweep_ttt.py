@@ -39,7 +39,8 @@ from t3vf_rl.eval.stats import paired_test, rate
 DEFAULTS = {"optimizer": "adam", "lr": 5e-2, "grad_steps": 1, "gate_mode": "rolling", "reset_policy": "episode",
             "group": "image_queries", "window": 10, "batch_size": 4}
 GRID = {"lr": [1e-2, 5e-2, 2e-1, 5e-1], "grad_steps": [1, 3], "gate_mode": ["rolling", "history"],
-        "reset_policy": ["episode", "never"], "group": ["image_queries", "query_norm"],
+        "reset_policy": ["episode", "never"],
+        "group": ["image_queries", "query_norm", "query_lora", "encoder_norm"],
         # short episodes: a smaller |V| starts gating (and updating) earlier, a smaller B updates more often
         "window": [4, 10], "batch_size": [2, 4]}
 
