@@ -31,10 +31,10 @@ if [ "$name" = "tabletop-meta" ]; then
   mkdir -p "$work/$name"
   start=$(date +%s)
   t3vf-rl train --dataset "$data" --output "$run" --objective ttt-meta --init-checkpoint "$init" \
-    --model-overrides '{"change_weight": 2.0}' --steps "${STEPS:-1500}" --batch-size 16 --lr 2e-4 \
-    --warmup-steps 100 --min-lr-ratio 0.05 --weight-decay 0.01 --log-every 25 --checkpoint-every 250 \
-    --meta-inner-rule nsgd --meta-inner-lr 0.05 --seed "$seed" --held-out 0.05 --eval-episodes 10 \
-    --eval-mode random --max-minutes "${MAX_MINUTES:-55}"
+    --model-overrides '{"change_weight": 2.0}' --steps "${STEPS:-1200}" --batch-size 16 --lr 2e-4 \
+    --warmup-steps 100 --min-lr-ratio 0.05 --weight-decay 0.01 --log-every 25 --checkpoint-every 200 \
+    --meta-inner-rule nsgd --meta-inner-lr 0.05 --meta-oracle-weight 1.0 --meta-align-weight 0.5 \
+    --seed "$seed" --held-out 0.05 --eval-episodes 10 --eval-mode random --max-minutes "${MAX_MINUTES:-40}"
   end=$(date +%s)
   echo "{\"collect_s\": 0, \"train_and_eval_s\": $((end - start)), \"total_s\": $((end - start))}" \
     | tee "$work/$name/wall_time.json"

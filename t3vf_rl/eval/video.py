@@ -232,6 +232,12 @@ def write_video(path: str | Path, frames: dict[str, torch.Tensor], *, gap: int, 
         logger.warning("videos need imageio: pip install 't3vf-rl[video]'")
         return None
     array = compose_frames(frames, gap).numpy()
+    # pad to the codec's 8-pixel macro blocks ourselves (white, below/right): no resize, no ffmpeg warning
+    pad_h, pad_w = -array.shape[1] % 8, -array.shape[2] % 8
+    if pad_h or pad_w:
+        import numpy as np
+
+        array = np.pad(array, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), constant_values=255)
     path = Path(path).with_suffix(".mp4")
     try:
         import imageio_ffmpeg  # noqa: F401

@@ -33,8 +33,10 @@ _DESCRIPTIONS = {
         "test-time-training-aware objective (`t3vf-rl train --objective ttt-meta`, docs/training.md "
         "section 3b): an inner image-loss step on the image queries q from early pairs of an episode, "
         "then behaviour cloning and L_img on its later steps with the adapted q, back-propagated "
-        "through the inner step (second order), plus the plain loss at the unadapted q. L_img is "
-        "weighted toward the pixels that change (change_weight 2)."
+        "through the inner step (second order), plus the plain loss at the unadapted q; an oracle "
+        "branch (the same step on the expert's action loss, then BC later) and a gradient-alignment "
+        "term (1 - cos of grad_q L_img and grad_q L_act) make the image-loss step move q the way the "
+        "actions need. L_img is weighted toward the pixels that change (change_weight 2)."
     ),
 }
 
@@ -84,7 +86,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
             f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
             if wall else ""
         )
-        + ". Step time varied 0.3-0.9 s with the load of the other jobs.",
+        + f"; mean step time {summary['train_wall_s'] / max(1, summary['steps']):.2f} s with the load of the other jobs.",
         *(
             [
                 f"- Objective `ttt-meta` from `{train_cfg['init_checkpoint']}`: inner rule "
