@@ -45,7 +45,7 @@ def _assert_same(model, td: TensorDict) -> None:
             assert (new[key] - old[key]).abs().max().item() <= TOL, key
 
 
-@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean"])
+@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean", "tabletop-meta"])
 def test_shipped_checkpoints_unchanged_batch8_k5(name):
     model = load_checkpoint(name).eval()
     model.set_num_slots(8)
