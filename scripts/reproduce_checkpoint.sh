@@ -21,6 +21,17 @@ case "$name" in
   tabletop-meta)      pool=train; seed=0 ;;
   *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed or tabletop-meta)" >&2; exit 2 ;;
 esac
+# INSTALL=1: copy the run's final model, configs and dataset meta into t3vf_rl/checkpoints/<name>/.
+install_run() {
+  if [ "${INSTALL:-0}" = "1" ]; then
+    dest="t3vf_rl/checkpoints/$name"
+    mkdir -p "$dest"
+    cp "$run/model/model.safetensors" "$run/model/config.json" "$dest/"
+    cp "$run/train_config.json" "$dest/train_config.json"
+    cp "$data/meta.json" "$dest/dataset_meta.json"
+    echo "installed $dest"
+  fi
+}
 if [ "$name" = "tabletop-meta" ]; then
   init="${INIT:-$work/tabletop-perturbed/run/model}"
   if [ -z "${INIT:-}" ] && [ ! -f "$init/model.safetensors" ]; then
@@ -38,14 +49,7 @@ if [ "$name" = "tabletop-meta" ]; then
   end=$(date +%s)
   echo "{\"collect_s\": 0, \"train_and_eval_s\": $((end - start)), \"total_s\": $((end - start))}" \
     | tee "$work/$name/wall_time.json"
-  if [ "${INSTALL:-0}" = "1" ]; then
-    dest="t3vf_rl/checkpoints/$name"
-    mkdir -p "$dest"
-    cp "$run/model/model.safetensors" "$run/model/config.json" "$dest/"
-    cp "$run/train_config.json" "$dest/train_config.json"
-    cp "$data/meta.json" "$dest/dataset_meta.json"
-    echo "installed $dest"
-  fi
+  install_run
   exit 0
 fi
 data="$work/$name/demos"
@@ -63,11 +67,4 @@ t3vf-rl train --dataset "$data" --output "$run" --steps "${STEPS:-5000}" --batch
 end=$(date +%s)
 echo "{\"collect_s\": $((collected - start)), \"train_and_eval_s\": $((end - collected)), \"total_s\": $((end - start))}" \
   | tee "$work/$name/wall_time.json"
-if [ "${INSTALL:-0}" = "1" ]; then
-  dest="t3vf_rl/checkpoints/$name"
-  mkdir -p "$dest"
-  cp "$run/model/model.safetensors" "$run/model/config.json" "$dest/"
-  cp "$run/train_config.json" "$dest/train_config.json"
-  cp "$data/meta.json" "$dest/dataset_meta.json"
-  echo "installed $dest"
-fi
+install_run
