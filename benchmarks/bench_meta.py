@@ -4,7 +4,8 @@
 
 Times (in one process, alternating, one thread) a plain BC step of batch 32 and
 the meta-step (E=8 episodes, B=4 inner pairs, C=4 outer steps, base batch 16)
-in second- and first-order form on the shipped ``tabletop-perturbed`` weights,
+in second- and first-order form, and with the oracle branch and alignment
+term of ``tabletop-meta``, on the shipped ``tabletop-perturbed`` weights,
 and prints the ratios. Without a dataset it uses random synthetic batches of
 the same shapes.
 """
@@ -48,8 +49,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     model = load_checkpoint("tabletop-perturbed").train()
-    second = MetaObjective(model, MetaConfig(inner_lr=1000.0))
-    first = MetaObjective(model, MetaConfig(inner_lr=1000.0, first_order=True))
+    second = MetaObjective(model, MetaConfig())
+    first = MetaObjective(model, MetaConfig(first_order=True))
+    full = MetaObjective(model, MetaConfig(oracle_weight=1.0, align_weight=0.5))  # tabletop-meta's objective
     inner, outer, base, bc = random_batch(8, 4), random_batch(8, 4), random_batch(16), random_batch(32)
 
     def bc_step() -> None:
@@ -61,7 +63,8 @@ def main() -> None:
         loss.backward()
 
     runs = {"bc (batch 32)": bc_step, "ttt-meta 2nd order": lambda: meta_step(second),
-            "ttt-meta 1st order": lambda: meta_step(first)}
+            "ttt-meta 1st order": lambda: meta_step(first),
+            "+ oracle + alignment": lambda: meta_step(full)}
     times: dict[str, list[float]] = {k: [] for k in runs}
     for fn in runs.values():  # warm-up
         fn()

@@ -43,8 +43,9 @@ that matches training is ``--optimizer sgd --lr <alpha>`` (written to the run's
 ``summary.json`` and the checkpoint metadata as ``"ttt"``). The episodes of a
 meta-batch are expert demonstrations (with DART noise), not on-policy rollouts.
 
-Cost per step (default sizes, E=8, B=4, C=4, base batch 16): about 3x a
-plain-BC step of batch 32 (measured by ``benchmarks/bench_meta.py``).
+Cost per step (E=8, B=4, C=4, base batch 16): 3.3x a plain-BC step of batch 32
+second order, 2.6x first order, 5.4x with the oracle branch and alignment
+(``benchmarks/bench_meta.py``).
 """
 
 from __future__ import annotations
