@@ -189,6 +189,14 @@ def dataset(tmp_path):
     (["--steps", "0"], "--steps: got 0; expected an integer >= 1"),
     (["--steps", "-5"], "--steps: got -5"),
     (["--gap", "0"], "--gap: got 0; expected an integer >= 1, or -1"),
+    (["--objective", "meta"], "--objective: invalid value 'meta'"),
+    (["--objective", "ttt-meta", "--meta-inner-lr", "-1"], "--meta-inner-lr: got -1.0"),
+    (["--objective", "ttt-meta", "--meta-inner-rule", "adam"], "--meta-inner-rule: invalid value 'adam'"),
+    (["--objective", "ttt-meta", "--meta-group", "banana"], "--meta-group: invalid value 'banana'"),
+    (["--objective", "ttt-meta", "--meta-episodes", "0"], "--meta-episodes: got 0"),
+    (["--objective", "ttt-meta", "--meta-align-weight", "nan"], "--meta-align-weight: got nan"),
+    (["--objective", "ttt-meta", "--meta-align-weight", "1", "--meta-first-order", "true"],
+     "--meta-align-weight: needs the second-order graph"),
 ])
 def test_train_bad_values(argv, message, dataset, tmp_path, capsys):
     rc = cli_train.main(["--dataset", dataset, "--output", str(tmp_path / "run"), *argv])

@@ -64,6 +64,18 @@ def check(values: dict[str, Any]) -> None:
     check_choice("--eval-mode", values["eval_mode"], ("random", "deterministic"))
     if "objective" in values:
         check_choice("--objective", values["objective"], ("bc", "ttt-meta"))
+        check_choice("--meta-group", values["meta_group"],
+                     ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora"))
+        check_choice("--meta-inner-rule", values["meta_inner_rule"], ("nsgd", "sgd"))
+        check_float("--meta-inner-lr", values["meta_inner_lr"], min=0.0, min_open=True, max=1e4,
+                    what=" (the inner step size alpha)")
+        for name in ("meta_inner_steps", "meta_episodes", "meta_inner_pairs", "meta_outer_steps"):
+            check_int(f"--{name.replace('_', '-')}", values[name], min=1, max=1024)
+        for name in ("meta_base_weight", "meta_oracle_weight", "meta_align_weight"):
+            check_float(f"--{name.replace('_', '-')}", values[name], min=0.0, max=1e3)
+        if values["meta_align_weight"] > 0 and values["meta_first_order"]:
+            raise ConfigError("--meta-align-weight: needs the second-order graph; drop --meta-first-order "
+                              "or set --meta-align-weight 0")
 
 
 def main(argv: list[str] | None = None) -> int:
