@@ -393,7 +393,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             inner_lr=cfg.meta_inner_lr,
             learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
             episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
-            outer_steps=cfg.meta_outer_steps, base_batch=cfg.batch_size, base_weight=cfg.meta_base_weight,
+            outer_steps=cfg.meta_outer_steps, base_weight=cfg.meta_base_weight,
             oracle_weight=cfg.meta_oracle_weight, align_weight=cfg.meta_align_weight,
         )
         meta = MetaObjective(model, meta_cfg)

@@ -94,10 +94,8 @@ class MetaConfig:
     """B, early pairs per episode for the inner step (test time: ``batch_size``)."""
     outer_steps: int = 4
     """C, later steps per episode for the outer loss."""
-    base_batch: int = 16
-    """Rows of the plain Eq.-3 loss at the unadapted q (0 disables it)."""
     base_weight: float = 1.0
-    """Weight of that plain loss."""
+    """Weight of the plain Eq.-3 loss at the unadapted q on the caller's base batch (0 disables it)."""
     outer_image_weight: float = 1.0
     """Weight of L_img on the later steps with the adapted q (the held-out foresight term)."""
     oracle_weight: float = 0.0
