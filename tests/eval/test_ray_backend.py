@@ -132,7 +132,8 @@ def test_cli_eval_on_ray(tmp_path, ray_cluster, capsys, monkeypatch):
     assert cli_eval.main(argv) == 0
     assert "(6 run now)" in capsys.readouterr().out
     assert len(RecordStore(out / "episodes.jsonl")) == 6
-    assert len(list((out / "videos").rglob("*.*"))) == 2  # frames streamed back, written by the driver
+    if importlib.util.find_spec("imageio") is not None:  # the video extra
+        assert len(list((out / "videos").rglob("*.*"))) == 2  # frames streamed back, written by the driver
 
 
 @pytest.mark.skipif(HAVE_RAY, reason="checks the message shown when ray is not installed")
