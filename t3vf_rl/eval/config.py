@@ -28,6 +28,7 @@ from t3vf_rl.cli._args import (
     check_output_dir,
     check_types,
     did_you_mean,
+    scalar_type,
 )
 
 __all__ = [
@@ -283,22 +284,9 @@ def build_parser(cls: type = EvalConfig, *, prog: str = "t3vf-rl eval", descript
             parser.add_argument(opt, dest=f.name, nargs="*", default=default, metavar=item.__name__.upper(),
                                 type=_list_item(opt, item), help=helptext + " Space- or comma-separated.")
         else:
-            parser.add_argument(opt, dest=f.name, default=default, type=_scalar(opt, tp, optional),
+            parser.add_argument(opt, dest=f.name, default=default, type=scalar_type(tp, optional),
                                 metavar=tp.__name__.upper(), help=helptext)
     return parser
-
-
-def _scalar(opt: str, tp: type, optional: bool):
-    def convert(text: str):
-        if optional and text.lower() in ("none", ""):
-            return None
-        try:
-            return tp(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
-
-    convert.__name__ = tp.__name__
-    return convert
 
 
 def _list_item(opt: str, tp: type):

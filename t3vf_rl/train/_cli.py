@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl._fields import field_docs
-from t3vf_rl.cli._args import ConfigError, did_you_mean
+from t3vf_rl.cli._args import ConfigError, did_you_mean, scalar_type
 
 __all__ = ["VERBOSE", "FieldSpec", "field_docs", "fields_from_source", "parser_for", "parse_values", "parse_config"]
 
@@ -82,17 +82,6 @@ def _bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
 
 
-def _number(tp: type):
-    def convert(text: str):
-        try:
-            return tp(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
-
-    convert.__name__ = tp.__name__
-    return convert
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse that raises :class:`ConfigError` (with a did-you-mean for unknown options)."""
 
@@ -124,9 +113,9 @@ def parser_for(fields: list[FieldSpec] | type, prog: str, description: str) -> a
             kwargs.update(type=_bool, metavar="BOOL")
         elif ann.startswith(("list[", "tuple[")):
             inner = ann.split("[", 1)[1].split(",")[0].rstrip("]")
-            kwargs.update(type=_number(_SCALARS.get(inner, str)), nargs="+")
+            kwargs.update(type=scalar_type(_SCALARS.get(inner, str)), nargs="+")
         elif ann in _SCALARS:
-            kwargs.update(type=_number(_SCALARS[ann]))
+            kwargs.update(type=scalar_type(_SCALARS[ann]))
         parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kwargs)
     return parser
 
