@@ -24,6 +24,15 @@ the gate's window are reset at every episode start. ``--reset-policy never``
 (q carried from episode to episode) would make results depend on which worker
 ran what before, so it is refused (:meth:`EvalConfig.validate`).
 
+``t3vf-rl diagnose --backend ray`` (:func:`diagnose_ray`) uses the same
+workers: worker ``j % W`` runs the whole diagnosis
+(:func:`~t3vf_rl.eval.diagnose.diagnose_episodes`: base, method, oracle,
+replays) on its shard and returns the shard's per-episode rows and
+foresight-quality sums at the end (stage messages stream meanwhile); the
+driver merges the rows in episode order and adds the sums. A worker that dies
+is restarted and its whole shard rerun (a shard is returned whole or not at
+all, so no episode is lost or counted twice); the diagnosis has no resume.
+
 Examples:
     >>> shard_episodes(list(range(5)), 2)
     [[0, 2, 4], [1, 3]]
@@ -40,7 +49,7 @@ from typing import Any
 
 from t3vf_rl.eval.config import ConfigError, EvalConfig
 
-__all__ = ["RayEvaluator", "evaluate_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS"]
+__all__ = ["RayEvaluator", "evaluate_ray", "diagnose_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS"]
 
 logger = logging.getLogger(__name__)
 
@@ -98,6 +107,12 @@ class EvalWorker:
                                            seconds=seconds):
             yield "record", record, frames
         yield "seconds", seconds, None
+
+    def diagnose(self, episodes: Sequence[Any]):
+        """Yield ``("stage", message)`` per stage of the diagnosis of ``episodes``, then ``("result", (rows, sums))``."""
+        from t3vf_rl.eval.diagnose._run import iter_diagnose
+
+        yield from iter_diagnose(self.config, self.suite, self.backbone, episodes)
 
 
 class RayEvaluator:
@@ -275,6 +290,74 @@ class RayEvaluator:
                     logger.debug("could not cancel a Ray generator: %s", err)
         return seconds
 
+    def diagnose(self, episodes: Sequence[Any], *, on_stage: Callable[[str], None] | None = None,
+                 on_submit: Callable[[int], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        """:func:`~t3vf_rl.eval.diagnose.diagnose_episodes` over the workers (``config`` a ``DiagnoseConfig``).
+
+        Episode ``j`` goes to worker ``j % W``; each worker returns its shard's rows
+        and quality sums whole. Returns the rows in the order of ``episodes`` and the
+        merged sums. ``on_stage`` gets ``"worker w: <stage>"`` as the workers report
+        them; ``on_submit(w)`` is called each time worker ``w``'s shard is (re)submitted.
+        """
+        from t3vf_rl.eval.diagnose._run import merge_quality_sums
+
+        ray = self.ray
+        stage = on_stage or (lambda msg: logger.info("%s", msg))
+        episodes = list(episodes)
+        workers = min(self.workers, len(episodes))
+        if workers == 0:
+            return [], merge_quality_sums([])
+        shards = shard_episodes(episodes, workers)
+        self.start(workers)
+
+        def submit(w: int):
+            gen = self.actors[w].diagnose.options(num_returns="streaming").remote(shards[w])
+            if on_submit is not None:
+                on_submit(w)
+            return gen
+
+        gens = {w: submit(w) for w in range(workers)}
+        results: dict[int, tuple[list[dict[str, Any]], dict[str, Any]]] = {}
+        failures = [0] * workers
+        try:
+            while gens:
+                ready, _ = ray.wait(list(gens.values()), num_returns=1)
+                for gen in ready:
+                    w = next(k for k, v in gens.items() if v is gen)
+                    try:
+                        kind, payload = ray.get(next(gen))
+                    except StopIteration:
+                        del gens[w]
+                        if w not in results:
+                            raise RuntimeError(f"Ray worker {w} ended its shard without a result") from None
+                        continue
+                    except ray.exceptions.RayActorError as err:
+                        failures[w] += 1
+                        self.restarts += 1
+                        if failures[w] > self.max_restarts:
+                            raise RuntimeError(f"Ray worker {w} died {failures[w]} times ({type(err).__name__}); "
+                                               "the diagnosis has no resume: rerun the command") from err
+                        logger.warning("Ray worker %d died (%s); rerunning its shard of %d episodes",
+                                       w, type(err).__name__, len(shards[w]))
+                        results.pop(w, None)
+                        gens[w] = submit(w)
+                        continue
+                    if kind == "stage":
+                        stage(f"worker {w}: {payload}")
+                    else:
+                        results[w] = payload
+        finally:
+            for gen in gens.values():  # failed: the shards still running are abandoned
+                try:
+                    ray.cancel(gen)
+                except Exception as err:  # best effort; shutdown() kills the actors anyway
+                    logger.debug("could not cancel a Ray generator: %s", err)
+        order = {e.key: i for i, e in enumerate(episodes)}
+        rows = sorted((r for w in range(workers) for r in results[w][0]), key=lambda r: order[r["key"]])
+        if [r["key"] for r in rows] != [e.key for e in episodes]:  # each episode exactly once
+            raise RuntimeError("Ray diagnosis: the workers' rows do not match the episodes (one missing or doubled)")
+        return rows, merge_quality_sums([results[w][1] for w in range(workers)])
+
     def shutdown(self) -> None:
         """Kill the workers, and the local Ray instance if this evaluator started it."""
         for a in self.actors:
@@ -296,3 +379,10 @@ def evaluate_ray(config: EvalConfig, episodes: Sequence[Any], *, store: Any, bac
     """Run :class:`RayEvaluator` once (start, evaluate, shut down); ``kwargs`` as :func:`~t3vf_rl.eval.runner.evaluate`."""
     with RayEvaluator(config, backbone=backbone) as ev:
         return ev.evaluate(episodes, store=store, **kwargs)
+
+
+def diagnose_ray(config: Any, episodes: Sequence[Any], *, backbone: Any = None,
+                 on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """:meth:`RayEvaluator.diagnose` once (start, diagnose, shut down) for a ``DiagnoseConfig``: ``(rows, sums)``."""
+    with RayEvaluator(config, backbone=backbone) as ev:
+        return ev.diagnose(episodes, on_stage=on_stage)

@@ -36,7 +36,7 @@ _EXPORTS = {
     "SlotBank": "_replay", "action_shifts": "_replay", "heldout_gains": "_replay", "replay_versions": "_replay",
     "aggregate_cell": "_report", "auc_within": "_report", "mean_ci": "_report",
     "DiagnoseResult": "_run", "base_foresight_quality": "_run", "diagnose_episodes": "_run",
-    "run_diagnose": "_run",
+    "iter_diagnose": "_run", "merge_quality_sums": "_run", "summarize_quality_sums": "_run", "run_diagnose": "_run",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -11,8 +11,7 @@ __all__ = ["DiagnoseConfig", "DIAGNOSE_METHODS", "EXCLUDED_OPTIONS"]
 #: Adapting methods the diagnosis can examine (ttt: unfiltered, t3vf: the gated one).
 DIAGNOSE_METHODS: tuple[str, ...] = ("ttt", "t3vf")
 #: EvalConfig fields that mean nothing here (no command-line option).
-EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "fixed_threshold", "chunk", "videos", "backend", "workers",
-                                     "address", "gpus_per_worker", "overlap")
+EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "fixed_threshold", "chunk", "videos", "overlap")
 #: Upper bound of ``--updates`` (versions kept per episode; bounded by the episode length anyway).
 MAX_UPDATES = 200
 
@@ -40,10 +39,7 @@ class DiagnoseConfig(EvalConfig):
 
     def validate(self) -> DiagnoseConfig:
         """Every check of :meth:`EvalConfig.validate`, then the diagnosis' own; imports no torch."""
-        super().validate()
-        if getattr(self, "backend", "local") != "local":
-            raise ConfigError(f"--backend: got {self.backend!r}; the diagnosis records every step in this "
-                              "process, so it runs with the local backend only")
+        super().validate()  # --backend ray: needs ray, refuses --reset-policy never (shard-dependent)
         if self.split.startswith("eval"):
             raise ConfigError(
                 f"--split: got {self.split!r}; the diagnosis chooses hyperparameters, so it refuses the "

@@ -13,7 +13,9 @@ assignment, per-episode seeded noise and collector loop:
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import hashlib
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,11 +28,11 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from t3vf_rl import keys as K
-from t3vf_rl.eval.runner import EvalEpisode, MethodRun, Suite, assign_episodes
+from t3vf_rl.eval.runner import EvalEpisode, MethodRun, Suite, assign_episodes, policy_seed
 from t3vf_rl.ttt.trainer import TTTConfig, TTTTrainer
 
 __all__ = ["Version", "Trajectory", "TrajectoryRecorder", "ExpertOracle", "expert_action_loss", "run_method",
-           "chunk_shape"]
+           "chunk_shape", "draw_seed", "seeded_global_rng"]
 
 logger = logging.getLogger(__name__)
 
@@ -178,6 +180,29 @@ def expert_action_loss(backbone: nn.Module, pairs: TensorDictBase, group: str) -
                                 group=group)
 
 
+def draw_seed(episode_seed: int, step: int, call: int) -> int:
+    """The RNG seed of one oracle loss call: a hash of the episode's seed, the update's last step and the grad step.
+
+    Examples:
+        >>> draw_seed(7, 3, 1) == draw_seed(7, 3, 1) != draw_seed(7, 3, 2)
+        True
+    """
+    digest = hashlib.blake2b(f"oracle|{episode_seed}|{step}|{call}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
+
+
+@contextlib.contextmanager
+def seeded_global_rng(seed: int, device: torch.device):
+    """torch's global RNG (the CPU's, and ``device``'s on CUDA) seeded with ``seed`` inside; restored on exit."""
+    cuda = device.type == "cuda"
+    index = (device.index if device.index is not None else torch.cuda.current_device()) if cuda else None
+    with torch.random.fork_rng(devices=[index] if cuda else []):
+        torch.default_generator.manual_seed(seed)
+        if cuda:
+            torch.cuda.default_generators[index].manual_seed(seed)
+        yield
+
+
 class ExpertOracle(TensorDictModuleBase):
     """Policy wrapper: test-time training of the same group and schedule with the expert's action labels.
 
@@ -191,6 +216,16 @@ class ExpertOracle(TensorDictModuleBase):
     Departure: the schedule is always the unfiltered one (every state is
     labelled; the gate is not applied), as in the measurement the issue cites.
 
+    Per-episode draws: ``backbone.action_loss`` samples its flow-matching
+    (noise, time) from torch's global RNG. So that an episode's oracle does not
+    depend on which episodes run beside it (the env batch, a Ray worker's
+    shard), each ready slot's B pairs get their own loss call under the global
+    RNG seeded by :func:`draw_seed` (the episode's policy seed, the update's
+    last step, the grad step), restored afterwards. That is one call per ready
+    slot at each update (every B steps), not one batched call; and the draws
+    differ from the version that seeded the RNG once per run (same
+    statistics, other samples).
+
     Args:
         policy: the policy to run.
         backbone: the backbone inside ``policy`` (must have ``action_loss``).
@@ -198,10 +233,12 @@ class ExpertOracle(TensorDictModuleBase):
         expert: ``expert(env) -> [N, A]`` labels.
         config: the TTT hyperparameters (group, B, lr, ...).
         num_envs: N.
+        seeds: int64 ``[N, E]``: the seed of the e-th episode of env i's list (default: zeros).
     """
 
     def __init__(self, policy: TensorDictModuleBase, backbone: nn.Module, env: Any,
-                 expert: Callable[[Any], torch.Tensor], config: TTTConfig, num_envs: int):
+                 expert: Callable[[Any], torch.Tensor], config: TTTConfig, num_envs: int,
+                 seeds: torch.Tensor | None = None):
         super().__init__()
         if not hasattr(backbone, "action_loss"):
             raise TypeError(f"{type(backbone).__name__} has no action_loss(inputs, actions, mask, group): "
@@ -216,8 +253,21 @@ class ExpertOracle(TensorDictModuleBase):
         self.chunk, self.action_dim = chunk_shape(backbone)
         if hasattr(backbone, "prepare_group"):  # e.g. a prefix group needs the raw inputs in each pair
             backbone.prepare_group(config.group)
-        self.trainer = TTTTrainer(backbone, copy.copy(config), loss_fn=expert_action_loss,
-                                  pair_target_key="target_action")
+        self.seeds = torch.zeros(num_envs, 1, dtype=torch.long) if seeds is None else torch.as_tensor(seeds).long()
+        self._calls = 0
+        self.trainer = TTTTrainer(backbone, copy.copy(config), loss_fn=self._loss, pair_target_key="target_action")
+
+    def _loss(self, backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:
+        b = self.trainer.config.batch_size
+        seeds = pairs.get("rng_seed").tolist()
+        last = pairs.get("rng_step").reshape(-1, b).amax(1).tolist()
+        device = pairs.get("target_action").device
+        self._calls += 1
+        losses = []
+        for r, step in enumerate(last):  # a ready slot's B consecutive pairs: one episode, one update
+            with seeded_global_rng(draw_seed(seeds[r * b], step, self._calls), device):
+                losses.append(expert_action_loss(backbone, pairs[r * b:(r + 1) * b], group))
+        return torch.cat(losses)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.num_envs
@@ -233,10 +283,13 @@ class ExpertOracle(TensorDictModuleBase):
         mask = torch.zeros(n, self.chunk, dtype=torch.bool)
         mask[:, 0] = True
         backbone = self.backbone[0]
+        ids = tensordict.get(K.EPISODE_ID_KEY).reshape(n).long()
+        seed = self.seeds.gather(1, ids.clamp(min=0).unsqueeze(1)).squeeze(1)
         pairs = TensorDict({"inputs": tensordict.select(*backbone.pair_input_keys).clone().reshape(n),
-                            "target_action": target, "target_mask": mask}, [n])
-        ids = tensordict.get(K.EPISODE_ID_KEY).reshape(n)
+                            "target_action": target, "target_mask": mask,
+                            "rng_seed": seed, "rng_step": steps.long().cpu()}, [n])
         self.trainer.observe(pairs, valid=ids >= 0)
+        self._calls = 0
         self.trainer.update()
         return tensordict
 
@@ -250,17 +303,21 @@ def run_method(name: str, method, episodes: Sequence[EvalEpisode], backbone: nn.
     episode, in completion order, with ``episode``, ``success`` and ``updates`` set.
     """
     num_envs = min(config.num_envs, len(episodes))
+    assignment = assign_episodes(episodes, num_envs)
     holder: dict[str, Any] = {}
 
     def wrap(policy, bb, env):
         rec = TrajectoryRecorder(policy, bb, num_envs, group=record_group)
         holder["recorder"] = rec
         if oracle is not None:
-            holder["oracle"] = ExpertOracle(rec, bb, env, suite.expert_actions, oracle, num_envs)
+            seeds = torch.zeros(num_envs, max(len(a) for a in assignment), dtype=torch.long)
+            for i, lst in enumerate(assignment):
+                seeds[i, :len(lst)] = torch.tensor([policy_seed(e, config.seed) for e in lst], dtype=torch.long)
+            holder["oracle"] = ExpertOracle(rec, bb, env, suite.expert_actions, oracle, num_envs, seeds=seeds)
             return holder["oracle"]
         return rec
 
-    run = MethodRun(name, method, assign_episodes(episodes, num_envs), backbone, suite, config, wrap_policy=wrap)
+    run = MethodRun(name, method, assignment, backbone, suite, config, wrap_policy=wrap)
     try:
         finished = run.take(run.total)
     finally:

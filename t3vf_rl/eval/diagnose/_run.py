@@ -23,7 +23,8 @@ from t3vf_rl.eval.runner import EvalEpisode, load_backbone, load_suite, method_f
 from t3vf_rl.ttt.recipe import GateConfig, Method
 from t3vf_rl.ttt.trainer import TTTConfig
 
-__all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "base_foresight_quality", "default_output_dir"]
+__all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "iter_diagnose", "base_foresight_quality",
+           "merge_quality_sums", "summarize_quality_sums", "default_output_dir"]
 
 logger = logging.getLogger(__name__)
 
@@ -87,11 +88,12 @@ def base_foresight_quality(config: DiagnoseConfig) -> tuple[dict[str, Any], dict
     """Run the base policy on ``config``'s episodes; foresight quality per dimension, overall, episode count."""
     suite, backbone, episodes = _setup(config)
     base = run_method("base", method_for("base", config), episodes, backbone, suite, config)
-    per_dim, overall = _quality(backbone, base, config)
-    return per_dim, overall, len(base)
+    quality = summarize_quality_sums(_quality_sums(backbone, base, config))
+    return quality["per_dimension"], quality["overall"], len(base)
 
 
-def _quality(backbone: nn.Module, trajs: Sequence[Trajectory], config: DiagnoseConfig):
+def _quality_sums(backbone: nn.Module, trajs: Sequence[Trajectory], config: DiagnoseConfig) -> dict[str, Any]:
+    """The foresight-quality sums of ``trajs`` per dimension and overall (summed, not summarised: mergeable)."""
     sums: dict[str, dict[str, float]] = {}
     total: dict[str, float] = {}
     for t in trajs:
@@ -100,50 +102,72 @@ def _quality(backbone: nn.Module, trajs: Sequence[Trajectory], config: DiagnoseC
         for k, v in s.items():
             acc[k] = acc.get(k, 0.0) + v
             total[k] = total.get(k, 0.0) + v
-    per_dim = {d: summarize_quality(s) for d, s in sums.items()}
-    return per_dim, summarize_quality(total) if total else {}
+    return {"per_dimension": sums, "overall": total}
 
 
-def diagnose_episodes(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: Sequence[EvalEpisode],
-                      on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Per-episode diagnostics of ``episodes`` (the rows the cells aggregate) and the foresight quality.
+def merge_quality_sums(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Add the quality sums of several shards (as :func:`diagnose_episodes` returns them).
 
-    Runs base, the method (closed loop, versions recorded) and, where possible,
-    the expert oracle; then replays test-time training on the base trajectories
-    and evaluates every version offline.
+    Examples:
+        >>> a = {"per_dimension": {"camera": {"pairs": 2.0}}, "overall": {"pairs": 2.0}}
+        >>> b = {"per_dimension": {"camera": {"pairs": 1.0}, "light": {"pairs": 3.0}}, "overall": {"pairs": 4.0}}
+        >>> merge_quality_sums([a, b])
+        {'per_dimension': {'camera': {'pairs': 3.0}, 'light': {'pairs': 3.0}}, 'overall': {'pairs': 6.0}}
     """
-    stage = on_stage or (lambda msg: logger.info("%s", msg))
+    per_dim: dict[str, dict[str, float]] = {}
+    total: dict[str, float] = {}
+    for part in parts:
+        for d, sums in part["per_dimension"].items():
+            acc = per_dim.setdefault(d, {})
+            for k, v in sums.items():
+                acc[k] = acc.get(k, 0.0) + v
+        for k, v in part["overall"].items():
+            total[k] = total.get(k, 0.0) + v
+    return {"per_dimension": per_dim, "overall": total}
+
+
+def summarize_quality_sums(sums: dict[str, Any]) -> dict[str, Any]:
+    """``{"per_dimension": {dim: summary}, "overall": summary}`` from (merged) quality sums."""
+    return {"per_dimension": {d: summarize_quality(s) for d, s in sums["per_dimension"].items()},
+            "overall": summarize_quality(sums["overall"]) if sums["overall"] else {}}
+
+
+def iter_diagnose(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: Sequence[EvalEpisode]):
+    """:func:`diagnose_episodes` as a generator: ``("stage", message)`` per stage, then ``("result", (rows, sums))``.
+
+    What the Ray workers run (:meth:`~t3vf_rl.eval.ray_backend.RayEvaluator.diagnose` streams the stages).
+    """
     ks = list(config.updates)
     ttt_cfg = _ttt_config(config)
     t0 = time.perf_counter()
-    stage(f"base: {len(episodes)} episodes")
+    yield "stage", f"base: {len(episodes)} episodes"
     base = run_method("base", method_for("base", config), episodes, backbone, suite, config)
-    stage(f"{config.method}: closed loop ({time.perf_counter() - t0:.0f}s)")
+    yield "stage", f"{config.method}: closed loop ({time.perf_counter() - t0:.0f}s)"
     method = method_for(config.method, config)
     adapted = run_method(config.method, method, episodes, backbone, suite, config, record_group=config.group)
     oracle: list[Trajectory] | None = None
     has_expert = hasattr(suite, "expert_actions")
     has_loss = hasattr(backbone, "action_loss")
     if config.oracle and has_expert and has_loss:
-        stage(f"oracle: expert action loss in place of L_img ({time.perf_counter() - t0:.0f}s)")
-        torch.manual_seed(config.seed)  # the action loss draws its (noise, time) from the global RNG
+        yield "stage", f"oracle: expert action loss in place of L_img ({time.perf_counter() - t0:.0f}s)"
+        # the action loss's (noise, time) draws are keyed per episode and update (ExpertOracle), not global
         oracle = run_method("oracle", Method("oracle", adapt=False, gate=GateConfig(mode="off")), episodes,
                             backbone, suite, config, oracle=ttt_cfg)
     elif config.oracle:
         logger.warning("oracle ceiling skipped: %s", "the suite has no expert_actions" if not has_expert
                        else f"{type(backbone).__name__} has no action_loss")
-    stage(f"replay on the base trajectories ({time.perf_counter() - t0:.0f}s)")
+    yield "stage", f"replay on the base trajectories ({time.perf_counter() - t0:.0f}s)"
     use_gate = method.gate.mode != "off"
     replayed = replay_versions(backbone, base, ttt_cfg, gap=config.gap, max_updates=max(ks), use_gate=use_gate)
-    stage(f"held-out losses and action shifts ({time.perf_counter() - t0:.0f}s)")
+    yield "stage", f"held-out losses and action shifts ({time.perf_counter() - t0:.0f}s)"
     gains = heldout_gains(backbone, base, replayed, group=config.group, gap=config.gap, ks=ks,
                           early_steps=config.early_steps)
     shifts = action_shifts(backbone, base, replayed, group=config.group, ks=ks, window=config.shift_steps,
                            run_seed=config.seed)
     closed = heldout_gains(backbone, adapted, [t.versions for t in adapted], group=config.group, gap=config.gap,
                            ks=ks, early_steps=config.early_steps)
-    stage(f"foresight quality ({time.perf_counter() - t0:.0f}s)")
-    quality = _quality(backbone, base, config)
+    yield "stage", f"foresight quality ({time.perf_counter() - t0:.0f}s)"
+    quality = _quality_sums(backbone, base, config)
     by_key = {t.episode.key: t for t in adapted}
     by_key_closed = {t.episode.key: g for t, g in zip(adapted, closed, strict=True)}
     oracle_by_key = {t.episode.key: t for t in oracle} if oracle is not None else {}
@@ -164,7 +188,33 @@ def diagnose_episodes(config: DiagnoseConfig, suite: Any, backbone: nn.Module, e
         })
     order = {e.key: i for i, e in enumerate(episodes)}
     rows.sort(key=lambda r: order[r["key"]])
-    return rows, {"per_dimension": quality[0], "overall": quality[1]}
+    yield "result", (rows, quality)
+
+
+def diagnose_episodes(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: Sequence[EvalEpisode],
+                      on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-episode diagnostics of ``episodes`` (the rows the cells aggregate) and the foresight-quality sums.
+
+    Runs base, the method (closed loop, versions recorded) and, where possible,
+    the expert oracle; then replays test-time training on the base trajectories
+    and evaluates every version offline. Returns ``(rows, sums)``: one row per
+    episode in the order of ``episodes``, and the quality sums
+    (:func:`merge_quality_sums` adds those of several shards,
+    :func:`summarize_quality_sums` turns them into the report's numbers).
+
+    A row depends only on its episode, not on which episodes share the call
+    (the shard of a Ray worker), up to float rounding from batching several
+    episodes in one model call: the action noise, the oracle's action-loss
+    draws and q's resets are all per episode (``--reset-policy never`` is the
+    exception: q then carries over from the previous episode of the same env).
+    """
+    stage = on_stage or (lambda msg: logger.info("%s", msg))
+    for kind, payload in iter_diagnose(config, suite, backbone, episodes):
+        if kind == "stage":
+            stage(payload)
+        else:
+            return payload
+    raise RuntimeError("iter_diagnose ended without a result")
 
 
 def _cells(rows: Sequence[dict[str, Any]], ks: Sequence[int], quality: dict[str, Any]) -> dict[str, Any]:
@@ -209,7 +259,14 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
     out_dir.mkdir(parents=True, exist_ok=True)
     ks = list(config.updates)
-    rows, quality = diagnose_episodes(config, suite, backbone, episodes, on_stage)
+    if config.backend == "ray":
+        from t3vf_rl.eval.ray_backend import diagnose_ray
+
+        # the workers load the suite and the checkpoint themselves; this process checked them (_setup)
+        rows, sums = diagnose_ray(config, episodes, on_stage=on_stage)
+    else:
+        rows, sums = diagnose_episodes(config, suite, backbone, episodes, on_stage)
+    quality = summarize_quality_sums(sums)
     cells = _cells(rows, ks, quality)
     seconds = time.perf_counter() - start
     data = _json_ready({
