@@ -224,6 +224,32 @@ class FlowMatchingActionHead(nn.Module):
             cached = self.__dict__["_time_cache"] = (key, terms)
         return cached[1]
 
+    def _fast_euler(self, x: torch.Tensor, c: torch.Tensor, dt: float) -> torch.Tensor:
+        """The no-grad Euler loop of :meth:`sample` on ``x [B, K, flat]``, ``c [B, hidden]`` (bit-identical).
+
+        Why: the per-step network is a dozen small ops on ``B * K`` rows, so the module
+        calls and the broadcast copy of ``c`` cost as much as the matmuls; here every
+        step is plain ``addmm`` / ``layer_norm`` / ``gelu`` calls on 2-D rows, the
+        embedded times come from :meth:`_time_terms`, the condition is added by
+        broadcasting (never expanded to ``K`` copies).
+        """
+        b, k, flat = x.shape
+        hidden = c.shape[-1]
+        terms = self._time_terms(x)
+        x = x.reshape(b * k, flat)
+        blocks = [(blk.net[0], blk.net[1], blk.net[3]) for blk in self.blocks]
+        ln_out, lin_out = self.out
+        for i in range(self.num_steps):
+            h = F.linear(x, self.inp.weight, self.inp.bias)
+            h = (h.view(b, k, hidden) + terms[i]).add_(c[:, None]).view(b * k, hidden)
+            for ln, fc1, fc2 in blocks:
+                r = F.layer_norm(h, (hidden,), ln.weight, ln.bias, ln.eps)
+                r = F.gelu(F.linear(r, fc1.weight, fc1.bias))
+                h = F.linear(r, fc2.weight, fc2.bias).add_(h)  # x + net(x), same sum
+            r = F.layer_norm(h, (hidden,), ln_out.weight, ln_out.bias, ln_out.eps)
+            x = x + dt * F.linear(r, lin_out.weight, lin_out.bias)
+        return x
+
     def loss(
         self, cond: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
@@ -273,8 +299,11 @@ class FlowMatchingActionHead(nn.Module):
                 b, num_samples, flat, generator=generator, device=cond.device, dtype=cond.dtype
             )
         dt = 1.0 / self.num_steps
-        terms = self._time_terms(x) if cache_time and not torch.is_grad_enabled() else None
+        if cache_time and not torch.is_grad_enabled():
+            return self._fast_euler(x, c[:, 0], dt).clamp(-1, 1).reshape(
+                b, num_samples, self.chunk_size, self.action_dim
+            )
         for i in range(self.num_steps):
             t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast
-            x = x + dt * self.velocity(x, t, c, None if terms is None else terms[i])
+            x = x + dt * self.velocity(x, t, c)
         return x.clamp(-1, 1).reshape(b, num_samples, self.chunk_size, self.action_dim)

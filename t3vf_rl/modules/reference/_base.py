@@ -564,6 +564,22 @@ class ForesightVLABase(VFBackbone):
             return None
         return slot
 
+    def _fast_act(
+        self,
+        image: torch.Tensor,
+        state: torch.Tensor,
+        tokens: torch.Tensor,
+        slot: torch.Tensor,
+        out_from: int,
+    ) -> tuple[Prefix, torch.Tensor] | None:
+        """Optional act-time path: (prefix, final states of the query rows ``out_from:``), or None.
+
+        A backbone may compute both faster when :meth:`_shortcuts` apply; the result must
+        equal :meth:`_prefix` + :meth:`_query_states` to float rounding. None (default):
+        the forward uses the two-stage path.
+        """
+        return None
+
     # ------------------------------------------------------------------ model
     def _prefix(
         self,
@@ -676,9 +692,16 @@ class ForesightVLABase(VFBackbone):
         who = f"{type(self).__name__}.forward"
         inp, lead = self._read_inputs(tensordict, who)
         c = self.config
-        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
-        states = self._query_states(prefix, inp["slot"])
         qi = c.num_image_queries
+        # without foresight only the action queries' final states are read
+        out_from = 0 if c.write_foresight else qi
+        fast = self._fast_act(inp["image"], inp["state"], inp["tokens"], inp["slot"], out_from)
+        if fast is None:
+            prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
+            states = self._query_states(prefix, inp["slot"])[:, out_from:]
+        else:
+            prefix, states = fast
+        qi -= out_from  # states holds query rows out_from:
         deterministic = self._deterministic()
         noise = None if deterministic else tensordict.get(K.ACTION_NOISE_KEY, None)
         samples = self.action_head.sample(

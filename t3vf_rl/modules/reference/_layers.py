@@ -125,12 +125,17 @@ class ImageTokenizer(nn.Module):
         image: torch.Tensor,
         norm: SlotChannelAffine | None = None,
         slot: torch.Tensor | None = None,
+        fast: bool = False,
     ) -> torch.Tensor:
         """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``.
 
         ``norm``/``slot``: a per-slot affine applied after each GroupNorm of the
         stem (the ``"encoder_norm"`` adapted group); identity at its init.
+        ``fast``: the act-time path (no autograd only; same result to float rounding),
+        see :meth:`_fast_forward`.
         """
+        if fast and not torch.is_grad_enabled():
+            return self._fast_forward(image, norm, slot)
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image
         b, _, h, w = x.shape
         x = torch.cat([(x - 0.5) / 0.25, coord_channels(b, h, w, x)], dim=1)
@@ -140,6 +145,65 @@ class ImageTokenizer(nn.Module):
             heat = self.heat(f) * self.log_temp.exp()
             prob = heat.flatten(2).softmax(-1)  # [B, K, h*w]
             coords = coord_channels(1, f.shape[-2], f.shape[-1], f).flatten(2)[0]  # [2, h*w]
+            kp = prob @ coords.T  # [B, K, 2]
+            kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
+            tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)
+        return self.norm(tokens)
+
+    def _folded(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Weights of :meth:`_fast_forward`, rebuilt when a parameter changes (version-keyed).
+
+        The input scaling ``(x / 255 - 0.5) / 0.25`` and the constant CoordConv channels
+        are linear in the first 1x1 conv: fold them into its weight and a per-position
+        bias map (the coordinate channels are never materialised).
+        """
+        conv = self.stem[1]
+        h, w = image.shape[-2] // 4, image.shape[-1] // 4
+        key = (tuple((id(p), p.data_ptr(), p._version) for p in conv.parameters()),
+               image.dtype, image.device, h, w)
+        cached = self.__dict__.get("_fold_cache")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        c1 = conv.out_channels
+        wgt = conv.weight.reshape(c1, 5, 16)  # unshuffled channel = c * 16 + (dy * 4 + dx)
+        scale = 1 / (255 * 0.25) if image.dtype == torch.uint8 else 1 / 0.25
+        coords = F.pixel_unshuffle(coord_channels(1, 4 * h, 4 * w, conv.weight), 4)[0]  # [32, h, w]
+        bias = conv.bias[:, None] - 2.0 * wgt[:, :3].sum((1, 2))[:, None]
+        bias = bias + wgt[:, 3:].reshape(c1, 32) @ coords.reshape(32, h * w)  # [c1, h*w]
+        out = ((wgt[:, :3] * scale).reshape(c1, 48).contiguous(), bias.contiguous())
+        self.__dict__["_fold_cache"] = (key, out)
+        return out
+
+    def _fast_forward(
+        self, image: torch.Tensor, norm: SlotChannelAffine | None, slot: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The act-time :meth:`forward` (same result to float rounding, ~3e-6 after the LayerNorm).
+
+        Why each step: the first layer is one matmul on space-to-depth rows with the input
+        scaling and CoordConv channels folded in (:meth:`_folded`; no 5-channel float image,
+        no pixel_unshuffle). The rest is :meth:`forward`'s: the 3x3 convs stay NCHW
+        (channels-last made GroupNorm and GELU several times slower here) and the patch /
+        heat-map convs stay convs (as matmuls they were no faster).
+        """
+        b, _, hh, ww = image.shape
+        h, w = hh // 4, ww // 4
+        w_img, bias = self._folded(image)
+        x = image.float() if image.dtype == torch.uint8 else image
+        x = x.reshape(b, 3, h, 4, w, 4).permute(0, 1, 3, 5, 2, 4).reshape(b, 48, h * w)
+        f = torch.matmul(w_img, x).add_(bias).view(b, -1, h, w)  # [B, c1, h, w], NCHW
+        i = 0
+        for m in list(self.stem)[2:]:
+            for leaf in m if isinstance(m, nn.Sequential) else [m]:
+                f = leaf(f)
+                if isinstance(leaf, nn.GroupNorm):
+                    if norm is not None:
+                        f = norm(i, f, slot)
+                    i += 1
+        tokens = self.patch(f).flatten(2).transpose(1, 2) + self.patch_pos
+        if self.num_keypoints:
+            heat = self.heat(f) * self.log_temp.exp()
+            prob = heat.flatten(2).softmax(-1)  # [B, K, h*w]
+            coords = coord_channels(1, h, w, f).flatten(2)[0]  # [2, h*w]
             kp = prob @ coords.T  # [B, K, 2]
             kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
             tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)

@@ -9,7 +9,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
+from t3vf_rl.modules.heads import low_res_context
+from t3vf_rl.modules.reference._base import (
+    TINY_SHARED,
+    ForesightVLABase,
+    ForesightVLAConfig,
+    Prefix,
+)
 from t3vf_rl.modules.reference._layers import InstructionPooler, SlotLoRA
 from t3vf_rl.modules.tokenizer import ByteTokenizer
 
@@ -62,6 +68,21 @@ class _Adapter:
         return torch.cat([y[:, : self.start], y[:, self.start :] + delta], dim=1)
 
 
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """Attention ``[B, H, T, hd] x [B, H, S, hd]`` under an additive ``bias [T, S]`` (0 / -inf) -> ``[B, T, H*hd]``.
+
+    Why: for these few-token sequences two batched matmuls and a softmax beat the
+    fused CPU kernel (same result to float rounding).
+    """
+    b, heads, t, hd = q.shape
+    s = k.shape[2]
+    scores = torch.baddbmm(
+        bias, q.reshape(b * heads, t, hd), k.reshape(b * heads, s, hd).transpose(1, 2), alpha=hd**-0.5
+    )
+    out = torch.bmm(scores.softmax(-1), v.reshape(b * heads, s, hd))
+    return out.view(b, heads, t, hd).transpose(1, 2).reshape(b, t, heads * hd)
+
+
 class _Block(nn.Module):
     """Pre-LN transformer block whose attention can extend cached keys/values."""
 
@@ -99,6 +120,46 @@ class _Block(nn.Module):
             out = adapter(1, a, out)
         x = x + out
         x = x + self.mlp(self.norm2(x))
+        return x, (k, v)
+
+    def fast_forward(
+        self, x: torch.Tensor, bias: torch.Tensor, rows_from: int = 0, adapter: _Adapter | None = None
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """The act-time :meth:`forward` of a whole sequence (no past) under an additive mask ``bias``.
+
+        Only rows ``rows_from:`` get attention, projection and MLP (their states are
+        returned); every row gets its K/V. Why: in the last layer only the K/V of the
+        prefix and the states of the action queries are ever read.
+        """
+        b, t, d = x.shape
+        hd = d // self.heads
+        h = F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
+        if rows_from == 0:
+            qkv = F.linear(h, self.qkv.weight, self.qkv.bias)
+            if adapter is not None:
+                qkv = adapter(0, h, qkv)
+            q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4)
+        else:  # why: queries only for the rows that attend; keys/values for all
+            kv = F.linear(h, self.qkv.weight[d:], self.qkv.bias[d:])
+            hq = h[:, rows_from:]
+            q = F.linear(hq, self.qkv.weight[:d], self.qkv.bias[:d])
+            if adapter is not None:  # the adapted rows start:, a superset of the rows that attend
+                start = adapter.start
+                assert rows_from >= start, (rows_from, start)
+                delta = adapter.lora.delta(2 * adapter.layer, h[:, start:], adapter.slot)
+                kv = torch.cat([kv[:, :start], kv[:, start:] + delta[..., d:]], dim=1)
+                q = q + delta[:, rows_from - start :, :d]
+            k, v = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4)
+            q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
+            x = x[:, rows_from:]
+        a = _attend(q, k, v, bias[rows_from:])
+        out = F.linear(a, self.proj.weight, self.proj.bias)
+        if adapter is not None:
+            out = _Adapter(adapter.lora, adapter.layer, adapter.slot, max(adapter.start - rows_from, 0))(1, a, out)
+        x = x + out
+        fc1, fc2 = self.mlp[0], self.mlp[2]
+        m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
+        x = x + F.linear(F.gelu(F.linear(m, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
         return x, (k, v)
 
 
@@ -197,3 +258,56 @@ class ReferenceVF(ForesightVLABase):
             )
             kv.append(layer_kv)
         return (x if prefix_only else self.final_norm(x)), kv
+
+    def _fast_act(
+        self,
+        image: torch.Tensor,
+        state: torch.Tensor,
+        tokens: torch.Tensor,
+        slot: torch.Tensor,
+        out_from: int,
+    ) -> tuple[Prefix, torch.Tensor] | None:
+        """Act-time prefix and query states in ONE pass over ``[prefix | queries]`` (no autograd).
+
+        Why: the prefix never attends to the queries, so running both under the full
+        mask gives the same prefix K/V and query states (the joint reference
+        :meth:`_joint_query_states`) with half the kernel launches of the two-stage
+        path; in the last layer only the query rows ``out_from:`` get attention and
+        MLP (the prefix only needs its K/V there).
+        """
+        if not self._shortcuts():
+            return None
+        c = self.config
+        b, tp = image.shape[0], self.prefix_length
+        inst, _ = self._instruction(tokens)
+        x = torch.cat(
+            [
+                inst,
+                self.state_encoder(state),
+                self.gap_token.expand(b, -1, -1),
+                self.image_tokens(image, self._encoder_norm(), slot, fast=True),
+                self.image_queries(slot),
+                self.action_queries(slot),
+            ],
+            dim=1,
+        )
+        bias = self._mask_bias(x)
+        lora = self._lora_slot(slot)
+        kv = []
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            adapter = None if lora is None else _Adapter(self.query_lora, i, lora, tp)
+            x, (k, v) = block.fast_forward(x, bias, rows_from=tp + out_from if i == last else 0, adapter=adapter)
+            kv.append((k[:, :, :tp], v[:, :, :tp]))
+        img = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        prefix = Prefix(kv, None, low_res_context(img, c.context_size))
+        return prefix, self.query_norm(self.final_norm(x), slot)
+
+    def _mask_bias(self, like: torch.Tensor) -> torch.Tensor:
+        """The full attention pattern as an additive float mask (0 / -inf), cached per dtype and device."""
+        cached = self.__dict__.get("_bias_cache")
+        if cached is None or cached.dtype != like.dtype or cached.device != like.device:
+            cached = torch.zeros(self._allowed.shape, dtype=like.dtype, device=like.device)
+            cached.masked_fill_(~self._allowed, float("-inf"))
+            self.__dict__["_bias_cache"] = cached
+        return cached
