@@ -69,7 +69,7 @@ def _close(got, want, key=""):
         assert set(got) == set(want), key
         for k in want:
             _close(got[k], want[k], f"{key}.{k}")
-    elif isinstance(want, float) and not isinstance(want, bool):
+    elif isinstance(want, float):
         assert got == pytest.approx(want, rel=1e-6, abs=1e-6), key
     else:
         assert got == want, key
@@ -196,7 +196,8 @@ def test_cli_diagnose_on_ray_matches_the_local_run(tmp_path, ray_cluster, monkey
     def read(name):
         rows = [json.loads(x) for x in (tmp_path / name / "episodes.jsonl").read_text().splitlines()]
         data = json.loads((tmp_path / name / "diagnose.json").read_text())
-        data.pop("seconds"), data.pop("config")
+        for key in ("seconds", "config"):  # wall time; the config differs in --backend / --workers
+            del data[key]
         return rows, data
 
     (rows, data), (ref_rows, ref_data) = read("ray"), read("local")
