@@ -21,7 +21,28 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ForesightImageHead", "FlowMatchingActionHead", "low_res_context"]
+__all__ = ["ForesightImageHead", "FlowMatchingActionHead", "low_res_context", "fast_linear"]
+
+def fast_linear(x: torch.Tensor, lin: nn.Linear, rows: slice | None = None) -> torch.Tensor:
+    """``lin(x)`` for no-grad act-time paths, as ``addmm`` with a cached ``weight.t()`` (same result).
+
+    Why: on CPU ``addmm`` with a row-major ``[in, out]`` operand is up to 1.8x faster
+    than ``F.linear``'s transposed view at the small row counts of the act-time
+    forward, bit-identical. The transposed copy lives on ``lin`` and is rebuilt when
+    the weight's identity, storage or version changes (an optimizer step,
+    ``load_state_dict``). ``rows``: only output features ``rows`` (e.g. the K/V part
+    of a fused QKV layer).
+    """
+    w = lin.weight
+    key = (id(w), w.data_ptr(), w._version)
+    hit = lin.__dict__.get("_wt_cache")
+    if hit is None or hit[0] != key:
+        hit = lin.__dict__["_wt_cache"] = (key, w.detach().t().contiguous())
+    wt, bias = hit[1], lin.bias
+    if rows is not None:
+        wt, bias = wt[:, rows], bias[rows]
+    out = torch.addmm(bias, x.reshape(-1, x.shape[-1]), wt)
+    return out.view(*x.shape[:-1], out.shape[-1])
 
 
 def low_res_context(image: torch.Tensor, size: int) -> torch.Tensor:
@@ -229,7 +250,7 @@ class FlowMatchingActionHead(nn.Module):
 
         Why: the per-step network is a dozen small ops on ``B * K`` rows, so the module
         calls and the broadcast copy of ``c`` cost as much as the matmuls; here every
-        step is plain ``addmm`` / ``layer_norm`` / ``gelu`` calls on 2-D rows, the
+        step is plain ``addmm`` (:func:`fast_linear`) / ``layer_norm`` / ``gelu`` calls on 2-D rows, the
         embedded times come from :meth:`_time_terms`, the condition is added by
         broadcasting (never expanded to ``K`` copies).
         """
@@ -240,14 +261,14 @@ class FlowMatchingActionHead(nn.Module):
         blocks = [(blk.net[0], blk.net[1], blk.net[3]) for blk in self.blocks]
         ln_out, lin_out = self.out
         for i in range(self.num_steps):
-            h = F.linear(x, self.inp.weight, self.inp.bias)
+            h = fast_linear(x, self.inp)
             h = (h.view(b, k, hidden) + terms[i]).add_(c[:, None]).view(b * k, hidden)
             for ln, fc1, fc2 in blocks:
                 r = F.layer_norm(h, (hidden,), ln.weight, ln.bias, ln.eps)
-                r = F.gelu(F.linear(r, fc1.weight, fc1.bias))
-                h = F.linear(r, fc2.weight, fc2.bias).add_(h)  # x + net(x), same sum
+                r = F.gelu(fast_linear(r, fc1))
+                h = fast_linear(r, fc2).add_(h)  # x + net(x), same sum
             r = F.layer_norm(h, (hidden,), ln_out.weight, ln_out.bias, ln_out.eps)
-            x = x + dt * F.linear(r, lin_out.weight, lin_out.bias)
+            x = x + dt * fast_linear(r, lin_out)
         return x
 
     def loss(

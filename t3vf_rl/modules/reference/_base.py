@@ -660,14 +660,22 @@ class ForesightVLABase(VFBackbone):
 
     def _pack(self, prefix: Prefix) -> torch.Tensor:
         b = prefix.context.shape[0]
-        parts = [t.reshape(b, -1) for kv in prefix.kv for t in kv]
         valid = (
             prefix.valid
             if prefix.valid is not None
             else prefix.context.new_ones(b, self.prefix_length)
         )
-        parts += [valid.to(prefix.context.dtype), prefix.context.reshape(b, -1)]
-        return torch.cat(parts, dim=1).detach()
+        parts = [t for kv in prefix.kv for t in kv] + [valid.to(prefix.context.dtype), prefix.context]
+        if not self._shortcuts():
+            return torch.cat([t.reshape(b, -1) for t in parts], dim=1).detach()
+        # why: the K/V are strided views; copy each once into its slice (reshape + cat copies twice)
+        out = prefix.context.new_empty(b, sum(t[0].numel() for t in parts))
+        i = 0
+        for t in parts:
+            n = t[0].numel()
+            out[:, i : i + n].view(t.shape).copy_(t)
+            i += n
+        return out
 
     def _unpack(self, flat: torch.Tensor) -> Prefix:
         layers, heads, hd = self._kv_shape()

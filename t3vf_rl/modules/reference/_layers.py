@@ -159,8 +159,8 @@ class ImageTokenizer(nn.Module):
         """
         conv = self.stem[1]
         h, w = image.shape[-2] // 4, image.shape[-1] // 4
-        key = (tuple((id(p), p.data_ptr(), p._version) for p in conv.parameters()),
-               image.dtype, image.device, h, w)
+        params = [*conv.parameters(), self.patch.weight]
+        key = (tuple((id(p), p.data_ptr(), p._version) for p in params), image.dtype, image.device, h, w)
         cached = self.__dict__.get("_fold_cache")
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -170,7 +170,10 @@ class ImageTokenizer(nn.Module):
         coords = F.pixel_unshuffle(coord_channels(1, 4 * h, 4 * w, conv.weight), 4)[0]  # [32, h, w]
         bias = conv.bias[:, None] - 2.0 * wgt[:, :3].sum((1, 2))[:, None]
         bias = bias + wgt[:, 3:].reshape(c1, 32) @ coords.reshape(32, h * w)  # [c1, h*w]
-        out = ((wgt[:, :3] * scale).reshape(c1, 48).contiguous(), bias.contiguous())
+        # the patch conv's weight with (y, x, c) rows, transposed for a plain matmul
+        pw = self.patch.weight
+        w_patch = pw.permute(2, 3, 1, 0).reshape(-1, pw.shape[0]).contiguous()
+        out = ((wgt[:, :3] * scale).reshape(c1, 48).contiguous(), bias.contiguous(), w_patch)
         self.__dict__["_fold_cache"] = (key, out)
         return out
 
@@ -181,13 +184,12 @@ class ImageTokenizer(nn.Module):
 
         Why each step: the first layer is one matmul on space-to-depth rows with the input
         scaling and CoordConv channels folded in (:meth:`_folded`; no 5-channel float image,
-        no pixel_unshuffle). The rest is :meth:`forward`'s: the 3x3 convs stay NCHW
-        (channels-last made GroupNorm and GELU several times slower here) and the patch /
-        heat-map convs stay convs (as matmuls they were no faster).
+        no pixel_unshuffle); the patch conv is a matmul. The 3x3 convs stay NCHW
+        (channels-last made GroupNorm and GELU slower here) and the heat-map 1x1 conv a conv.
         """
         b, _, hh, ww = image.shape
         h, w = hh // 4, ww // 4
-        w_img, bias = self._folded(image)
+        w_img, bias, w_patch = self._folded(image)
         x = image.float() if image.dtype == torch.uint8 else image
         x = x.reshape(b, 3, h, 4, w, 4).permute(0, 1, 3, 5, 2, 4).reshape(b, 48, h * w)
         f = torch.matmul(w_img, x).add_(bias).view(b, -1, h, w)  # [B, c1, h, w], NCHW
@@ -199,7 +201,13 @@ class ImageTokenizer(nn.Module):
                     if norm is not None:
                         f = norm(i, f, slot)
                     i += 1
-        tokens = self.patch(f).flatten(2).transpose(1, 2) + self.patch_pos
+        # why: the strided patch conv as one matmul over (y, x, c)-ordered patch rows (the
+        # copy into that order is cheap, unlike the (c, y, x) order of im2col)
+        c3, p = f.shape[1], self.patch.kernel_size[0]
+        patches = f.view(b, c3, h // p, p, w // p, p).permute(0, 2, 4, 3, 5, 1)
+        patches = patches.reshape(b * self.num_patches, p * p * c3)
+        tokens = torch.addmm(self.patch.bias, patches, w_patch).view(b, self.num_patches, -1)
+        tokens = tokens + self.patch_pos
         if self.num_keypoints:
             heat = self.heat(f) * self.log_temp.exp()
             prob = heat.flatten(2).softmax(-1)  # [B, K, h*w]
@@ -255,7 +263,11 @@ class StateEncoder(nn.Module):
             nn.Linear(state_dim, dim), nn.GELU(), nn.Linear(dim, dim), nn.LayerNorm(dim)
         )
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, fast: bool = False) -> torch.Tensor:
+        if fast and not torch.is_grad_enabled():  # why: no module-call overhead at act time (same result)
+            fc1, _, fc2, ln = self.net
+            h = F.linear(F.gelu(F.linear(state, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
+            return F.layer_norm(h, ln.normalized_shape, ln.weight, ln.bias, ln.eps).unsqueeze(1)
         return self.net(state).unsqueeze(1)
 
 

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.heads import low_res_context
+from t3vf_rl.modules.heads import fast_linear, low_res_context
 from t3vf_rl.modules.reference._base import (
     TINY_SHARED,
     ForesightVLABase,
@@ -135,14 +135,13 @@ class _Block(nn.Module):
         hd = d // self.heads
         h = F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
         if rows_from == 0:
-            qkv = F.linear(h, self.qkv.weight, self.qkv.bias)
+            qkv = fast_linear(h, self.qkv)
             if adapter is not None:
                 qkv = adapter(0, h, qkv)
             q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4)
         else:  # why: queries only for the rows that attend; keys/values for all
-            kv = F.linear(h, self.qkv.weight[d:], self.qkv.bias[d:])
-            hq = h[:, rows_from:]
-            q = F.linear(hq, self.qkv.weight[:d], self.qkv.bias[:d])
+            kv = fast_linear(h, self.qkv, slice(d, None))
+            q = fast_linear(h[:, rows_from:], self.qkv, slice(0, d))
             if adapter is not None:  # the adapted rows start:, a superset of the rows that attend
                 start = adapter.start
                 assert rows_from >= start, (rows_from, start)
@@ -153,13 +152,13 @@ class _Block(nn.Module):
             q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
             x = x[:, rows_from:]
         a = _attend(q, k, v, bias[rows_from:])
-        out = F.linear(a, self.proj.weight, self.proj.bias)
+        out = fast_linear(a, self.proj)
         if adapter is not None:
             out = _Adapter(adapter.lora, adapter.layer, adapter.slot, max(adapter.start - rows_from, 0))(1, a, out)
         x = x + out
         fc1, fc2 = self.mlp[0], self.mlp[2]
         m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
-        x = x + F.linear(F.gelu(F.linear(m, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
+        x = x + fast_linear(F.gelu(fast_linear(m, fc1)), fc2)
         return x, (k, v)
 
 
@@ -283,7 +282,7 @@ class ReferenceVF(ForesightVLABase):
         x = torch.cat(
             [
                 inst,
-                self.state_encoder(state),
+                self.state_encoder(state, fast=True),
                 self.gap_token.expand(b, -1, -1),
                 self.image_tokens(image, self._encoder_norm(), slot, fast=True),
                 self.image_queries(slot),
@@ -299,8 +298,11 @@ class ReferenceVF(ForesightVLABase):
             adapter = None if lora is None else _Adapter(self.query_lora, i, lora, tp)
             x, (k, v) = block.fast_forward(x, bias, rows_from=tp + out_from if i == last else 0, adapter=adapter)
             kv.append((k[:, :, :tp], v[:, :, :tp]))
-        img = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
-        prefix = Prefix(kv, None, low_res_context(img, c.context_size))
+        if image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
+            context = low_res_context(image.float(), c.context_size) / 255.0
+        else:
+            context = low_res_context(image.float(), c.context_size)
+        prefix = Prefix(kv, None, context)
         return prefix, self.query_norm(self.final_norm(x), slot)
 
     def _mask_bias(self, like: torch.Tensor) -> torch.Tensor:
