@@ -21,6 +21,7 @@ from t3vf_rl.envs.perturbations import (  # noqa: E402
     EpisodeSpec,
     sample_episode,
 )
+from t3vf_rl.envs.queue import EpisodeQueue, QueueView  # noqa: E402
 from t3vf_rl.envs.tabletop import TabletopSim  # noqa: E402
 from t3vf_rl.envs.tasks import TASKS, SceneState, TaskDef, get_task  # noqa: E402
 from t3vf_rl.envs.torchrl_env import TabletopEnv  # noqa: E402
@@ -34,8 +35,10 @@ __all__ = [
     "TASKS",
     "EPISODE_SET_NAMES",
     "EpisodeConfig",
+    "EpisodeQueue",
     "EpisodeSpec",
     "SceneState",
+    "QueueView",
     "ScriptedExpert",
     "TabletopEnv",
     "TabletopGymEnv",

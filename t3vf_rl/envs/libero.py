@@ -60,6 +60,7 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
+from t3vf_rl.envs.queue import QueueView
 
 __all__ = [
     "LIBERO_SUITES",
@@ -237,8 +238,8 @@ class LiberoEnv(EnvBase):
     on the success step, which terminates; the suite's horizon truncates.
 
     Episodes: with ``episodes`` the list is run in order (``episode_id`` = index;
-    once exhausted the last is replayed with id -1, like ``TabletopEnv``);
-    otherwise clean episodes of ``task_id`` from random initial states (id -1).
+    once exhausted the last is replayed with id -1, like ``TabletopEnv``), or
+    taken from a queue shared with other envs (:mod:`t3vf_rl.envs.queue`); otherwise clean episodes of ``task_id`` from random initial states (id -1).
     The LIBERO scene is built once per task (~10 s) and rebuilt when the next
     episode belongs to another task.
 
@@ -291,6 +292,7 @@ class LiberoEnv(EnvBase):
         self.settle_steps = settle_steps
         self.max_steps = max_steps or LIBERO_SUITES[self.suite]
         self._episodes: list[LiberoEpisode] | None = None
+        self._queue: QueueView | None = None
         self._next_episode = 0
         self._current_id = -1
         self._sim: Any = None
@@ -329,8 +331,12 @@ class LiberoEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ episodes
-    def set_episodes(self, episodes: Sequence[LiberoEpisode] | None) -> None:
-        """Run ``episodes`` from the next reset on (``None`` returns to free-running)."""
+    def set_episodes(self, episodes: Sequence[LiberoEpisode] | QueueView | None) -> None:
+        """Run ``episodes`` (a list, or a queue shared with other envs) from the next reset on (``None``: free-running)."""
+        self._queue = None
+        if isinstance(episodes, QueueView):  # specs are checked as they are handed out
+            self._queue, self._episodes = episodes, None
+            return
         if episodes is not None:
             episodes = list(episodes)
             if not episodes:
@@ -351,6 +357,12 @@ class LiberoEnv(EnvBase):
         return self._episode
 
     def _next_spec(self) -> tuple[LiberoEpisode, int]:
+        if self._queue is not None:
+            got = self._queue.pop()
+            spec, i = (self._queue.last(), -1) if got is None else (got[1], got[0])
+            if not isinstance(spec, LiberoEpisode) or _suite_name(spec.suite) != self.suite:
+                raise TypeError(f"the episode queue handed out {spec!r}, expected a LiberoEpisode of {self.suite!r}")
+            return spec, i
         if self._episodes is not None:
             i = self._next_episode
             if i < len(self._episodes):

@@ -12,6 +12,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
 from t3vf_rl.envs.perturbations import EpisodeSpec
+from t3vf_rl.envs.queue import QueueView
 from t3vf_rl.envs.tabletop import ACTION_DIM, STATE_DIM, TabletopSim
 from t3vf_rl.envs.tasks import TASKS, get_task
 
@@ -40,6 +41,15 @@ class TabletopEnv(EnvBase):
       :class:`EpisodeSpec` of the list; ``episode_id`` is its index. The list
       is not cycled: once exhausted, resets replay the *last* spec with
       ``episode_id = -1`` (so finished envs of a batch are easy to mask out).
+    * ``episodes`` a :class:`~t3vf_rl.envs.queue.QueueView` shared with other
+      envs: the next spec of the shared queue (``episode_id`` = its index in the
+      queue), so envs that finish early take more episodes; once the queue is
+      empty, resets replay its last spec with ``episode_id = -1``.
+
+    An env with a list or queue that has nothing left to run (``episode_id =
+    -1``) **holds still**: its steps return the reset observation again, with
+    no physics and no render (an idle env of a batch waiting for the others
+    costs ~0.1 ms a step instead of ~2 ms), and never end.
     * otherwise clean episodes of ``task`` (a random task per reset when
       ``task`` is ``None``) with seeds drawn from the env's generator
       (``seed``; ``None`` draws fresh entropy), ``episode_id = -1``.
@@ -48,8 +58,8 @@ class TabletopEnv(EnvBase):
         task: a key of :data:`~t3vf_rl.envs.TASKS`, or ``None``.
         image_size: side of the square image (default 64).
         pool: variation pool (``"train"``/``"eval"``) for specs with ``pool=None``.
-        episodes: a list of :class:`EpisodeSpec`, or the name of a set (see
-            :func:`~t3vf_rl.envs.get_episode_set`).
+        episodes: a list of :class:`EpisodeSpec`, the name of a set (see
+            :func:`~t3vf_rl.envs.get_episode_set`), or a shared queue of specs.
         seed: seed of the free-running episode generator.
         device: device of the output tensors.
 
@@ -80,8 +90,10 @@ class TabletopEnv(EnvBase):
         self.sim = TabletopSim(image_size=image_size, pool=pool)
         self.image_size = int(image_size)
         self._episodes: list[EpisodeSpec] | None = None
+        self._queue: QueueView | None = None
         self._next_episode = 0
         self._current_id = -1
+        self._held: TensorDict | None = None  # the observation an exhausted env returns at every step
         if episodes is not None:
             self.set_episodes(episodes)
         self._make_specs()
@@ -113,8 +125,12 @@ class TabletopEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ episodes
-    def set_episodes(self, episodes: Sequence[EpisodeSpec] | str | None) -> None:
+    def set_episodes(self, episodes: Sequence[EpisodeSpec] | QueueView | str | None) -> None:
         """Run ``episodes`` from the next reset on (``None`` returns to free-running)."""
+        self._queue = None
+        if isinstance(episodes, QueueView):
+            self._queue, self._episodes = episodes, None
+            return
         if isinstance(episodes, str):
             from t3vf_rl.envs.benchmark_sets import get_episode_set
 
@@ -137,6 +153,12 @@ class TabletopEnv(EnvBase):
         return None if self.sim.config is None else self.sim.config.spec
 
     def _next_spec(self) -> tuple[EpisodeSpec, int]:
+        if self._queue is not None:
+            got = self._queue.pop()
+            spec, i = (self._queue.last(), -1) if got is None else (got[1], got[0])
+            if not isinstance(spec, EpisodeSpec):
+                raise TypeError(f"the episode queue handed out a {type(spec).__name__}, expected an EpisodeSpec.")
+            return spec, i
         if self._episodes is not None:
             i = self._next_episode
             if i < len(self._episodes):
@@ -168,9 +190,15 @@ class TabletopEnv(EnvBase):
         out = self._output(self.sim.reset(spec))
         false = torch.zeros(1, dtype=torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        exhausted = self._current_id < 0 and (self._queue is not None or self._episodes is not None)
+        self._held = out.clone() if exhausted else None
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._held is not None:  # nothing left to run: hold still until the batch is done
+            out = self._held.clone()
+            out.set("reward", torch.zeros(1, dtype=torch.float32))
+            return out
         action = tensordict.get(keys.ACTION_KEY)
         obs, reward, terminated, truncated = self.sim.step(action.detach().cpu().numpy())
         out = self._output(obs)

@@ -48,6 +48,9 @@ EVAL_METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf")
 GATE_MODES: tuple[str, ...] = ("rolling", "history")
 #: Where the episodes run (``--backend``): this process, or Ray actors (:mod:`t3vf_rl.eval.ray_backend`).
 BACKENDS: tuple[str, ...] = ("local", "ray")
+#: How episodes reach the envs (``--assignment``): a queue shared by the envs, fixed per-env lists, or
+#: the queue whenever results cannot depend on it (``--reset-policy episode`` and a suite that supports it).
+ASSIGNMENTS: tuple[str, ...] = ("auto", "shared", "static")
 #: Bounds of ``--workers`` / ``--overlap`` (each worker or group holds its own envs and model copy).
 MAX_WORKERS: int = 4096
 MAX_OVERLAP: int = 64
@@ -103,6 +106,8 @@ class EvalConfig:
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
     overlap: int = 0
     """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
+    assignment: str = "auto"
+    """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
     backend: str = "local"
     """Where episodes run: local (this process) or ray (--workers Ray actors; pip install -e ".[ray]")."""
     workers: int = 0
@@ -182,6 +187,10 @@ class EvalConfig:
         check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
         check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
         check_choice("--backend", self.backend, BACKENDS)
+        check_choice("--assignment", self.assignment, ASSIGNMENTS)
+        if self.assignment == "shared" and self.reset_policy == "never":
+            raise ConfigError("--assignment: got 'shared' with --reset-policy never; q carried from episode "
+                              "to episode makes results depend on which env ran what before: use static or auto")
         check_int("--workers", self.workers, min=0, max=MAX_WORKERS)
         check_int("--overlap", self.overlap, min=0, max=MAX_OVERLAP)
         if self.overlap == 1:
@@ -238,7 +247,7 @@ class EvalConfig:
 NON_RESULT_FIELDS: frozenset[str] = frozenset(
     {"num_envs", "output_dir", "chunk", "videos", "plots", "progress", "device", "episodes",
      "dimensions", "levels", "tasks", "methods", "threads", "split", "max_memory_gb", "verbose",
-     "backend", "workers", "address", "gpus_per_worker", "overlap"}
+     "backend", "workers", "address", "gpus_per_worker", "overlap", "assignment"}
 )
 
 

@@ -9,11 +9,13 @@ groups from ``G`` threads: while one group's envs step (MuJoCo's ``mj_step``
 and the EGL render run outside the GIL), another group's forward runs (torch
 kernels release it too).
 
-Results are per episode and identical to the in-process run: episode ``j``
-still runs on global env ``j % N`` (group ``(j % N) % G``), with the same
-episode-keyed noise and the same per-episode reset of q; only which episodes
-share a batched forward changes, which moves the TTT loss by float rounding
-only (tested in ``tests/eval/test_overlap.py``).
+Results are per episode and identical to the in-process run: with a shared
+episode queue (``--assignment auto``, the default) every group's envs take the
+next episode of one queue as they reset; with fixed lists episode ``j`` still
+runs on global env ``j % N`` (group ``(j % N) % G``). Either way the noise is
+keyed by the episode and q is reset per episode; only which episodes share a
+batched forward changes, which moves the TTT loss by float rounding only
+(tested in ``tests/eval/test_overlap.py``).
 
 Departure from the issue's suggestion: the envs step in threads of this
 process, not in TorchRL ``ParallelEnv`` worker processes. On the 2-core
@@ -90,7 +92,9 @@ class OverlappedRun:
         except BaseException:
             self.close()
             raise
-        self.total = sum(r.total for r in self.runs)
+        queue = kwargs.get("queue")
+        # a shared queue feeds every group: a group whose envs finish early takes more episodes
+        self.total = len(queue) if queue is not None else sum(r.total for r in self.runs)
         self._pool = ThreadPoolExecutor(max_workers=len(self.runs), thread_name_prefix=f"t3vf-{name}")
         self.active_seconds = 0.0
 

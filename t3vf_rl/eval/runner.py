@@ -8,8 +8,11 @@ and writes the reports (main).
 
 Fair comparison, by construction:
 
-* every method gets the same episode list, split over the envs the same way
-  (episode j of the selection -> env ``j % N``, in order);
+* every method gets the same episode list, in the same order: handed to
+  whichever env resets next (a shared :class:`~t3vf_rl.envs.queue.EpisodeQueue`,
+  ``--assignment auto``/``shared``), or split over the envs the same way
+  (episode j -> env ``j % N``, ``--assignment static``, and always with
+  ``--reset-policy never``, where the assignment would change results);
 * every method executes the K-sample mean (``make_policy`` with ``select="mean"``);
 * the policy's action noise is keyed by (episode, step) (:mod:`t3vf_rl.eval.seeding`),
   so the same episode draws the same noise under every method, any ``--num-envs``
@@ -17,7 +20,7 @@ Fair comparison, by construction:
 * only the update differs (:func:`method_for`).
 
 Resuming: records are keyed by ``(method, episode key)``; on restart the done
-keys are skipped and every env's list keeps its order minus the done episodes.
+keys are skipped (the queue, or every env's list, keeps its order minus the done episodes).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import importlib
 import json
 import logging
 import math
+import operator
 import os
 import time
 from collections import defaultdict
@@ -59,6 +63,7 @@ __all__ = [
     "calibrate_threshold",
     "evaluate",
     "iter_records",
+    "shares_episodes",
     "RECORD_FIELDS",
 ]
 
@@ -114,7 +119,14 @@ class Suite(Protocol):
         """The fixed, ordered episodes of ``split``."""
 
     def make_env(self, episodes: Sequence[EvalEpisode], *, image_size: int):
-        """One (unbatched) env that runs ``episodes`` in order, reporting ``EPISODE_ID_KEY`` = index in the list."""
+        """One (unbatched) env that runs ``episodes`` in order, reporting ``EPISODE_ID_KEY`` = index in the list.
+
+        A suite whose ``shares_episodes`` is True also accepts a
+        :class:`~t3vf_rl.envs.queue.QueueView` of :class:`EvalEpisode` (shared by
+        the envs of one run, ``EPISODE_ID_KEY`` = the index in the queue); the
+        runner then hands episodes to whichever env resets next. Optional: a
+        suite without the attribute gets fixed lists.
+        """
 
 
 class TabletopSuite:
@@ -128,6 +140,7 @@ class TabletopSuite:
 
     name = "tabletop"
     calibration_split = "validation-perturbed"
+    shares_episodes = True
 
     def episodes(self, split: str) -> list[EvalEpisode]:
         from t3vf_rl.envs import EPISODE_SET_NAMES, get_episode_set
@@ -141,8 +154,10 @@ class TabletopSuite:
                 for i, e in enumerate(get_episode_set(split))]
 
     def make_env(self, episodes: Sequence[EvalEpisode], *, image_size: int):
-        from t3vf_rl.envs import TabletopEnv
+        from t3vf_rl.envs import QueueView, TabletopEnv
 
+        if isinstance(episodes, QueueView):
+            return TabletopEnv(image_size=image_size, episodes=episodes.map(operator.attrgetter("spec")))
         return TabletopEnv(image_size=image_size, episodes=[e.spec for e in episodes])
 
     @property
@@ -412,6 +427,10 @@ class MethodRun:
         video_targets: episode keys to record frames of.
         wrap_policy: optional ``wrap_policy(policy, backbone, env) -> policy`` applied last (diagnostics:
             per-step recorders, the expert oracle of ``t3vf-rl diagnose``).
+        queue: episodes shared by the envs (:class:`~t3vf_rl.envs.queue.EpisodeQueue`, needs a suite with
+            ``shares_episodes``): each env takes the next one when it resets, and ``lists`` only gives the
+            number of envs. Several runs may share one queue (``--overlap`` groups). ``None``: env ``i``
+            runs ``lists[i]`` in order.
 
     Examples:
         >>> import sys; sys.path.insert(0, "tests")
@@ -426,7 +445,8 @@ class MethodRun:
 
     def __init__(self, name: str, method, lists: Sequence[Sequence[EvalEpisode]], backbone: nn.Module,
                  suite: Suite, config: EvalConfig, video_targets: Sequence[str] = (),
-                 wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None = None):
+                 wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None = None,
+                 queue: Any = None):
         from torchrl.collectors import Collector
         from torchrl.envs import SerialEnv, StepCounter
 
@@ -439,29 +459,38 @@ class MethodRun:
         self.lists = [list(lst) for lst in lists if lst]
         n = len(self.lists)
         self.num_envs = n
-        self.total = sum(len(lst) for lst in self.lists)
+        self.queue = queue
+        # with a shared queue, this run's envs take episodes through one counting handle
+        self.view = queue.view() if queue is not None else None
+        self.total = len(queue) if queue is not None else sum(len(lst) for lst in self.lists)
         self.finished = 0
         self.backbone = copy.deepcopy(backbone)
         _set_num_samples(self.backbone, config.num_samples)
         image_size = _image_size(self.backbone)
         # one factory + per-env kwargs: SerialEnv then builds a single extra env for its metadata
         # instead of one per worker (each tabletop env costs ~0.2 s to build).
-        base_env = SerialEnv(n, functools.partial(_make_env, suite, image_size),
-                             create_env_kwargs=[{"episodes": lst} for lst in self.lists])
+        env_kwargs = ([{"episodes": self.view}] * n if self.view is not None
+                      else [{"episodes": lst} for lst in self.lists])
+        base_env = SerialEnv(n, functools.partial(_make_env, suite, image_size), create_env_kwargs=env_kwargs)
         if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
             self.backbone.prepare_group(config.group)
         self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)
         self.env.append_transform(StepCounter())  # the per-episode step t of the noise key
-        longest = max(len(lst) for lst in self.lists)
-        seeds = torch.zeros(n, longest, dtype=torch.long)
-        for i, lst in enumerate(self.lists):
-            for j, ep in enumerate(lst):
-                seeds[i, j] = policy_seed(ep, config.seed)
+        if queue is not None:  # episode ids index the queue, whichever env runs them
+            seeds = torch.tensor([policy_seed(queue[j], config.seed) for j in range(len(queue))], dtype=torch.long)
+            env_lists = [list(queue)] * n
+        else:
+            env_lists = self.lists
+            seeds = torch.zeros(n, max(len(lst) for lst in env_lists), dtype=torch.long)
+            for i, lst in enumerate(env_lists):
+                for j, ep in enumerate(lst):
+                    seeds[i, j] = policy_seed(ep, config.seed)
+        longest = max(len(lst) for lst in env_lists)
         k, flat = noise_dim(self.backbone)
         policy = SeededPolicy(EpisodeNoise(seeds, num_samples=k, flat_dim=flat),
                               make_policy(self.backbone), self.backbone)
         self.recorder = None
-        targets = {(i, j) for i, lst in enumerate(self.lists) for j, ep in enumerate(lst) if ep.key in video_targets}
+        targets = {(i, j) for i, lst in enumerate(env_lists) for j, ep in enumerate(lst) if ep.key in video_targets}
         if targets:
             self.recorder = FrameRecorder(policy, self.backbone, n, longest, targets,
                                           reference=backbone if method.adapt else None)
@@ -485,12 +514,25 @@ class MethodRun:
                 reset_policy=config.reset_policy))
         self.tracker = EpisodeTracker(n)
         self.tracker.pause()
-        self._records: Iterator = run_ttt(self.collector, self.trainer, num_envs=n, tracker=self.tracker)
+        # envs past their episodes (id -1) hold still and adapt nothing: no update is spent on them
+        self._records: Iterator = run_ttt(self.collector, self.trainer, num_envs=n, tracker=self.tracker,
+                                          idle_key=K.EPISODE_ID_KEY)
         self.active_seconds = 0.0
 
     @property
     def done(self) -> bool:
+        if self.view is not None:  # nothing left to take, and every episode this run's envs took finished
+            return self.queue.remaining == 0 and self.finished >= self.view.taken
         return self.finished >= self.total
+
+    def episode(self, env: int, episode_id: int) -> EvalEpisode | None:
+        """The episode env ``env`` reports as ``episode_id`` (``None``: a replay past the end, not counted)."""
+        if episode_id < 0:
+            return None
+        if self.queue is not None:
+            return self.queue[episode_id] if episode_id < len(self.queue) else None
+        lst = self.lists[env] if 0 <= env < len(self.lists) else []
+        return lst[episode_id] if episode_id < len(lst) else None
 
     def take(self, count: int) -> list[tuple[EvalEpisode, dict[str, Any], Any]]:
         """Run until ``count`` more real episodes finished (or all); returns (episode, stats, frames)."""
@@ -504,13 +546,13 @@ class MethodRun:
                 try:
                     rec = next(self._records)
                 except NonFiniteError as err:
-                    lst = self.lists[err.env] if 0 <= err.env < len(self.lists) else []
-                    key = lst[err.episode_id].key if 0 <= err.episode_id < len(lst) else "?"
+                    bad = self.episode(err.env, err.episode_id)
+                    key = bad.key if bad is not None else "?"
                     raise NonFiniteError(f"method {self.name!r}, episode {key}: {err}", env=err.env,
                                          episode_id=err.episode_id, key=err.key) from None
-                if rec.episode_id < 0 or rec.episode_id >= len(self.lists[rec.env]):
-                    continue  # an env past its list replays its last episode: not counted
-                ep = self.lists[rec.env][rec.episode_id]
+                ep = self.episode(rec.env, rec.episode_id)
+                if ep is None:
+                    continue  # an env past its list (or the queue's end) replays an episode: not counted
                 frames = self.recorder.pop(rec.env, rec.episode_id) if self.recorder else None
                 out.append((ep, rec.to_dict(), frames))
                 self.finished += 1
@@ -565,6 +607,23 @@ def calibrate_threshold(config: EvalConfig, suite: Suite, backbone: nn.Module, *
 
 
 # ------------------------------------------------------------------------------------------ the run
+def shares_episodes(config: EvalConfig, suite: Suite) -> bool:
+    """Whether ``config``'s runs hand episodes out from a shared queue (``--assignment``).
+
+    ``auto``: yes when the result cannot depend on it (q reset at every episode,
+    ``--reset-policy episode``) and the suite's envs accept a queue
+    (``suite.shares_episodes``); ``static`` never; ``shared`` always (refused
+    for a suite that cannot).
+    """
+    able = bool(getattr(suite, "shares_episodes", False))
+    if config.assignment == "shared" and not able:
+        raise ConfigError(f"--assignment: got 'shared' but suite {getattr(suite, 'name', suite)!r} has no "
+                          "shares_episodes (its make_env takes fixed lists only): use static or auto")
+    if config.assignment == "auto":
+        return able and config.reset_policy == "episode"
+    return config.assignment == "shared"
+
+
 def _clean(value: Any) -> Any:
     if isinstance(value, float) and math.isnan(value):
         return None
@@ -597,16 +656,27 @@ def iter_records(
     if video_keys is None:
         video_keys = [e.key for e in episodes[: config.videos]]
     try:
+        shared = shares_episodes(config, suite)
         for name in config.methods:
             eps = list(method_episodes.get(name, episodes)) if method_episodes else list(episodes)
-            lists = [[e for e in lst if (name, e.key) not in done] for lst in assign_episodes(eps, num_envs)]
-            if not any(lists):
-                continue
+            queue = None
+            if shared:  # one queue per method: its envs take the next episode as they reset
+                from t3vf_rl.envs.queue import EpisodeQueue
+
+                todo = [e for e in eps if (name, e.key) not in done]
+                if not todo:
+                    continue
+                queue = EpisodeQueue(todo)
+                lists = assign_episodes(todo, min(num_envs, len(todo)))  # only the number of envs
+            else:
+                lists = [[e for e in lst if (name, e.key) not in done] for lst in assign_episodes(eps, num_envs)]
+                if not any(lists):
+                    continue
             run_cls = MethodRun
             if config.overlap:  # env groups stepped concurrently (env steps beside the forwards)
                 from t3vf_rl.eval.overlap import OverlappedRun as run_cls
             runs.append(run_cls(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
-                                config, video_targets=video_keys))
+                                config, video_targets=video_keys, queue=queue))
         while runs:
             for run in list(runs):
                 for ep, stats, frames in run.take(chunk):

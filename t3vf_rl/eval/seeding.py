@@ -106,7 +106,8 @@ class EpisodeNoise(TensorDictModuleBase):
     calls (a collector probing the policy's outputs) never shift the noise.
 
     Args:
-        seeds: int64 ``[N, E]``: policy seed of the e-th episode of env i's list.
+        seeds: int64 ``[N, E]``: policy seed of the e-th episode of env i's list; or ``[E]`` when the
+            envs share one list (:class:`~t3vf_rl.envs.queue.EpisodeQueue`: the id indexes it for every env).
         num_samples: K.
         flat_dim: ``chunk * action_dim``.
         episode_id_key: the env's episode index (into its own list; -1 past the list's end).
@@ -134,8 +135,9 @@ class EpisodeNoise(TensorDictModuleBase):
     ):
         super().__init__()
         seeds = torch.as_tensor(seeds, dtype=torch.long)
-        if seeds.dim() != 2:
-            raise ValueError(f"seeds must be [num_envs, episodes_per_env]; got shape {tuple(seeds.shape)}")
+        if seeds.dim() not in (1, 2) or seeds.shape[-1] == 0:
+            raise ValueError(f"seeds must be [num_envs, episodes_per_env] or [episodes] (shared); got shape "
+                             f"{tuple(seeds.shape)}")
         self.num_samples = num_samples
         self.flat_dim = flat_dim
         self.episode_id_key = episode_id_key
@@ -146,11 +148,14 @@ class EpisodeNoise(TensorDictModuleBase):
         self.register_buffer("seeds", seeds)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        n = self.seeds.shape[0]
-        ids = tensordict.get(self.episode_id_key).reshape(n).long()
+        ids = tensordict.get(self.episode_id_key).reshape(-1).long()
+        n = ids.shape[0]
         step = tensordict.get(self.step_count_key).reshape(n).long()
         # id -1 (an env past its list replaying its last episode): any seed will do, it is not counted.
-        seed = self.seeds.gather(1, ids.clamp(min=0).unsqueeze(1)).squeeze(1)
+        if self.seeds.dim() == 1:
+            seed = self.seeds[ids.clamp(min=0)]
+        else:
+            seed = self.seeds.gather(1, ids.clamp(min=0).unsqueeze(1)).squeeze(1)
         z = hash_normal(seed, step, self.num_samples * self.flat_dim)
         tensordict.set(self.noise_key, z.reshape(n, self.num_samples, self.flat_dim))
         return tensordict

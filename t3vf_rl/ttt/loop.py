@@ -147,6 +147,19 @@ class EpisodeTracker:
         return records
 
 
+def _live(pairs: TensorDictBase, step: TensorDictBase, num_envs: int,
+          episode_id_key: NestedKey | None) -> torch.Tensor | None:
+    """The pairs' validity, minus envs reporting id < 0 (past their episode list, idle): no update there."""
+    valid = pairs.get("valid", None)
+    ids = None if episode_id_key is None else step.get(episode_id_key, None)
+    if ids is None:
+        return valid
+    live = ids.reshape(num_envs) >= 0
+    if valid is None:
+        return live
+    return valid.reshape(num_envs) & live
+
+
 def run_ttt(
     collector,
     trainer: TTTTrainer | None,
@@ -156,6 +169,7 @@ def run_ttt(
     pair_key: NestedKey = ("next",) + tuple(K.PAIR_KEY),
     slot_key: NestedKey = K.SLOT_KEY,
     tracker: EpisodeTracker | None = None,
+    idle_key: NestedKey | None = None,
 ) -> Iterator[EpisodeRecord]:
     """Drive test-time training from a :class:`torchrl.collectors.Collector`; yield finished episodes.
 
@@ -175,6 +189,9 @@ def run_ttt(
         pair_key: where the pairs are in a collected step.
         slot_key: the envs' slot key in a collected step.
         tracker: per-episode counters (a default one is built).
+        idle_key: an episode-id key whose negative values mark envs past their episode list (idle, not
+            counted): their pairs are dropped, so they trigger no update. ``None``: every env adapts
+            (free-running envs report no episode id, or -1 throughout).
 
     Yields:
         :class:`EpisodeRecord` for every finished episode, in completion order.
@@ -191,7 +208,7 @@ def run_ttt(
             if trainer is not None:
                 pairs = step.get(pair_key, None)
                 if pairs is not None:
-                    trainer.observe(pairs)
+                    trainer.observe(pairs, _live(pairs, step, num_envs, idle_key))
                 result = trainer.update()
                 env_slots = step.get(slot_key).reshape(num_envs)
                 tracker.record_update(env_slots, result.slots, result.losses, result.seconds)

@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mocks import TinyBackbone  # noqa: E402
 
 from t3vf_rl import keys as K  # noqa: E402
+from t3vf_rl.envs.queue import QueueView  # noqa: E402
 from t3vf_rl.eval.runner import EvalEpisode  # noqa: E402
 
 IMG = 8
@@ -28,15 +29,17 @@ DIMS = ("camera", "robot", "light")
 class FakeListEnv(EnvBase):
     """A point mass that must reach a seed-dependent goal; runs its episode list in order.
 
-    Like ``TabletopEnv``: ``EPISODE_ID_KEY`` is the index in the list, and past
-    the end the last episode is replayed with id -1. Episodes last at most
+    Like ``TabletopEnv``: ``EPISODE_ID_KEY`` is the index in the list (or in the
+    shared :class:`~t3vf_rl.envs.queue.QueueView`), and past the end the last
+    episode is replayed with id -1. Episodes last at most
     ``6 + seed % 5`` steps and succeed (terminating) when the mass is within 0.3
     of the goal, so success depends on the policy's actions and noise.
     """
 
-    def __init__(self, episodes: Sequence[EvalEpisode], image_size: int = IMG):
+    def __init__(self, episodes: Sequence[EvalEpisode] | QueueView, image_size: int = IMG):
         super().__init__(batch_size=[])
-        self.episodes = list(episodes)
+        self.queue = episodes if isinstance(episodes, QueueView) else None
+        self.episodes = [] if self.queue is not None else list(episodes)
         self.next_id = 0
         self.current = -1
         self.size = image_size
@@ -66,7 +69,10 @@ class FakeListEnv(EnvBase):
         }, batch_size=[])
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
-        if self.next_id < len(self.episodes):
+        if self.queue is not None:
+            got = self.queue.pop()
+            self.current, self.ep = got if got is not None else (-1, self.queue.last())
+        elif self.next_id < len(self.episodes):
             self.current, self.ep = self.next_id, self.episodes[self.next_id]
             self.next_id += 1
         else:
@@ -82,7 +88,11 @@ class FakeListEnv(EnvBase):
             out.set(key, torch.zeros(1, dtype=torch.bool))
         return out
 
+    #: env steps taken by every FakeListEnv so far (idle replays included): what a run paid for
+    steps_taken = 0
+
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        FakeListEnv.steps_taken += 1
         self.t += 1
         self.pos = self.pos + 0.3 * tensordict.get(K.ACTION_KEY).clamp(-1, 1)
         success = bool((self.pos - self.goal).norm() < 0.4)
@@ -105,6 +115,7 @@ class FakeSuite:
     name = "fake"
     calibration_split = "validation"
     dimensions = DIMS
+    shares_episodes = True
 
     def episodes(self, split: str) -> list[EvalEpisode]:
         base = {"eval": 0, "validation": 1000}[split]

@@ -14,26 +14,28 @@ def _run(tmp_path, name, suite, backbone, eps, **kw):
     return store
 
 
-def _assert_same(store, ref):
+def _assert_same(store, ref, fields=("success", "steps", "updates", "accept_rate")):
     assert set(store.records) == set(ref.records)
     for k, r in ref.records.items():
         got = store.records[k]
-        assert [got[f] for f in ("success", "steps", "updates", "accept_rate", "env")] == \
-               [r[f] for f in ("success", "steps", "updates", "accept_rate", "env")], k
+        assert [got[f] for f in fields] == [r[f] for f in fields], k
         if r["ttt_loss"] is None:
             assert got["ttt_loss"] is None
         else:  # other batch partners in the forward: float rounding only
             assert got["ttt_loss"] == pytest.approx(r["ttt_loss"], rel=1e-5), k
 
 
+@pytest.mark.parametrize("assignment", ["auto", "static"])
 @pytest.mark.parametrize("groups", [2, 3])
-def test_overlapped_groups_match_the_serial_run(tmp_path, groups):
+def test_overlapped_groups_match_the_serial_run(tmp_path, groups, assignment):
     eps = FakeSuite().episodes("eval")[:14]
-    kw = {"methods": ("base", "ttt", "t3vf"), "num_envs": 6}
+    kw = {"methods": ("base", "ttt", "t3vf"), "num_envs": 6, "assignment": assignment}
     ref = _run(tmp_path, "serial", FakeSuite(), tiny_backbone(), eps, **kw)
     got = _run(tmp_path, f"overlap{groups}", FakeSuite(), tiny_backbone(), eps, overlap=groups, **kw)
     assert len(got) == 42
-    _assert_same(got, ref)
+    # fixed lists: also the same env (slot) per episode; a shared queue hands episodes to whichever is free
+    _assert_same(got, ref, fields=("success", "steps", "updates", "accept_rate")
+                 + (("env",) if assignment == "static" else ()))
 
 
 def test_overlap_is_validated():
