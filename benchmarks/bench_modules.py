@@ -5,10 +5,18 @@ Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
 * ``forward_ms``: one batched policy forward for ``--envs`` envs with K samples
   (no grad, RANDOM exploration), including writing the prefix cache, with the
   act-time shortcuts (``act_time_caches``: the instruction pooled once per
-  episode, the Euler-time embeddings once, identity adapters skipped);
-  ``forward_old_ms`` the same forward without them, timed alternately in the same
-  run (``forward_speedup`` = old / new CPU time); ``forward_new_instruction_ms``
-  with a new instruction at every call (the first step of new episodes);
+  episode, the Euler-time embeddings once, identity adapters skipped; for the
+  reference model also prefix and queries in one joint pass with the last layer
+  only for the rows that are read, explicit-math attention, ``addmm`` with cached
+  transposed weights, the image encoder's input scaling and CoordConv channels
+  folded into its first layer, the patch conv as a matmul, a functional Euler
+  loop in the action head); ``forward_old_ms`` the same forward without them
+  (the plain path), timed alternately in the same run (``forward_speedup`` =
+  old / new CPU time); ``forward_new_instruction_ms`` with a new instruction at
+  every call (the first step of new episodes);
+* ``stage_*_ms`` (``--stages 1``): thread-CPU split of the new forward: image
+  encoder, trunk (all blocks), action head, prefix-cache packing, the rest
+  (inputs, instruction, state, tensordict);
 * ``update_cached_ms`` / ``update_full_ms``: one TTT update on ``--pairs`` pairs,
   i.e. ``image_loss`` + ``autograd.grad`` w.r.t. the image queries, from the
   stored prefix cache or recomputing the prefix from the raw inputs, and their ratio;
@@ -63,6 +71,8 @@ class Args:
     """Timed repetitions (median reported)."""
     threads: int = 1
     """torch threads."""
+    stages: int = 1
+    """1: also time the stages of the new forward (``stage_*_ms``); 0: skip."""
 
 
 def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> tuple[float, float]:
@@ -76,6 +86,49 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> tuple
         cpu.append(time.thread_time() - c)
         wall.append(time.perf_counter() - w)
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+
+
+def stage_split(model, forward: Callable[[], object], repeats: int) -> dict[str, float]:
+    """Median thread-CPU ms per stage of ``forward()``, timed by wrappers set on the instances."""
+    from collections import defaultdict
+
+    acc: dict[str, float] = defaultdict(float)
+
+    def wrap(name: str, obj, meth: str) -> None:
+        orig = getattr(obj, meth)
+
+        def timed(*a, **k):
+            t = time.thread_time()
+            try:
+                return orig(*a, **k)
+            finally:
+                acc[name] += time.thread_time() - t
+
+        setattr(obj, meth, timed)
+
+    wrap("image_encoder", model.image_tokens, "forward")
+    for block in getattr(model, "blocks", []):
+        wrap("trunk", block, "fast_forward" if hasattr(block, "fast_forward") else "forward")
+    if not hasattr(model, "blocks"):
+        wrap("trunk", model, "_trunk")
+    wrap("action_head", model.action_head, "sample")
+    wrap("pack", model, "_pack")
+    rows: dict[str, list[float]] = defaultdict(list)
+    try:
+        for i in range(repeats + 5):
+            acc.clear()
+            t = time.thread_time()
+            forward()
+            total = time.thread_time() - t
+            if i >= 5:
+                for name, v in acc.items():
+                    rows[name].append(v)
+                rows["rest"].append(total - sum(acc.values()))
+    finally:
+        for obj in [model, model.image_tokens, model.action_head, *getattr(model, "blocks", [])]:
+            for meth in ("forward", "fast_forward", "_trunk", "sample", "_pack"):
+                obj.__dict__.pop(meth, None)
+    return {f"stage_{k}_ms": 1e3 * statistics.median(v) for k, v in rows.items()}
 
 
 def make_backbone(name: str, samples: int):
@@ -145,6 +198,8 @@ def run(args: Args) -> dict[str, float]:
     out["forward_new_instruction_ms"], out["forward_new_instruction_cpu_ms"] = _median_ms(
         forward_new_instruction, args.repeats
     )
+    if args.stages:
+        out.update(stage_split(model, forward, args.repeats))
     model.act_time_caches = True
 
     with torch.no_grad():
