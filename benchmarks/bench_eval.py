@@ -7,7 +7,8 @@ Two measurements, both through the real evaluation pipeline (``run_evaluation``)
    time per episode as a ratio to base. Bars (issue 6): T3VF <= 1.20x,
    TTT <= 1.50x.
 2. **Scaling**: the same episodes in-process with 1 env and ``--batch-envs``
-   (default 8) envs, overlapped (``--overlap`` groups of those envs stepped
+   (default 8) envs (with fixed per-env lists, ``--assignment static``, and
+   with the default shared episode queue), overlapped (``--overlap`` groups of those envs stepped
    concurrently), and on Ray with ``--ray-workers`` (default 1 and 2) workers
    of ``--batch-envs`` envs each: episodes/hour, the ratio to 1 env, and
    whether every episode's result (success, steps, updates, accept rate) is
@@ -55,6 +56,7 @@ def overhead(args, backbone, work: Path) -> dict:
 def _scale_configs(args) -> list[tuple[str, dict]]:
     n = args.batch_envs
     configs = [("in-process, 1 env", {"num_envs": 1}),
+               (f"in-process, {n} envs, fixed lists", {"num_envs": n, "assignment": "static"}),
                (f"in-process, {n} envs", {"num_envs": n}),
                (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap})]
     for w in args.ray_workers:

@@ -47,6 +47,7 @@ import contextlib
 import io
 import logging
 import math
+import operator
 import os
 import zlib
 from collections.abc import Sequence
@@ -238,7 +239,7 @@ class LiberoEnv(EnvBase):
     on the success step, which terminates; the suite's horizon truncates.
 
     Episodes: with ``episodes`` the list is run in order (``episode_id`` = index;
-    once exhausted the last is replayed with id -1, like ``TabletopEnv``), or
+    once exhausted the env holds still with id -1, like ``TabletopEnv``), or
     taken from a queue shared with other envs (:mod:`t3vf_rl.envs.queue`); otherwise clean episodes of ``task_id`` from random initial states (id -1).
     The LIBERO scene is built once per task (~10 s) and rebuilt when the next
     episode belongs to another task.
@@ -293,6 +294,8 @@ class LiberoEnv(EnvBase):
         self.max_steps = max_steps or LIBERO_SUITES[self.suite]
         self._episodes: list[LiberoEpisode] | None = None
         self._queue: QueueView | None = None
+        self._held: TensorDict | None = None  # what an exhausted env returns at every step
+        self._last: TensorDict | None = None  # the last output (what an env exhausted after an episode holds)
         self._next_episode = 0
         self._current_id = -1
         self._sim: Any = None
@@ -461,6 +464,16 @@ class LiberoEnv(EnvBase):
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         ep, self._current_id = self._next_spec()
+        exhausted = self._current_id < 0 and (self._queue is not None or self._episodes is not None)
+        if exhausted and self._last is not None:
+            # nothing left to run: hold the last frame (a LIBERO reset settles, and may rebuild, for ~1-10 s)
+            held = self._last.clone()
+            false = torch.zeros(1, dtype=torch.bool)
+            held.update({keys.EPISODE_ID_KEY: torch.tensor([-1]), keys.SUCCESS_KEY: false.clone(), "done": false,
+                         "terminated": false.clone(), "truncated": false.clone()})
+            held.exclude("reward", inplace=True)
+            self._held = held
+            return held.clone()
         if self._sim is None or ep.task_id != self._sim_task:
             self._build(ep.task_id)
         else:
@@ -490,9 +503,15 @@ class LiberoEnv(EnvBase):
         out = self._output(obs, False)
         false = torch.zeros(1, dtype=torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        self._held = out.clone() if exhausted else None
+        self._last = out
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._held is not None:  # nothing left to run (id -1): hold still, no physics, no render
+            out = self._held.clone()
+            out.set("reward", torch.zeros(1, dtype=torch.float32))
+            return out
         action = tensordict.get(keys.ACTION_KEY).detach().cpu().double().numpy().reshape(ACTION_DIM)
         if np.isnan(action).any():
             raise ValueError(f"LiberoEnv: NaN in action {action.tolist()}")
@@ -507,6 +526,7 @@ class LiberoEnv(EnvBase):
             "terminated": torch.tensor([success]),
             "truncated": torch.tensor([truncated]),
         })
+        self._last = out
         return out
 
     def _set_seed(self, seed: int | None) -> None:
@@ -579,9 +599,12 @@ class LiberoSuite:
                         out.append(EvalEpisode(name, d, level, offset + s, len(out), spec))
         return out
 
+    shares_episodes = True  # make_env takes a shared queue (t3vf_rl.envs.queue) too
+
     def make_env(self, episodes, *, image_size: int) -> LiberoEnv:
-        return LiberoEnv(self.name, episodes=[e.spec for e in episodes], image_size=image_size,
-                         wrist_image=self.wrist_image)
+        specs = (episodes.map(operator.attrgetter("spec")) if isinstance(episodes, QueueView)
+                 else [e.spec for e in episodes])
+        return LiberoEnv(self.name, episodes=specs, image_size=image_size, wrist_image=self.wrist_image)
 
 
 def reference_backbone(image_size: int = 128):

@@ -59,8 +59,20 @@ def test_libero_env_specs_serial_and_perturbations():
     assert (camera[K.IMAGE_KEY].float() - clean[K.IMAGE_KEY].float()).abs().mean() > 10  # the view moved
     assert torch.allclose(camera[K.STATE_KEY], clean[K.STATE_KEY], atol=1e-3)  # the scene did not
     assert language[K.INSTRUCTION_KEY] != clean[K.INSTRUCTION_KEY]
-    assert env.reset()[K.EPISODE_ID_KEY].item() == -1  # past the list: replays the last, id -1
+    held = env.reset()
+    assert held[K.EPISODE_ID_KEY].item() == -1  # past the list: holds the last frame, id -1
+    assert torch.equal(held[K.IMAGE_KEY], language[K.IMAGE_KEY])
+    after = env.step(held.set(K.ACTION_KEY, torch.ones(7)))["next"]
+    assert torch.equal(after[K.IMAGE_KEY], held[K.IMAGE_KEY]) and not after["done"].item()  # no physics
     env.close()
+
+    from t3vf_rl.envs.queue import EpisodeQueue
+
+    view = EpisodeQueue(eps[:2]).view()
+    a, b = (LiberoEnv("libero_spatial", episodes=view, image_size=64, settle_steps=2) for _ in range(2))
+    assert [int(e.reset()[K.EPISODE_ID_KEY]) for e in (a, b, a)] == [0, 1, -1]  # shared: whoever resets next
+    a.close()
+    b.close()
 
     serial = SerialEnv(2, lambda: LiberoEnv("libero_spatial", image_size=64, settle_steps=2, max_steps=3))
     check_env_specs(serial)
