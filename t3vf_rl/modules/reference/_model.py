@@ -138,7 +138,8 @@ class _Block(nn.Module):
             qkv = fast_linear(h, self.qkv)
             if adapter is not None:
                 qkv = adapter(0, h, qkv)
-            q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4)
+            # why: one copy to head-major [3, B, H, T, hd] (not one per q / k / v in _attend)
+            q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
         else:  # why: queries only for the rows that attend; keys/values for all
             kv = fast_linear(h, self.qkv, slice(d, None))
             q = fast_linear(h[:, rows_from:], self.qkv, slice(0, d))
@@ -148,7 +149,7 @@ class _Block(nn.Module):
                 delta = adapter.lora.delta(2 * adapter.layer, h[:, start:], adapter.slot)
                 kv = torch.cat([kv[:, :start], kv[:, start:] + delta[..., d:]], dim=1)
                 q = q + delta[:, rows_from - start :, :d]
-            k, v = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4)
+            k, v = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
             q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
             x = x[:, rows_from:]
         a = _attend(q, k, v, bias[rows_from:])
