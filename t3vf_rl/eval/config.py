@@ -106,6 +106,8 @@ class EvalConfig:
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
     overlap: int = 0
     """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
+    env_processes: bool = False
+    """Step the --num-envs envs of each run in worker processes (TorchRL ParallelEnv, forkserver start) instead of one SerialEnv in this process; episodes then go to fixed per-env lists."""
     assignment: str = "auto"
     """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
     backend: str = "local"
@@ -188,6 +190,12 @@ class EvalConfig:
         check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
+        if self.env_processes and self.assignment == "shared":
+            raise ConfigError("--assignment: got 'shared' with --env-processes; the episode queue is shared "
+                              "by the envs of one process only: use auto or static")
+        if self.env_processes and self.overlap:
+            raise ConfigError("--env-processes: the envs already step beside the forward in worker processes; "
+                              "drop --overlap")
         if self.assignment == "shared" and self.reset_policy == "never":
             raise ConfigError("--assignment: got 'shared' with --reset-policy never; q carried from episode "
                               "to episode makes results depend on which env ran what before: use static or auto")
@@ -247,7 +255,8 @@ class EvalConfig:
 NON_RESULT_FIELDS: frozenset[str] = frozenset(
     {"num_envs", "output_dir", "chunk", "videos", "plots", "progress", "device", "episodes",
      "dimensions", "levels", "tasks", "methods", "threads", "split", "max_memory_gb", "verbose",
-     "backend", "workers", "address", "gpus_per_worker", "overlap", "assignment"}
+     "backend", "workers", "address", "gpus_per_worker", "overlap", "assignment",
+     "env_processes"}
 )
 
 

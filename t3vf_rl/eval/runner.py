@@ -414,6 +414,26 @@ def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):
     return suite.make_env(episodes, image_size=image_size)
 
 
+#: Modules the forkserver imports once, before it forks env workers: each worker then starts in
+#: ~0.5 s instead of importing torch itself (a spawned worker took ~7 s here, 29 s under load).
+#: Importing mujoco makes no EGL display (the first renderer does); one made before a fork would hang.
+FORKSERVER_PRELOAD: tuple[str, ...] = ("torch", "tensordict", "torchrl.envs", "mujoco", "t3vf_rl.envs")
+
+
+def forkserver_start() -> str:
+    """The start method of ``--env-processes`` workers: ``"forkserver"`` with :data:`FORKSERVER_PRELOAD`.
+
+    ``fork`` would copy this process's EGL state (the renderers hang) and
+    ``spawn`` re-imports torch in every worker; a forkserver is a clean
+    process that has imported torch once. The preload is set before the
+    server first starts (later calls cannot change it).
+    """
+    import multiprocessing
+
+    multiprocessing.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return "forkserver"
+
+
 class MethodRun:
     """One method over its episode lists: SerialEnv -> T3VF transforms -> Collector -> :func:`run_ttt`.
 
@@ -448,7 +468,7 @@ class MethodRun:
                  wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None = None,
                  queue: Any = None):
         from torchrl.collectors import Collector
-        from torchrl.envs import SerialEnv, StepCounter
+        from torchrl.envs import ParallelEnv, SerialEnv, StepCounter
 
         from t3vf_rl.eval.seeding import EpisodeNoise, SeededPolicy, noise_dim
         from t3vf_rl.eval.video import FrameRecorder
@@ -471,7 +491,12 @@ class MethodRun:
         # instead of one per worker (each tabletop env costs ~0.2 s to build).
         env_kwargs = ([{"episodes": self.view}] * n if self.view is not None
                       else [{"episodes": lst} for lst in self.lists])
-        base_env = SerialEnv(n, functools.partial(_make_env, suite, image_size), create_env_kwargs=env_kwargs)
+        make = functools.partial(_make_env, suite, image_size)
+        if config.env_processes:  # the envs step in worker processes, in parallel (TorchRL ParallelEnv)
+            base_env = ParallelEnv(n, make, create_env_kwargs=env_kwargs, mp_start_method=forkserver_start(),
+                                   num_threads=torch.get_num_threads())
+        else:
+            base_env = SerialEnv(n, make, create_env_kwargs=env_kwargs)
         if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
             self.backbone.prepare_group(config.group)
         self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)
@@ -615,7 +640,7 @@ def shares_episodes(config: EvalConfig, suite: Suite) -> bool:
     (``suite.shares_episodes``); ``static`` never; ``shared`` always (refused
     for a suite that cannot).
     """
-    able = bool(getattr(suite, "shares_episodes", False))
+    able = bool(getattr(suite, "shares_episodes", False)) and not config.env_processes
     if config.assignment == "shared" and not able:
         raise ConfigError(f"--assignment: got 'shared' but suite {getattr(suite, 'name', suite)!r} has no "
                           "shares_episodes (its make_env takes fixed lists only): use static or auto")

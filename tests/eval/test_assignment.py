@@ -99,3 +99,16 @@ def test_tabletop_envs_share_a_queue():
     finally:
         a.close()
         b.close()
+
+
+def test_env_processes_match_the_in_process_run(tmp_path):
+    eps = FakeSuite().episodes("eval")[:6]
+    kw = {"methods": ("base", "t3vf"), "num_envs": 2}
+    ref, _ = _run(tmp_path, "serial", eps, **kw)
+    got, _ = _run(tmp_path, "procs", eps, env_processes=True, **kw)  # TorchRL ParallelEnv, forkserver start
+    assert len(got) == 12
+    _same(got, ref)
+    with pytest.raises(ConfigError, match="--assignment: got 'shared' with --env-processes"):
+        config_from_args(["--env-processes", "--assignment", "shared"])
+    with pytest.raises(ConfigError, match="--env-processes: .* drop --overlap"):
+        config_from_args(["--env-processes", "--overlap", "2"])
