@@ -8,7 +8,8 @@ Two measurements, both through the real evaluation pipeline (``run_evaluation``)
    TTT <= 1.50x.
 2. **Scaling**: the same episodes in-process with 1 env and ``--batch-envs``
    (default 8) envs (with fixed per-env lists, ``--assignment static``, and
-   with the default shared episode queue), overlapped (``--overlap`` groups of those envs stepped
+   with the default shared episode queue), in ``ParallelEnv`` worker
+   processes (``--env-processes``), overlapped (``--overlap`` groups of those envs stepped
    concurrently), and on Ray with ``--ray-workers`` (default 1 and 2) workers
    of ``--batch-envs`` envs each: episodes/hour, the ratio to 1 env, and
    whether every episode's result (success, steps, updates, accept rate) is
@@ -58,7 +59,8 @@ def _scale_configs(args) -> list[tuple[str, dict]]:
     configs = [("in-process, 1 env", {"num_envs": 1}),
                (f"in-process, {n} envs, fixed lists", {"num_envs": n, "assignment": "static"}),
                (f"in-process, {n} envs", {"num_envs": n}),
-               (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap})]
+               (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap}),
+               (f"{n} envs in worker processes", {"num_envs": n, "env_processes": True})]
     for w in args.ray_workers:
         configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w}))
     return configs
