@@ -11,7 +11,8 @@ __all__ = ["DiagnoseConfig", "DIAGNOSE_METHODS", "EXCLUDED_OPTIONS"]
 #: Adapting methods the diagnosis can examine (ttt: unfiltered, t3vf: the gated one).
 DIAGNOSE_METHODS: tuple[str, ...] = ("ttt", "t3vf")
 #: EvalConfig fields that mean nothing here (no command-line option).
-EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "fixed_threshold", "chunk", "videos", "overlap")
+EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "fixed_threshold", "chunk", "videos", "overlap", "assignment",
+                                     "env_processes")
 #: Upper bound of ``--updates`` (versions kept per episode; bounded by the episode length anyway).
 MAX_UPDATES = 200
 
