@@ -193,9 +193,6 @@ class EvalConfig:
         if self.env_processes and self.assignment == "shared":
             raise ConfigError("--assignment: got 'shared' with --env-processes; the episode queue is shared "
                               "by the envs of one process only: use auto or static")
-        if self.env_processes and self.overlap:
-            raise ConfigError("--env-processes: the envs already step beside the forward in worker processes; "
-                              "drop --overlap")
         if self.assignment == "shared" and self.reset_policy == "never":
             raise ConfigError("--assignment: got 'shared' with --reset-policy never; q carried from episode "
                               "to episode makes results depend on which env ran what before: use static or auto")

@@ -44,7 +44,7 @@ Examples:
 from __future__ import annotations
 
 import logging
-import math
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -107,22 +107,36 @@ class OverlappedRun:
         return all(r.done for r in self.runs)
 
     def take(self, count: int) -> list[tuple[EvalEpisode, dict[str, Any], Any]]:
-        """Run every unfinished group concurrently until each has ``count / groups`` more episodes (or all)."""
+        """Run every unfinished group concurrently until ``count`` more episodes finished in all (or all ran).
+
+        Every group checks the shared count after each of its steps, so no group
+        idles at the end of a call waiting for another to finish its episode; a
+        group stopped mid-episode resumes there at the next call. Episodes come
+        back in completion order.
+        """
         live = [g for g, r in enumerate(self.runs) if not r.done]
         if not live:
             return []
-        share = max(1, math.ceil(count / len(live)))
+        lock = threading.Lock()
+        got: list[tuple[int, tuple[EvalEpisode, dict[str, Any], Any]]] = []
+
+        def run_group(g: int) -> None:
+            def add(item: tuple[EvalEpisode, dict[str, Any], Any]) -> None:
+                with lock:
+                    got.append((g, item))
+
+            self.runs[g].take(count, stop=lambda: len(got) >= count, on_item=add)
+
         start = time.perf_counter()
         try:
-            results = list(self._pool.map(lambda g: self.runs[g].take(share), live))
+            list(self._pool.map(run_group, live))
         finally:
             self.active_seconds += time.perf_counter() - start
         out = []
-        for g, items in zip(live, results, strict=True):
-            for ep, stats, frames in items:
-                stats = dict(stats)
-                stats["env"] = self.env_index[g][stats["env"]]  # the env the serial run would name
-                out.append((ep, stats, frames))
+        for g, (ep, stats, frames) in got:
+            stats = dict(stats)
+            stats["env"] = self.env_index[g][stats["env"]]  # the env the serial run would name
+            out.append((ep, stats, frames))
         return out
 
     def close(self) -> None:

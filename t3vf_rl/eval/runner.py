@@ -541,7 +541,7 @@ class MethodRun:
         self.tracker.pause()
         # envs past their episodes (id -1) hold still and adapt nothing: no update is spent on them
         self._records: Iterator = run_ttt(self.collector, self.trainer, num_envs=n, tracker=self.tracker,
-                                          idle_key=K.EPISODE_ID_KEY)
+                                          idle_key=K.EPISODE_ID_KEY, yield_steps=True)
         self.active_seconds = 0.0
 
     @property
@@ -559,15 +559,21 @@ class MethodRun:
         lst = self.lists[env] if 0 <= env < len(self.lists) else []
         return lst[episode_id] if episode_id < len(lst) else None
 
-    def take(self, count: int) -> list[tuple[EvalEpisode, dict[str, Any], Any]]:
-        """Run until ``count`` more real episodes finished (or all); returns (episode, stats, frames)."""
+    def take(self, count: int, stop: Callable[[], bool] | None = None,
+             on_item: Callable[[tuple[EvalEpisode, dict[str, Any], Any]], None] | None = None,
+             ) -> list[tuple[EvalEpisode, dict[str, Any], Any]]:
+        """Run until ``count`` more real episodes finished (or all); returns (episode, stats, frames).
+
+        ``stop``: checked after every step, ends the call early (mid-episode; the next call resumes
+        there). ``on_item``: called with each finished episode as it comes.
+        """
         out = []
         start = time.perf_counter()
         from t3vf_rl.eval.guard import NonFiniteError
 
         self.tracker.resume()
         try:
-            while len(out) < count and not self.done:
+            while len(out) < count and not self.done and not (stop is not None and stop()):
                 try:
                     rec = next(self._records)
                 except NonFiniteError as err:
@@ -575,12 +581,16 @@ class MethodRun:
                     key = bad.key if bad is not None else "?"
                     raise NonFiniteError(f"method {self.name!r}, episode {key}: {err}", env=err.env,
                                          episode_id=err.episode_id, key=err.key) from None
+                if rec is None:  # a step without a finished episode
+                    continue
                 ep = self.episode(rec.env, rec.episode_id)
                 if ep is None:
                     continue  # an env past its list (or the queue's end) replays an episode: not counted
                 frames = self.recorder.pop(rec.env, rec.episode_id) if self.recorder else None
                 out.append((ep, rec.to_dict(), frames))
                 self.finished += 1
+                if on_item is not None:
+                    on_item(out[-1])
         finally:
             self.tracker.pause()
             self.active_seconds += time.perf_counter() - start

@@ -170,7 +170,8 @@ def run_ttt(
     slot_key: NestedKey = K.SLOT_KEY,
     tracker: EpisodeTracker | None = None,
     idle_key: NestedKey | None = None,
-) -> Iterator[EpisodeRecord]:
+    yield_steps: bool = False,
+) -> Iterator[EpisodeRecord | None]:
     """Drive test-time training from a :class:`torchrl.collectors.Collector`; yield finished episodes.
 
     For every collected batch ``[N, T]`` and every time step t of it (in
@@ -192,6 +193,8 @@ def run_ttt(
         idle_key: an episode-id key whose negative values mark envs past their episode list (idle, not
             counted): their pairs are dropped, so they trigger no update. ``None``: every env adapts
             (free-running envs report no episode id, or -1 throughout).
+        yield_steps: also yield ``None`` after every collected batch, so a caller can stop between
+            steps (not only at episode ends).
 
     Yields:
         :class:`EpisodeRecord` for every finished episode, in completion order.
@@ -220,3 +223,5 @@ def run_ttt(
                 finished += 1
                 if max_episodes is not None and finished >= max_episodes:
                     return
+        if yield_steps:
+            yield None

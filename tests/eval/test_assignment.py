@@ -110,5 +110,6 @@ def test_env_processes_match_the_in_process_run(tmp_path):
     _same(got, ref)
     with pytest.raises(ConfigError, match="--assignment: got 'shared' with --env-processes"):
         config_from_args(["--env-processes", "--assignment", "shared"])
-    with pytest.raises(ConfigError, match="--env-processes: .* drop --overlap"):
-        config_from_args(["--env-processes", "--overlap", "2"])
+    # groups in threads, each group's envs in worker processes: a group's env steps beside another's forward
+    both, _ = _run(tmp_path, "procs-overlap", eps, env_processes=True, overlap=2, **kw)
+    _same(both, ref)
