@@ -60,7 +60,9 @@ def _scale_configs(args) -> list[tuple[str, dict]]:
                (f"in-process, {n} envs, fixed lists", {"num_envs": n, "assignment": "static"}),
                (f"in-process, {n} envs", {"num_envs": n}),
                (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap}),
-               (f"{n} envs in worker processes", {"num_envs": n, "env_processes": True})]
+               (f"{n} envs in worker processes", {"num_envs": n, "env_processes": True}),
+               (f"overlapped, {n} envs in worker processes ({args.overlap} groups)",
+                {"num_envs": n, "env_processes": True, "overlap": args.overlap})]
     for w in args.ray_workers:
         configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w}))
     return configs
@@ -92,10 +94,14 @@ def batching(args, backbone, work: Path) -> dict:
                              on_record=lambda r, stamps=stamps: stamps.append(time.perf_counter()))
         wall = time.perf_counter() - start
         count = len(res.records)
-        # steady rate: first to last finished episode (excludes env/worker start-up and checkpoint loading)
-        span = stamps[-1] - stamps[0] if len(stamps) > 1 else float("nan")
+        # steady rate: from the c-th to the last finished episode, c = episodes in flight at once (envs x
+        # workers; 1 for one env): excludes start-up (envs, workers, checkpoint loading) and the ramp, where
+        # c episodes progress before the first finishes and would count as free work
+        c = min(len(stamps) - 2, kw.get("num_envs", 1) * max(1, kw.get("workers", 1)))
+        c = max(c, 1)
+        span = stamps[-1] - stamps[c - 1] if len(stamps) > c else float("nan")
         out[name] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall,
-                     "steady_per_hour": 3600 * (len(stamps) - 1) / span, **kw}
+                     "steady_per_hour": 3600 * (len(stamps) - c) / span, **kw}
         results[name] = {(r["method"], r["key"]): (r["success"], r["steps"], r["updates"], r["accept_rate"])
                          for r in res.records}
         print(f"  {name}: {count} episodes in {wall:.1f} s", file=sys.stderr)
@@ -165,9 +171,9 @@ def main(argv: list[str] | None = None) -> int:
                              f"{z['episodes_per_hour'] / a['episodes_per_hour']:.2f}x wall, "
                              f"{z['steady_per_hour'] / a['steady_per_hour']:.2f}x steady (goal >= 1.7x).")
             lines.append("Wall: the whole run_evaluation call (Ray rows include worker start-up and checkpoint "
-                         "loading; the local Ray cluster is started before the clock). Steady: first to last "
-                         "finished episode. Identical = same (success, steps, updates, accept rate) as the "
-                         "1-env run.\n")
+                         "loading; the local Ray cluster is started before the clock). Steady: from the c-th to "
+                         "the last finished episode, c = envs x workers in flight (start-up and ramp excluded). "
+                         "Identical = same (success, steps, updates, accept rate) as the 1-env run.\n")
     text = "\n".join(lines)
     print(text)
     if args.out:
