@@ -2,7 +2,7 @@
 
 :class:`TabletopSim` owns one compiled model per *structure* (number/shape of
 layout distractors), each with its ``MjData`` and one reused
-``mujoco.Renderer``. Resetting into an episode edits model fields in place
+:class:`~t3vf_rl.envs.scene.SharedContextRenderer`. Resetting into an episode edits model fields in place
 (camera pose, lights, materials, plate/zone poses) and restores them from a
 saved copy at the next reset, so switching camera/light/background/noise/
 language/robot-init between episodes never rebuilds the model or renderer;
@@ -46,9 +46,9 @@ from t3vf_rl.envs.scene import (  # noqa: E402
     PLATE_HALF_HEIGHT,
     SURFACES,
     SceneHandles,
+    SharedContextRenderer,
     build_scene,
     ensure_gl_backend,
-    release_gl_context,
 )
 from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task  # noqa: E402
 
@@ -87,8 +87,7 @@ class _Structure:
     def __init__(self, shapes: tuple, image_size: int) -> None:
         self.model, self.h = build_scene(shapes, image_size=image_size)
         self.data = mujoco.MjData(self.model)
-        self.renderer = mujoco.Renderer(self.model, image_size, image_size)
-        release_gl_context()  # the constructor leaves it bound to this thread
+        self.renderer = SharedContextRenderer(self.model, image_size, image_size)
         self.defaults = {f: getattr(self.model, f).copy() for f in self._FIELDS}
         self.headlight_ambient = self.model.vis.headlight.ambient.copy()
 
@@ -164,7 +163,7 @@ class TabletopSim:
         return self._s.data
 
     @property
-    def renderer(self) -> mujoco.Renderer:
+    def renderer(self) -> SharedContextRenderer:
         return self._s.renderer
 
     # ------------------------------------------------------------------ episode
@@ -316,10 +315,7 @@ class TabletopSim:
         r = self.renderer
         r.update_scene(self.data, camera=self._s.h.camera)
         TabletopSim.renders += 1
-        img = r.render()
-        # unbind so the env can step in another thread (Ray actors, thread evaluators)
-        release_gl_context()
-        return img
+        return r.render()  # releases the GL context: the env may step in another thread next
 
     def _observe(self) -> dict[str, np.ndarray | str]:
         img = self.render_clean()
