@@ -85,9 +85,12 @@ def batching(args, backbone, work: Path) -> dict:
             ray.init(num_cpus=args.ray_cpus or None, include_dashboard=False, log_to_driver=False,
                      logging_level="WARNING")
     out, results = {}, {}
-    for i, (name, kw) in enumerate(configs):
+    # R rounds of every configuration in turn; each keeps its best round (min wall, max steady rate): on a
+    # shared machine slow phases only ever add time, and alternating spreads them over all configurations
+    rounds = [(r, i, name, kw) for r in range(args.rounds) for i, (name, kw) in enumerate(configs)]
+    for r, i, name, kw in rounds:
         cfg = EvalConfig(checkpoint=args.checkpoint, suite=args.suite, methods=tuple(args.methods), videos=0,
-                         plots=False, progress=False, output_dir=str(work / f"run{i}"), **kw).validate()
+                         plots=False, progress=False, output_dir=str(work / f"run{i}-{r}"), **kw).validate()
         stamps: list[float] = []
         start = time.perf_counter()
         res = run_evaluation(cfg, episodes=eps, backbone=None if kw.get("backend") == "ray" else backbone,
@@ -100,11 +103,18 @@ def batching(args, backbone, work: Path) -> dict:
         c = min(len(stamps) - 2, kw.get("num_envs", 1) * max(1, kw.get("workers", 1)))
         c = max(c, 1)
         span = stamps[-1] - stamps[c - 1] if len(stamps) > c else float("nan")
-        out[name] = {"episodes": count, "wall_seconds": wall, "episodes_per_hour": 3600 * count / wall,
-                     "steady_per_hour": 3600 * (len(stamps) - c) / span, **kw}
-        results[name] = {(r["method"], r["key"]): (r["success"], r["steps"], r["updates"], r["accept_rate"])
-                         for r in res.records}
-        print(f"  {name}: {count} episodes in {wall:.1f} s", file=sys.stderr)
+        steady = 3600 * (len(stamps) - c) / span
+        prev = out.get(name)
+        out[name] = {"episodes": count, "wall_seconds": min(wall, prev["wall_seconds"]) if prev else wall,
+                     "steady_per_hour": max(steady, prev["steady_per_hour"]) if prev else steady,
+                     "walls": [*(prev["walls"] if prev else []), round(wall, 2)], **kw}
+        out[name]["episodes_per_hour"] = 3600 * count / out[name]["wall_seconds"]
+        got = {(x["method"], x["key"]): (x["success"], x["steps"], x["updates"], x["accept_rate"])
+               for x in res.records}
+        if name in results and got != results[name]:
+            raise RuntimeError(f"{name}: round {r + 1} gave other per-episode results than round 1")
+        results[name] = got
+        print(f"  round {r + 1}, {name}: {count} episodes in {wall:.1f} s", file=sys.stderr)
     first = configs[0][0]
     for name in out:
         out[name]["ratio"] = out[name]["episodes_per_hour"] / out[first]["episodes_per_hour"]
@@ -123,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16, help="episodes of the batching comparison")
     p.add_argument("--methods", nargs="+", default=["base", "t3vf"], help="methods of the batching comparison")
     p.add_argument("--batch-envs", type=int, default=8)
+    p.add_argument("--rounds", type=int, default=1, help="rounds of every configuration (best round kept)")
     p.add_argument("--overlap", type=int, default=2, help="env groups of the overlapped configuration")
     p.add_argument("--ray-workers", type=int, nargs="*", default=[1, 2], help="Ray configurations (workers)")
     p.add_argument("--ray-cpus", type=int, default=0, help="CPUs of the local Ray cluster (0: all)")
@@ -152,12 +163,14 @@ def main(argv: list[str] | None = None) -> int:
             b = batching(args, backbone, work)
             report["batching"] = b
             lines += [f"## Scaling ({', '.join(args.methods)}; {b['compared']} episodes per configuration, "
-                      "same episodes, one run)\n",
-                      "| configuration | episodes | wall s | episodes / hour | vs 1 env | steady episodes / hour |"
+                      f"same episodes, one run, best of {args.rounds} round(s))\n",
+                      "| configuration | episodes | wall s (rounds) | episodes / hour | vs 1 env | steady episodes / hour |"
                       " steady vs 1 env | identical results | successes |",
                       "|---|---|---|---|---|---|---|---|---|"]
             for name, r in b["runs"].items():
-                lines.append(f"| {name} | {r['episodes']} | {r['wall_seconds']:.1f} | {r['episodes_per_hour']:.0f} | "
+                rounds_s = ", ".join(f"{w:.1f}" for w in r["walls"])
+                lines.append(f"| {name} | {r['episodes']} | {r['wall_seconds']:.1f} ({rounds_s}) | "
+                             f"{r['episodes_per_hour']:.0f} | "
                              f"{r['ratio']:.2f}x | {r['steady_per_hour']:.0f} | {r['steady_ratio']:.2f}x | "
                              f"{r['identical']}/{b['compared']} | {r['successes']} |")
             runs = b["runs"]
