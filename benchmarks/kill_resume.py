@@ -6,7 +6,7 @@ moments and restarted after each kill, then run to completion. Checks that the
 second ``episodes.jsonl`` holds every (method, episode) exactly once, that no
 line is torn or duplicated, and that every record's outcome (success, steps,
 updates, skipped updates, accept rate) equals the reference's; the TTT loss
-agrees to float rounding.
+agrees to ``LOSS_RTOL`` (other batch partners after a resume: amplified float rounding).
 
     python benchmarks/kill_resume.py                      # tabletop, 2 episodes/dimension, 2 envs
     python benchmarks/kill_resume.py --fake --episodes 4  # the fast fake suite of the tests
@@ -133,6 +133,7 @@ def main() -> int:
         "torn_lines_left": torn,
         "outcome_mismatches": mismatched[:10],
         "ttt_loss_mismatches": loss_off[:10],
+        "ttt_loss_max_rel_diff": _max_rel(ref_by_key, by_key),
     }
     print(json.dumps(summary, indent=1))
     ok = (final.returncode == 0 and summary["lost"] == 0 and summary["duplicated"] == 0 and torn == 0
@@ -141,10 +142,25 @@ def main() -> int:
     return 0 if ok else 1
 
 
+#: Relative tolerance of the TTT loss: a resumed episode may share its batches with other episodes, and
+#: last-bit rounding differences grow over a long closed-loop episode (1.2e-4 measured on an 80-step one,
+#: docs/scale.md); the outcomes are compared exactly.
+LOSS_RTOL = 1e-3
+
+
 def _close(a, b) -> bool:
     if a is None or b is None:
         return a is None and b is None
-    return math.isclose(a, b, rel_tol=1e-5, abs_tol=1e-9)
+    return math.isclose(a, b, rel_tol=LOSS_RTOL, abs_tol=1e-9)
+
+
+def _max_rel(ref: dict, got: dict) -> float:
+    out = 0.0
+    for k, r in ref.items():
+        a, b = r.get("ttt_loss"), got.get(k, {}).get("ttt_loss")
+        if a is not None and b is not None:
+            out = max(out, abs(a - b) / max(abs(a), 1e-12))
+    return out
 
 
 if __name__ == "__main__":
