@@ -361,8 +361,7 @@ class LiberoEnv(EnvBase):
 
     def _next_spec(self) -> tuple[LiberoEpisode, int]:
         if self._queue is not None:
-            got = self._queue.pop()
-            spec, i = (self._queue.last(), -1) if got is None else (got[1], got[0])
+            spec, i = self._queue.next_episode()
             if not isinstance(spec, LiberoEpisode) or _suite_name(spec.suite) != self.suite:
                 raise TypeError(f"the episode queue handed out {spec!r}, expected a LiberoEpisode of {self.suite!r}")
             return spec, i

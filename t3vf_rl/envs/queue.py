@@ -26,6 +26,8 @@ Examples:
     ((0, 'a'), (1, 'B'), (2, 'c'), None)
     >>> first.taken, second.taken, q.remaining, second.last()
     (2, 1, 0, 'C')
+    >>> second.next_episode()  # empty: the last episode, id -1 (not counted)
+    ('C', -1)
 """
 
 from __future__ import annotations
@@ -107,6 +109,11 @@ class QueueView:
     def last(self) -> Any:
         """The queue's last episode, mapped: what an env with nothing left replays (uncounted)."""
         return self._fn(self.queue[len(self.queue) - 1])
+
+    def next_episode(self) -> tuple[Any, int]:
+        """``(episode, index)`` of the next episode; ``(last(), -1)`` once the queue is empty (what envs report)."""
+        got = self.pop()
+        return (self.last(), -1) if got is None else (got[1], got[0])
 
     def map(self, fn: Callable[[Any], Any]) -> QueueView:
         inner = self._fn

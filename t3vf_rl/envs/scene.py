@@ -445,11 +445,7 @@ def ensure_gl_backend() -> None:
     module would lock in GLFW, which fails on a headless machine. Rebinding the
     backend class is enough because ``Renderer`` looks it up at construction.
     """
-    try:
-        from mujoco.rendering.classic import gl_context  # mujoco >= 4.0
-    except ImportError:  # mujoco 3.x (e.g. beside LIBERO / robosuite 1.4): the module sits at the top
-        from mujoco import gl_context
-
+    gl_context = _gl_context_module()
     wanted = os.environ.get("MUJOCO_GL", "egl").lower()
     if wanted == "egl" and getattr(gl_context, "_MUJOCO_GL", "egl") != "egl":
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -558,9 +554,10 @@ class SharedContextRenderer:
 
 
 def _gl_context_module():
+    """mujoco's GL-context module: under ``rendering.classic`` from 4.0, at the top in 3.x (beside LIBERO)."""
     try:
-        from mujoco.rendering.classic import gl_context  # mujoco >= 4.0
-    except ImportError:  # mujoco 3.x
+        from mujoco.rendering.classic import gl_context
+    except ImportError:
         from mujoco import gl_context
     return gl_context
 

@@ -154,8 +154,7 @@ class TabletopEnv(EnvBase):
 
     def _next_spec(self) -> tuple[EpisodeSpec, int]:
         if self._queue is not None:
-            got = self._queue.pop()
-            spec, i = (self._queue.last(), -1) if got is None else (got[1], got[0])
+            spec, i = self._queue.next_episode()
             if not isinstance(spec, EpisodeSpec):
                 raise TypeError(f"the episode queue handed out a {type(spec).__name__}, expected an EpisodeSpec.")
             return spec, i

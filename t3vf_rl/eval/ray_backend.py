@@ -40,11 +40,12 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from t3vf_rl.eval.config import ConfigError, EvalConfig
@@ -203,6 +204,52 @@ class RayEvaluator:
         """The process id of every worker (blocks until each has loaded its checkpoint)."""
         return self.ray.get([a.pid.remote() for a in self.actors])
 
+    def _stream(self, submit: Callable[[int], Any], workers: int,
+                died: Callable[[], str]) -> Iterator[tuple[int, Any]]:
+        """``(w, item)`` from every worker's streaming generator as items arrive; ``(w, None)`` when one ends.
+
+        ``submit(w)`` starts worker ``w``'s shard and returns its generator (``None``:
+        nothing left to run). A worker that dies (``RayActorError``) is restarted by
+        Ray and resubmitted, at most ``max_restarts`` times; then a ``RuntimeError``
+        ends the run, with ``died()`` saying what is kept. Generators still running
+        when the stream is closed (stopped early, or failed) are cancelled.
+        """
+        ray = self.ray
+        gens = {w: g for w in range(workers) if (g := submit(w)) is not None}
+        failures = [0] * workers
+        try:
+            while gens:
+                ready, _ = ray.wait(list(gens.values()), num_returns=1)
+                for gen in ready:
+                    w = next(k for k, v in gens.items() if v is gen)
+                    try:
+                        item = ray.get(next(gen))
+                    except StopIteration:
+                        del gens[w]
+                        yield w, None
+                        continue
+                    except ray.exceptions.RayActorError as err:
+                        failures[w] += 1
+                        self.restarts += 1
+                        if failures[w] > self.max_restarts:
+                            raise RuntimeError(f"Ray worker {w} died {failures[w]} times ({type(err).__name__}); "
+                                               f"{died()}") from err
+                        logger.warning("Ray worker %d died (%s); rerunning its unfinished shard",
+                                       w, type(err).__name__)
+                        g = submit(w)
+                        if g is None:
+                            del gens[w]
+                        else:
+                            gens[w] = g
+                        continue
+                    yield w, item
+        finally:
+            for gen in gens.values():  # stopped early or failed: the shards still running are abandoned
+                try:
+                    ray.cancel(gen)
+                except Exception as err:  # cancelling is best effort; shutdown() kills the actors anyway
+                    logger.debug("could not cancel a Ray generator: %s", err)
+
     def evaluate(
         self,
         episodes: Sequence[Any],
@@ -215,7 +262,6 @@ class RayEvaluator:
         stop_after: int | None = None,
     ) -> dict[str, float]:
         """Like :func:`~t3vf_rl.eval.runner.evaluate`, over the workers; returns method -> active seconds (summed)."""
-        ray = self.ray
         config = self.config
         selections = {m: list(method_episodes.get(m, episodes)) if method_episodes else list(episodes)
                       for m in config.methods}
@@ -238,56 +284,31 @@ class RayEvaluator:
             return self.actors[w].run.options(num_returns="streaming").remote(
                 base_shards[w], own, done, fixed_threshold, video_keys)
 
-        gens = {w: g for w in range(workers) if (g := submit(w)) is not None}
-        failures = [0] * workers
         seconds: dict[str, float] = {}
         new = 0
-        try:
-            while gens:
-                ready, _ = ray.wait(list(gens.values()), num_returns=1)
-                for gen in ready:
-                    w = next(k for k, v in gens.items() if v is gen)
-                    try:
-                        kind, payload, frames = ray.get(next(gen))
-                    except StopIteration:
-                        del gens[w]
-                        continue
-                    except ray.exceptions.RayActorError as err:
-                        failures[w] += 1
-                        self.restarts += 1
-                        if failures[w] > self.max_restarts:
-                            raise RuntimeError(
-                                f"Ray worker {w} died {failures[w]} times ({type(err).__name__}); the "
-                                f"{len(store)} records so far are stored: rerun the command to resume"
-                            ) from err
-                        logger.warning("Ray worker %d died (%s); rerunning its unfinished episodes",
-                                       w, type(err).__name__)
-                        g = submit(w)
-                        if g is None:
-                            del gens[w]
-                        else:
-                            gens[w] = g
-                        continue
-                    if kind == "seconds":
-                        for m, s in payload.items():
-                            seconds[m] = seconds.get(m, 0.0) + s
-                        continue
-                    if (payload["method"], payload["key"]) in store.done():
-                        continue  # re-sent after a restart: already stored, never counted twice
-                    store.append(payload)
-                    new += 1
-                    if on_record is not None:
-                        on_record(payload)
-                    if frames is not None and on_video is not None:
-                        on_video(payload, frames)
-                    if stop_after is not None and new >= stop_after:
-                        return seconds
-        finally:
-            for gen in gens.values():  # stopped early or failed: the shards still running are abandoned
-                try:
-                    ray.cancel(gen)
-                except Exception as err:  # cancelling is best effort; shutdown() kills the actors anyway
-                    logger.debug("could not cancel a Ray generator: %s", err)
+
+        def died() -> str:
+            return f"the {len(store)} records so far are stored: rerun the command to resume"
+
+        with contextlib.closing(self._stream(submit, workers, died)) as stream:
+            for _, item in stream:
+                if item is None:  # a worker's shard is done
+                    continue
+                kind, payload, frames = item
+                if kind == "seconds":
+                    for m, s in payload.items():
+                        seconds[m] = seconds.get(m, 0.0) + s
+                    continue
+                if (payload["method"], payload["key"]) in store.done():
+                    continue  # re-sent after a restart: already stored, never counted twice
+                store.append(payload)
+                new += 1
+                if on_record is not None:
+                    on_record(payload)
+                if frames is not None and on_video is not None:
+                    on_video(payload, frames)
+                if stop_after is not None and new >= stop_after:
+                    return seconds
         return seconds
 
     def diagnose(self, episodes: Sequence[Any], *, on_stage: Callable[[str], None] | None = None,
@@ -301,7 +322,6 @@ class RayEvaluator:
         """
         from t3vf_rl.eval.diagnose._run import merge_quality_sums
 
-        ray = self.ray
         stage = on_stage or (lambda msg: logger.info("%s", msg))
         episodes = list(episodes)
         workers = min(self.workers, len(episodes))
@@ -309,49 +329,27 @@ class RayEvaluator:
             return [], merge_quality_sums([])
         shards = shard_episodes(episodes, workers)
         self.start(workers)
+        results: dict[int, tuple[list[dict[str, Any]], dict[str, Any]]] = {}
 
         def submit(w: int):
+            results.pop(w, None)  # a restarted shard is rerun whole
             gen = self.actors[w].diagnose.options(num_returns="streaming").remote(shards[w])
             if on_submit is not None:
                 on_submit(w)
             return gen
 
-        gens = {w: submit(w) for w in range(workers)}
-        results: dict[int, tuple[list[dict[str, Any]], dict[str, Any]]] = {}
-        failures = [0] * workers
-        try:
-            while gens:
-                ready, _ = ray.wait(list(gens.values()), num_returns=1)
-                for gen in ready:
-                    w = next(k for k, v in gens.items() if v is gen)
-                    try:
-                        kind, payload = ray.get(next(gen))
-                    except StopIteration:
-                        del gens[w]
-                        if w not in results:
-                            raise RuntimeError(f"Ray worker {w} ended its shard without a result") from None
-                        continue
-                    except ray.exceptions.RayActorError as err:
-                        failures[w] += 1
-                        self.restarts += 1
-                        if failures[w] > self.max_restarts:
-                            raise RuntimeError(f"Ray worker {w} died {failures[w]} times ({type(err).__name__}); "
-                                               "the diagnosis has no resume: rerun the command") from err
-                        logger.warning("Ray worker %d died (%s); rerunning its shard of %d episodes",
-                                       w, type(err).__name__, len(shards[w]))
-                        results.pop(w, None)
-                        gens[w] = submit(w)
-                        continue
-                    if kind == "stage":
-                        stage(f"worker {w}: {payload}")
-                    else:
-                        results[w] = payload
-        finally:
-            for gen in gens.values():  # failed: the shards still running are abandoned
-                try:
-                    ray.cancel(gen)
-                except Exception as err:  # best effort; shutdown() kills the actors anyway
-                    logger.debug("could not cancel a Ray generator: %s", err)
+        with contextlib.closing(self._stream(submit, workers, lambda: "the diagnosis has no resume: rerun the "
+                                             "command")) as stream:
+            for w, item in stream:
+                if item is None:
+                    if w not in results:
+                        raise RuntimeError(f"Ray worker {w} ended its shard without a result")
+                    continue
+                kind, payload = item
+                if kind == "stage":
+                    stage(f"worker {w}: {payload}")
+                else:
+                    results[w] = payload
         order = {e.key: i for i, e in enumerate(episodes)}
         rows = sorted((r for w in range(workers) for r in results[w][0]), key=lambda r: order[r["key"]])
         if [r["key"] for r in rows] != [e.key for e in episodes]:  # each episode exactly once

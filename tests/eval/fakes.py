@@ -70,8 +70,7 @@ class FakeListEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
         if self.queue is not None:
-            got = self.queue.pop()
-            self.current, self.ep = got if got is not None else (-1, self.queue.last())
+            self.ep, self.current = self.queue.next_episode()
         elif self.next_id < len(self.episodes):
             self.current, self.ep = self.next_id, self.episodes[self.next_id]
             self.next_id += 1
