@@ -427,6 +427,10 @@ def forkserver_start() -> str:
     ``spawn`` re-imports torch in every worker; a forkserver is a clean
     process that has imported torch once. The preload is set before the
     server first starts (later calls cannot change it).
+
+    Examples:
+        >>> forkserver_start()  # pass as ParallelEnv(..., mp_start_method=forkserver_start())
+        'forkserver'
     """
     import multiprocessing
 
@@ -649,6 +653,10 @@ def shares_episodes(config: EvalConfig, suite: Suite) -> bool:
     ``--reset-policy episode``) and the suite's envs accept a queue
     (``suite.shares_episodes``); ``static`` never; ``shared`` always (refused
     for a suite that cannot).
+
+    Examples:
+        >>> shares_episodes(EvalConfig(), TabletopSuite()), shares_episodes(EvalConfig(reset_policy="never"), TabletopSuite())
+        (True, False)
     """
     able = bool(getattr(suite, "shares_episodes", False)) and not config.env_processes
     if config.assignment == "shared" and not able:
