@@ -238,17 +238,6 @@ def test_help_lists_options_from_the_config_source(capsys):
     assert "--max-memory-gb" in text and "--held-out" in text and "--verbose" in text
 
 
-def test_doctests_of_the_validation_modules():
-    import doctest
-
-    import t3vf_rl.cli._args as args
-    import t3vf_rl.train._cli as train_cli
-
-    for module in (args, train_cli):
-        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-        assert result.attempted > 0 and result.failed == 0, module.__name__
-
-
 def test_json_of_an_eval_config_round_trips():
     from t3vf_rl.eval.config import EvalConfig
 

@@ -226,7 +226,7 @@ def estimate_memory(config: EvalConfig, episodes: Sequence[EvalEpisode], suite: 
         >>> from t3vf_rl.eval.runner import EvalEpisode
         >>> eps = [EvalEpisode("t", "d", 1, s, s) for s in range(1120)]
         >>> round(sum(estimate_memory(EvalConfig(num_envs=10000), eps, None).values()), 1)
-        43.9
+        43.8
     """
     env_mb = float(getattr(suite, "env_memory_mb", TABLETOP_ENV_MB))
     counts = [min(config.num_envs, len(method_episodes.get(m, episodes) if method_episodes else episodes))

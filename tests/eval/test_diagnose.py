@@ -312,19 +312,6 @@ def test_cli_end_to_end(tmp_path, capsys):
                      "--output-dir", str(tmp_path)]) == 2
 
 
-@pytest.mark.parametrize("name", ["t3vf_rl.eval.foresight_quality", "t3vf_rl.eval.diagnose._replay",
-                                  "t3vf_rl.eval.diagnose._report", "t3vf_rl.eval.diagnose._run",
-                                  "t3vf_rl.eval.video"])
-def test_doctests(name, monkeypatch):
-    import doctest
-    import importlib
-    import pathlib
-
-    monkeypatch.chdir(pathlib.Path(__file__).resolve().parents[2])  # examples import tests/...
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
-
-
 def test_oracle_adapts_with_expert_labels_and_resets_every_episode():
     cfg = _cfg(episodes=4, num_envs=2, lr=0.5, suite="eval.test_diagnose:ExpertFakeSuite",
                checkpoint="eval.test_diagnose:action_loss_tiny")

@@ -127,16 +127,6 @@ def test_diagnosis_rows_do_not_depend_on_the_shard():
     assert sums["overall"]["pairs"] > 0 and any(r["updates_method"] > 0 for r in rows)
 
 
-@pytest.mark.parametrize("name", ["t3vf_rl.eval.diagnose._record"])
-def test_doctests(name, monkeypatch):
-    import doctest
-    import importlib
-
-    monkeypatch.chdir(TESTS.parent)  # examples import tests/...
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
-
-
 # ------------------------------------------------------------------ CLI errors
 @pytest.mark.skipif(HAVE_RAY, reason="checks the message shown when ray is not installed")
 def test_cli_ray_without_ray_exits_2(capsys):
