@@ -136,11 +136,13 @@ class RayEvaluator:
         >>> from eval.fakes import FakeSuite
         >>> cfg = EvalConfig(backend="ray", workers=2, num_envs=2, suite="eval.fakes:FakeSuite",
         ...                  checkpoint="eval.fakes:tiny_backbone", videos=0).validate()
-        >>> store = RecordStore(tempfile.mkdtemp() + "/episodes.jsonl")
-        >>> with RayEvaluator(cfg) as ev:  # doctest: +SKIP
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> store = RecordStore(tmp.name + "/episodes.jsonl")
+        >>> with RayEvaluator(cfg) as ev:
         ...     _ = ev.evaluate(FakeSuite().episodes("eval")[:4], store=store)
-        >>> len(store)  # doctest: +SKIP
+        >>> len(store)
         8
+        >>> tmp.cleanup()
     """
 
     def __init__(self, config: EvalConfig, *, backbone: Any = None,

@@ -366,7 +366,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run behaviour cloning; return the summary written to ``<output>/summary.json``.
 
     Examples:
-        >>> summary = train(TrainConfig(dataset="runs/demos/clean", output="runs/x", steps=10))  # doctest: +SKIP
+        >>> import os, tempfile
+        >>> from t3vf_rl.train.collect import CollectConfig, collect
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> _ = collect(CollectConfig(output=f"{tmp.name}/demos", tasks=["lift_red"], episodes_per_task=1,
+        ...                           num_envs=1, progress=False))
+        >>> summary = train(TrainConfig(dataset=f"{tmp.name}/demos", output=f"{tmp.name}/run", preset="tiny",
+        ...                             steps=2, batch_size=4, warmup_steps=1, held_out=0.0, eval_episodes=0,
+        ...                             tensorboard=False, progress=False))
+        >>> summary["steps"], sorted(os.listdir(f"{tmp.name}/run/model"))
+        (2, ['config.json', 'model.safetensors'])
+        >>> tmp.cleanup()
     """
     torch.set_num_threads(cfg.num_threads)
     run_dir = Path(cfg.output)

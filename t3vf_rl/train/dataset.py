@@ -52,10 +52,16 @@ class DemoDataset:
             keeps them memory-mapped and lets the page cache do the work).
 
     Examples:
-        >>> ds = DemoDataset("demos/clean")  # doctest: +SKIP
-        >>> batch = ds.batch(ds.sample_rows()[:8], gap=4, chunk=4)  # doctest: +SKIP
-        >>> batch["t3vf", "future_image"].shape  # doctest: +SKIP
-        torch.Size([8, 3, 64, 64])
+        >>> import tempfile
+        >>> from t3vf_rl.train.collect import CollectConfig, collect
+        >>> tmp = tempfile.TemporaryDirectory()
+        >>> _ = collect(CollectConfig(output=f"{tmp.name}/demos", tasks=["lift_red"], episodes_per_task=1,
+        ...                           num_envs=1, image_size=16, progress=False))
+        >>> ds = DemoDataset(f"{tmp.name}/demos")
+        >>> batch = ds.batch(EpisodeSampler(ds, batch_size=8).rows(0), gap=4, chunk=4)
+        >>> batch["t3vf", "future_image"].shape
+        torch.Size([8, 3, 16, 16])
+        >>> tmp.cleanup()
     """
 
     def __init__(self, path: str | os.PathLike, *, episodes: Sequence[int] | None = None, in_memory: bool = False):

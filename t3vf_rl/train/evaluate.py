@@ -8,9 +8,11 @@ horizon, re-planned every step). ``mode="random"`` samples the K chunks
 them to the flow's deterministic decode.
 
 Examples:
-    >>> from t3vf_rl.modules.checkpoint import load_checkpoint  # doctest: +SKIP
-    >>> res = evaluate_episodes(load_checkpoint("tabletop-clean"), get_episode_set("clean")[:8])  # doctest: +SKIP
-    >>> res["success_rate"]  # doctest: +SKIP
+    >>> from t3vf_rl.envs import get_episode_set
+    >>> from t3vf_rl.modules.checkpoint import load_checkpoint
+    >>> res = evaluate_episodes(load_checkpoint("tabletop-clean"), get_episode_set("clean")[:1], num_envs=1)
+    >>> res["episodes"], 0.0 <= res["success_rate"] <= 1.0
+    (1, True)
 """
 
 from __future__ import annotations
