@@ -5,7 +5,8 @@ import os
 # mujoco fixes its GL backend at import (torchrl imports it); headless machines need EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-__version__ = "0.1.0"
+from t3vf_rl._version import __version__  # noqa: E402  (one source with pyproject.toml)
+
 __all__ = ["keys", "__version__"]
 
 

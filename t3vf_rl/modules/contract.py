@@ -77,10 +77,41 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     """Abstract Visual-Foresight backbone (see the module docstring for the contract).
 
     Subclasses set ``in_keys``/``out_keys`` and implement :meth:`forward`,
-    :meth:`adapted_parameters`, :meth:`set_num_slots`, :meth:`set_num_samples`,
-    :meth:`image_loss` and the properties ``num_slots``, ``num_samples``,
-    ``chunk_size``, ``action_dim`` and ``adaptable_groups``; ``image_size``,
-    ``action_noise_shape``, ``pair_input_keys`` and ``pair_input_specs`` have defaults.
+    :meth:`adapted_parameters`, :meth:`set_num_slots`, :meth:`image_loss` and
+    the properties ``num_slots``, ``num_samples`` and ``adaptable_groups``; they
+    should also implement ``chunk_size``, ``action_dim`` and :meth:`set_num_samples`.
+    ``image_size``, ``action_noise_shape``, ``pair_input_keys``, ``pair_input_specs``
+    and :meth:`prepare_group` have defaults.
+
+    Contract 0.2 (package 0.2.0) added ``chunk_size``, ``action_dim``,
+    ``set_num_samples``, ``image_size`` and ``action_noise_shape``. So that a
+    backbone written against 0.1 still instantiates, the first three have
+    defaults that read what the 0.1 evaluator read: ``chunk_size`` and
+    ``action_dim`` from ``self.config`` (or a plain ``chunk`` / ``action_dim``
+    attribute set in ``__init__``), and ``set_num_samples`` assigns
+    ``self.num_samples`` where the class allows it (else ``ValueError``: K stays
+    fixed). Where none applies, reading the member raises ``NotImplementedError``
+    naming it. ``docs/modules.md`` ("Upgrading a backbone") says how to write them;
+    :func:`t3vf_rl.modules.check_backbone` checks every member.
+
+    Examples:
+        A backbone written against contract 0.1 (a ``config`` with ``chunk_size`` /
+        ``action_dim``, a settable ``num_samples``) instantiates and gets the new members:
+
+        >>> from types import SimpleNamespace
+        >>> class Old(VFBackbone):
+        ...     num_slots, num_samples, adaptable_groups = 1, 5, ("image_queries",)
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.config = SimpleNamespace(chunk_size=4, action_dim=7)
+        ...     def adapted_parameters(self, group="image_queries"): return {}
+        ...     def set_num_slots(self, num_slots): pass
+        ...     def image_loss(self, inputs, target_image, group="image_queries"): return None
+        ...     def forward(self, td): return td
+        >>> old = Old()
+        >>> old.set_num_samples(3)
+        >>> old.chunk_size, old.action_dim, old.action_noise_shape
+        (4, 7, (3, 28))
     """
 
     in_keys: list[NestedKey]
@@ -109,19 +140,64 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
     def num_samples(self) -> int:
         """K, the number of action samples drawn per forward."""
 
-    @abc.abstractmethod
     def set_num_samples(self, num_samples: int) -> None:
-        """Draw ``num_samples`` (K) action samples per forward from now on (raise ``ValueError`` if unsupported)."""
+        """Draw ``num_samples`` (K) action samples per forward from now on (raise ``ValueError`` if unsupported).
+
+        Default (contract 0.1 backbones): nothing to do when K is unchanged; else
+        assign ``self.num_samples`` (a plain attribute or a property with a setter,
+        what the 0.1 evaluator did); a read-only ``num_samples`` keeps K fixed and
+        raises ``ValueError``.
+        """
+        k = int(num_samples)
+        if k == int(self.num_samples):
+            return
+        try:
+            self.num_samples = k
+        except AttributeError:
+            raise ValueError(f"{type(self).__name__} draws K={self.num_samples} samples and implements "
+                             f"neither set_num_samples nor a settable num_samples (asked for K={k})") from None
+        if int(self.num_samples) != k:
+            raise ValueError(f"{type(self).__name__}: num_samples stayed {self.num_samples} after setting it to {k}")
 
     @property
-    @abc.abstractmethod
     def chunk_size(self) -> int:
-        """Actions per predicted chunk (the samples' third-last dimension)."""
+        """Actions per predicted chunk (the samples' third-last dimension).
+
+        Default (contract 0.1 backbones): ``self.config.chunk_size``, else a
+        ``chunk``/``chunk_size`` attribute set on the instance; else ``NotImplementedError``.
+        """
+        return self._legacy_shape("chunk_size", "chunk")
+
+    @chunk_size.setter
+    def chunk_size(self, value: int) -> None:
+        self.__dict__["_legacy_chunk_size"] = int(value)  # ``self.chunk_size = 4`` in an old __init__
 
     @property
-    @abc.abstractmethod
     def action_dim(self) -> int:
-        """Size of one action."""
+        """Size of one action.
+
+        Default (contract 0.1 backbones): ``self.config.action_dim``, else an
+        ``action_dim`` attribute set on the instance; else ``NotImplementedError``.
+        """
+        return self._legacy_shape("action_dim")
+
+    @action_dim.setter
+    def action_dim(self, value: int) -> None:
+        self.__dict__["_legacy_action_dim"] = int(value)  # ``self.action_dim = 7`` in an old __init__
+
+    def _legacy_shape(self, name: str, attribute: str | None = None) -> int:
+        """A shape member of a contract-0.1 backbone: from its config, else from a plain attribute."""
+        config = self.__dict__.get("config")
+        if config is None:
+            config = self.__dict__.get("_modules", {}).get("config")  # a config that is an nn.Module
+        if config is not None and isinstance(getattr(config, name, None), int):
+            return int(getattr(config, name))
+        for key in (f"_legacy_{name}", attribute):
+            if key is not None and isinstance(self.__dict__.get(key), int):
+                return int(self.__dict__[key])
+        raise NotImplementedError(
+            f"{type(self).__name__}.{name}: not defined; backbone contract 0.2 needs it as a property "
+            f"(no config.{name} or attribute to derive it from; see docs/modules.md, 'Upgrading a backbone')")
 
     @property
     def image_size(self) -> int | None:

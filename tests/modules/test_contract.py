@@ -56,8 +56,78 @@ def test_runner_uses_contract_members():
         _set_num_samples(model, 1)
 
 
-def test_missing_members_fail_at_construction():
-    class Partial(VFBackbone):  # forgets chunk_size, action_dim and set_num_samples
+class _Contract01(VFBackbone):
+    """A backbone as written against contract 0.1: shapes in a config, K a plain attribute, no 0.2 members."""
+
+    num_samples = 5
+    adaptable_groups = ("image_queries",)
+
+    def __init__(self):
+        super().__init__()
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(chunk_size=3, action_dim=2)
+        self.q = torch.nn.Parameter(torch.zeros(1, 2))
+
+    @property
+    def num_slots(self):
+        return self.q.shape[0]
+
+    def adapted_parameters(self, group="image_queries"):
+        self.check_group(group)
+        return {"q": self.q}
+
+    def set_num_slots(self, n):
+        self.q = torch.nn.Parameter(self.q[:1].detach().expand(n, -1).clone())
+
+    def image_loss(self, inputs, target_image, group="image_queries"):
+        return torch.zeros(target_image.shape[0])
+
+    def forward(self, td):
+        return td
+
+
+def test_contract_01_backbone_instantiates_with_the_new_members():
+    """Contract 0.2's chunk_size / action_dim / set_num_samples default to what 0.1's evaluator read."""
+    model = _Contract01()  # 0.2.0 before the defaults: TypeError, abstract chunk_size, action_dim, set_num_samples
+    assert (model.chunk_size, model.action_dim) == (3, 2)
+    assert model.action_noise_shape == (5, 6) == noise_dim(model)
+    _set_num_samples(model, 4)  # the runner's call: the default assigns the plain attribute, as 0.1's runner did
+    assert model.num_samples == 4 and model.action_noise_shape == (4, 6)
+
+    class AttributeShapes(_Contract01):  # 0.1's other form: plain attributes set in __init__
+        def __init__(self):
+            super().__init__()
+            del self.config
+            self.chunk, self.action_dim = 4, 7
+
+    assert (AttributeShapes().chunk_size, AttributeShapes().action_dim) == (4, 7)
+
+
+def test_underivable_members_are_named():
+    class Partial(_Contract01):  # nothing to derive the shapes from, K read-only
+        @property
+        def num_samples(self):
+            return 5
+
+        def __init__(self):
+            super().__init__()
+            del self.config
+
+    model = Partial()
+    with pytest.raises(NotImplementedError, match=r"Partial\.chunk_size: not defined.*Upgrading a backbone"):
+        _ = model.chunk_size
+    with pytest.raises(NotImplementedError, match=r"Partial\.action_dim"):
+        _ = model.action_dim
+    with pytest.raises(NotImplementedError, match=r"Partial\.chunk_size"):
+        _ = model.action_noise_shape  # the evaluator's noise size: the same line, not an AttributeError
+    model.set_num_samples(5)  # unchanged K: nothing to do
+    with pytest.raises(Exception, match="--num-samples: Partial cannot draw K=3 .*settable num_samples"):
+        _set_num_samples(model, 3)
+
+
+def test_members_without_default_fail_at_construction():
+    class NoLoss(VFBackbone):  # forgets image_loss (no default: nothing to derive it from)
         num_slots = num_samples = 1
         adaptable_groups = ("image_queries",)
 
@@ -67,14 +137,11 @@ def test_missing_members_fail_at_construction():
         def set_num_slots(self, n):
             pass
 
-        def image_loss(self, inputs, target_image, group="image_queries"):
-            return torch.zeros(1)
-
         def forward(self, td):
             return td
 
-    with pytest.raises(TypeError, match="action_dim"):
-        Partial()
+    with pytest.raises(TypeError, match="image_loss"):
+        NoLoss()
 
 
 def test_eval_modules_read_no_private_backbone_attribute():
