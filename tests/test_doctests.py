@@ -10,6 +10,7 @@ MODULES = [
     "t3vf_rl.keys",
     "t3vf_rl.modules.action_variance",
     "t3vf_rl.modules.contract",
+    "t3vf_rl.modules.check",
     "t3vf_rl.eval.report",
     "t3vf_rl.modules.queries",
     "t3vf_rl.envs.libero",

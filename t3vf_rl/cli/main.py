@@ -1,4 +1,4 @@
-"""``t3vf-rl``: one entry point, one sub-command per job (collect, train, eval, reproduce)."""
+"""``t3vf-rl``: one entry point, one sub-command per job (collect, train, eval, reproduce, diagnose, check-backbone)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("t3vf_rl.cli.collect", "collect scripted demonstrations to a memory-mapped dataset"),
     "train": ("t3vf_rl.cli.train", "behaviour-clone the reference VF-VLA on a dataset"),
     "diagnose": ("t3vf_rl.cli.diagnose", "adaptation diagnostics: held-out gain, flips, oracle ceiling"),
+    "check-backbone": ("t3vf_rl.cli.check_backbone", "check a backbone against the backbone contract"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: t3vf-rl <command> [options]   (no command: eval)", "", "commands:"]
-    lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
+    lines += [f"  {name:<14} {doc}" for name, (_, doc) in COMMANDS.items()]
     return "\n".join(lines)
 
 

@@ -5,6 +5,7 @@ it needs the ``hf`` extra.
 """
 
 from t3vf_rl.modules.action_variance import ActionVariance
+from t3vf_rl.modules.check import BackboneContractError, BackboneReport, check_backbone
 from t3vf_rl.modules.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone
 from t3vf_rl.modules.queries import SlotQueries
@@ -13,6 +14,8 @@ from t3vf_rl.tokenizer import ByteTokenizer
 
 __all__ = [
     "ActionVariance",
+    "BackboneContractError",
+    "BackboneReport",
     "ByteTokenizer",
     "CheckpointError",
     "DEFAULT_GROUP",
@@ -20,6 +23,7 @@ __all__ = [
     "ReferenceVFConfig",
     "SlotQueries",
     "VFBackbone",
+    "check_backbone",
     "load_checkpoint",
     "save_checkpoint",
     "HFVFBackbone",
