@@ -20,7 +20,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from t3vf_rl.eval.stats import aggregate, paired_test, rate
+from t3vf_rl.eval.stats import aggregate, paired_test, rate, wilson_interval
 
 __all__ = [
     "DIMENSION_ORDER",
@@ -30,6 +30,7 @@ __all__ = [
     "efficiency",
     "efficiency_table",
     "eval_info",
+    "LEROBOT_07_KEYS",
     "lerobot_view",
     "rows_to_csv",
 ]
@@ -190,24 +191,35 @@ def efficiency_table(eff: Mapping[str, Mapping[str, float]]) -> str:
                       "Updates / episode", "Skipped / episode"], rows)
 
 
+#: LeRobot 0.7's success summary, per group and overall (``lerobot.utils.eval_stats.success_summary``).
+LEROBOT_07_KEYS: tuple[str, ...] = ("n_episodes", "n_success", "pc_success", "pc_success_ci95")
+
+
 def _lerobot_block(rs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     n = len(rs)
     # our suites reward 1.0 on the success step only: sum and max reward both equal success
     rewards = [float(bool(r["success"])) for r in rs]
     eval_s = float(sum(r.get("wall_time") or 0.0 for r in rs))
     mean = sum(rewards) / n if n else math.nan
+    wins = int(sum(rewards))
+    # LeRobot 0.7: the 95% Wilson interval in percent, [nan, nan] without episodes (as its success_summary)
+    ci95 = [100.0 * b for b in wilson_interval(wins, n)] if n else [math.nan, math.nan]
     return {"avg_sum_reward": mean, "avg_max_reward": mean, "pc_success": 100.0 * mean, "n_episodes": n,
+            "n_success": wins, "pc_success_ci95": ci95,
             "eval_s": eval_s, "eval_ep_s": eval_s / n if n else math.nan, "video_paths": []}
 
 
 def lerobot_view(records: Sequence[Mapping[str, Any]], method: str) -> dict[str, Any]:
-    """``lerobot-eval``'s own keys for ``method``'s episodes (LeRobot 0.6 ``eval_info.json`` layout).
+    """``lerobot-eval``'s own keys for ``method``'s episodes (LeRobot 0.6 ``eval_info.json`` layout, plus 0.7's).
 
     ``per_episode`` entries ``{episode_ix, success, seed, sum_reward, max_reward}``,
     ``aggregated`` ``{pc_success, avg_sum_reward, avg_max_reward, eval_s, eval_ep_s}``
     (single-task layout) and the multi-task ``per_task`` (one entry per
     (dimension, task), LeRobot's ``task_group``/``task_id``), ``per_group`` (per
-    dimension) and ``overall``. Rewards: our suites give 1.0 on the success step
+    dimension) and ``overall``. ``per_group`` and ``overall`` also carry LeRobot
+    0.7's success summary (:data:`LEROBOT_07_KEYS`): ``n_episodes``, ``n_success``,
+    ``pc_success`` and ``pc_success_ci95`` (the 95% Wilson interval in percent, as
+    ``[low, high]``). Rewards: our suites give 1.0 on the success step
     only, so ``sum_reward == max_reward == success``. ``eval_s`` sums the
     episodes' wall time (methods run interleaved in one process).
 
@@ -217,6 +229,8 @@ def lerobot_view(records: Sequence[Mapping[str, Any]], method: str) -> dict[str,
         >>> v = lerobot_view(recs, "t3vf")
         >>> v["aggregated"]["pc_success"], v["per_episode"][1]["episode_ix"], v["per_group"]["light"]["n_episodes"]
         (25.0, 1, 4)
+        >>> v["overall"]["n_success"], [round(b, 1) for b in v["overall"]["pc_success_ci95"]]
+        (1, [4.6, 69.9])
     """
     rs = sorted((r for r in records if r["method"] == method), key=lambda r: r.get("index", 0))
     block = _lerobot_block(rs)
@@ -234,8 +248,7 @@ def lerobot_view(records: Sequence[Mapping[str, Any]], method: str) -> dict[str,
     per_group = {}
     for dim in dict.fromkeys(r["dimension"] for r in rs):
         g = _lerobot_block([r for r in rs if r["dimension"] == dim])
-        per_group[dim] = {k: g[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes",
-                                             "video_paths")}
+        per_group[dim] = {k: g[k] for k in ("avg_sum_reward", "avg_max_reward", *LEROBOT_07_KEYS, "video_paths")}
     return {"per_episode": per_episode,
             "aggregated": {k: block[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s",
                                                   "eval_ep_s")},
