@@ -133,27 +133,27 @@ def test_non_finite_observation_is_a_named_error(suite, what, tmp_path, capsys):
     assert rc == 2, err
     line = err.strip().splitlines()[-1]
     assert "method 'base', episode reach_" in line and "env 0 (episode id 1)" in line
-    assert "non-finite observation ('observation', 'state')" in line and "before the action reached the env" in line
+    assert "non-finite observation ('observation', 'state')" in line and "before the policy read it" in line
     records = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(records) == 1  # the episode before the bad one is kept (resumable)
 
 
 def test_non_finite_action_from_finite_observations_names_the_action():
     from tensordict import TensorDict
-    from tensordict.nn import TensorDictModule
 
     from t3vf_rl import keys as K
-    from t3vf_rl.eval.guard import FiniteGuard, NonFiniteError
+    from t3vf_rl.transforms import FiniteCheck, NonFiniteError
 
-    # a finite but absurd state overflows the policy (x * x in float32 -> inf - inf = nan)
-    policy = TensorDictModule(lambda s: s * s - s * s, in_keys=[K.STATE_KEY], out_keys=[K.ACTION_KEY])
-    td = TensorDict({K.STATE_KEY: torch.tensor([[0.5, 0.5], [1e30, 0.0]]),
+    # a finite but absurd state overflows the policy (x * x in float32 -> inf - inf = nan); the env's
+    # FiniteCheck refuses the action with the observations' magnitudes
+    state = torch.tensor([[0.5, 0.5], [1e30, 0.0]])
+    td = TensorDict({K.STATE_KEY: state, K.ACTION_KEY: state * state - state * state,
                      K.EPISODE_ID_KEY: torch.tensor([[3], [4]])}, [2])
-    with pytest.raises(NonFiniteError, match=r"env 1 \(episode id 4\): the policy's action action is non-finite "
-                                             r"from finite observations \(\('observation', 'state'\) max \|x\| = 1e\+30"):
-        FiniteGuard(policy)(td)
-    ok = TensorDict({K.STATE_KEY: torch.ones(2, 2)}, [2])
-    assert torch.equal(FiniteGuard(policy)(ok)[K.ACTION_KEY], torch.zeros(2, 2))
+    with pytest.raises(NonFiniteError, match=r"env 1 \(episode id 4\): the policy's action 'action' is non-finite "
+                                             r"\(observations: \('observation', 'state'\) max \|x\| = 1e\+30"):
+        FiniteCheck(observation_keys=[K.STATE_KEY])(td)
+    ok = TensorDict({K.STATE_KEY: torch.ones(2, 2), K.ACTION_KEY: torch.zeros(2, 2)}, [2])
+    assert FiniteCheck()(ok) is ok
 
 
 # ------------------------------------------------------------------------------------ skipped updates

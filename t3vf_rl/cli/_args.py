@@ -57,8 +57,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [ConfigError]
     if "t3vf_rl.modules.checkpoint" in sys.modules:  # only if already imported: never pulls in torch
         errors.append(sys.modules["t3vf_rl.modules.checkpoint"].CheckpointError)
-    if "t3vf_rl.eval.guard" in sys.modules:
-        errors.append(sys.modules["t3vf_rl.eval.guard"].NonFiniteError)
+    if "t3vf_rl._finite" in sys.modules:  # the env's FiniteCheck and the backbones raise it
+        errors.append(sys.modules["t3vf_rl._finite"].NonFiniteError)
     return tuple(errors)
 
 

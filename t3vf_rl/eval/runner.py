@@ -530,10 +530,9 @@ class MethodRun:
         if torch.device(config.device).type != "cpu":
             # the envs stay on CPU; the policy and the stored pairs (TTT data) live on the model's device
             devices = {"policy_device": config.device, "storing_device": config.device}
-        from t3vf_rl.eval.guard import FiniteGuard
-
-        # a NaN/inf observation or action: a named error before the env steps, never an env crash
-        self.collector = Collector(self.env, FiniteGuard(policy), frames_per_batch=n, total_frames=-1,
+        # a NaN/inf observation or action: the env's FiniteCheck (make_t3vf_env) names it before the env
+        # steps, never an env crash; the backbone refuses a NaN output from a finite but absurd input
+        self.collector = Collector(self.env, policy, frames_per_batch=n, total_frames=-1,
                                    auto_register_policy_transforms=False, **devices)
         self.trainer = None
         if method.adapt:
@@ -573,7 +572,7 @@ class MethodRun:
         """
         out = []
         start = time.perf_counter()
-        from t3vf_rl.eval.guard import NonFiniteError
+        from t3vf_rl.transforms import NonFiniteError
 
         self.tracker.resume()
         try:

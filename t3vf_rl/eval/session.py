@@ -356,7 +356,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
         backbone = load_backbone(config.checkpoint, config.device)
     if any(m != "base" for m in config.methods) and hasattr(backbone, "check_group"):
         try:
-            backbone.check_group(config.group)
+            backbone.check_group(config.group, loss="image_loss")  # a group the TTT loss moves
         except ValueError as err:
             raise ConfigError(f"--group: {err}") from None
     fingerprint = backbone_fingerprint(config.checkpoint, backbone)

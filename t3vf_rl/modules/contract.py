@@ -46,6 +46,25 @@ the members below; nothing reads a private attribute or duck-types a config.
    ``SLOT_KEY`` is needed by the loss (which slot a pair adapts):
    :func:`pairing_keys` adds it when a backbone leaves it out, and
    ``make_t3vf_env`` uses that.
+6. **Which loss moves which group**: :meth:`loss_groups` names the adaptable
+   groups a loss method has a gradient in (the reference model's image loss
+   cannot reach its action queries, which come after the image queries in
+   causal order); ``check_group(group, loss="image_loss")`` refuses the others
+   and :class:`~t3vf_rl.ttt.TTTTrainer` calls it, with :meth:`check_pair_inputs`
+   (the stored pairs hold what the group's loss reads), when it is built.
+7. **Non-finite inputs**: a forward given a NaN or inf in a float input it
+   reads (the state, a float image) raises ``NonFiniteError`` (a
+   ``ValueError``; :mod:`t3vf_rl.transforms` exports it) naming the key and the
+   batch rows, and writes nothing. So does one whose action samples come out
+   non-finite from finite inputs: a finite but huge input (a state of 1e30)
+   overflows inside the model, and the error gives the inputs' magnitudes.
+   Finite inputs that stay finite are the model's business (no range check),
+   and their outputs are bit-identical with or without the check (it only
+   reads: one ``isfinite`` reduction per float tensor, one host sync per
+   forward). The losses do not check: a non-finite loss makes the trainer skip
+   that slot's update. The reference and HF backbones do this
+   (``t3vf_rl._finite.check_forward``); the env side has
+   :class:`~t3vf_rl.transforms.FiniteCheck`.
 
 :class:`VFBackbone` is the abstract base; ``tests/`` hold a tiny backbone that
 satisfies it (and ``tests/contract_backbone.py`` one written only against this
@@ -163,12 +182,31 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
         The default only checks the name."""
         self.check_group(group)
 
-    def check_group(self, group: str) -> None:
-        """Raise a clear error for an unknown parameter group."""
+    def loss_groups(self, loss: str = "image_loss") -> Sequence[str]:
+        """The adaptable groups the loss method ``loss`` has a gradient in (adapting any other
+        group with it changes nothing). The default claims every group: a backbone that does not
+        know says so, and the trainer still never counts an update that moved nothing."""
+        return tuple(self.adaptable_groups)
+
+    def check_pair_inputs(self, group: str) -> None:
+        """Raise a ``ValueError`` if pairs stored with the current :attr:`pair_input_keys` cannot
+        feed the image loss of ``group`` (e.g. :meth:`prepare_group` was not called). The default
+        only checks the name."""
+        self.check_group(group)
+
+    def check_group(self, group: str, loss: str | None = None) -> None:
+        """Raise a clear error for an unknown parameter group, or (``loss`` given) one that
+        the loss method ``loss`` cannot move (not in :meth:`loss_groups`)."""
         if group not in self.adaptable_groups:
             raise ValueError(
                 f"group={group!r} is not an adaptable parameter group of "
                 f"{type(self).__name__}; expected one of {list(self.adaptable_groups)}"
+            )
+        if loss is not None and group not in self.loss_groups(loss):
+            raise ValueError(
+                f"group={group!r} cannot be adapted with {type(self).__name__}.{loss}: the loss has "
+                f"no gradient in it, so every update would change nothing; {loss} moves "
+                f"{list(self.loss_groups(loss))}"
             )
 
 

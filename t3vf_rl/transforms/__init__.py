@@ -1,6 +1,7 @@
-"""TorchRL transforms of T3VF: the action variance, the gate, the delayed pairing, slots and instruction tokens."""
+"""TorchRL transforms of T3VF: the action variance, the gate, the delayed pairing, slots, instruction tokens, finiteness."""
 
 from t3vf_rl.transforms.action_variance import ActionVarianceTransform
+from t3vf_rl.transforms.finite import FiniteCheck, NonFiniteError
 from t3vf_rl.transforms.gate import GATE_MODES, RollingQuantileGate
 from t3vf_rl.transforms.pairing import DelayedPairing
 from t3vf_rl.transforms.slot import AdaptationSlot
@@ -13,4 +14,6 @@ __all__ = [
     "DelayedPairing",
     "AdaptationSlot",
     "TokenizeInstruction",
+    "FiniteCheck",
+    "NonFiniteError",
 ]

@@ -14,6 +14,7 @@ from t3vf_rl.modules.contract import VFBackbone, pairing_keys
 from t3vf_rl.transforms import (
     AdaptationSlot,
     DelayedPairing,
+    FiniteCheck,
     RollingQuantileGate,
     TokenizeInstruction,
 )
@@ -78,15 +79,34 @@ def make_t3vf_env(
     gate: GateConfig | None = None,
     shared_slot: bool = False,
     input_specs: dict[NestedKey, TensorSpec] | None = None,
+    group: str | None = None,
+    check_finite: bool = True,
 ) -> TransformedEnv:
-    """Wrap a batched env with tokens, slots, the gate and the pairing, in that order.
+    """Wrap a batched env with the finiteness check, tokens, slots, the gate and the pairing, in that order.
 
     Calls ``backbone.set_num_slots`` (``num_envs`` slots, or 1 with ``shared_slot``)
     when the count differs, so build optimizers after this call. The pairing
     stores :func:`~t3vf_rl.modules.contract.pairing_keys` (``SLOT_KEY`` added).
 
     The order matters: the pairing stores the slot and tokens of step t and
-    reads the gate's decision for step t from the same step's ``next``.
+    reads the gate's decision for step t from the same step's ``next``; the
+    :class:`~t3vf_rl.transforms.FiniteCheck` comes first, so a NaN/inf
+    observation is refused before anything stores it and a NaN/inf action right
+    before the base env steps it.
+
+    Args:
+        base_env: the batched env of ``num_envs`` envs.
+        backbone: the VF backbone the policy runs.
+        num_envs: N.
+        gap: n, the pairing's delay.
+        gate: the gate's settings (default: the paper's rolling gate).
+        shared_slot: one adaptation slot for all envs.
+        input_specs: extra specs of pair inputs the policy writes.
+        group: the parameter group a trainer will adapt: ``backbone.prepare_group(group)``
+            is called first, so the pairs hold what its loss needs (a prefix group such as
+            ``encoder_norm`` needs the raw inputs). ``None``: the backbone as it is.
+        check_finite: add the :class:`~t3vf_rl.transforms.FiniteCheck` (default). ``False``
+            is the opt-out (the reference backbones still refuse non-finite inputs they read).
 
     Examples:
         >>> import sys; sys.path.insert(0, "tests")
@@ -97,6 +117,8 @@ def make_t3vf_env(
         ['accept', 'episode_id', 'instruction_tokens', 'pair', 'slot']
     """
     gate = gate or GateConfig()
+    if group is not None:
+        backbone.prepare_group(group)
     specs = {**backbone.pair_input_specs(), **(input_specs or {})}
     slots = 1 if shared_slot else num_envs
     if backbone.num_slots != slots:
@@ -104,6 +126,7 @@ def make_t3vf_env(
     return TransformedEnv(
         base_env,
         Compose(
+            *([FiniteCheck()] if check_finite else []),
             TokenizeInstruction(num_envs),
             AdaptationSlot(num_envs, shared=shared_slot),
             RollingQuantileGate(

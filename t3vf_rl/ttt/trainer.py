@@ -66,6 +66,9 @@ class UpdateResult:
     """L_TTT of each updated slot (first gradient step)."""
     skipped: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
     """Slots whose update was skipped (non-finite loss, gradient or result); their state is as before it."""
+    unchanged: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    """Slots whose update moved no adapted value (e.g. an all-zero gradient): not counted as updated,
+    their optimizer state restored as well (as if the update had not happened)."""
     seconds: float = 0.0
     """Wall time of the update."""
 
@@ -82,8 +85,17 @@ class TTTTrainer:
     bit-identical. An update is all-or-nothing per slot: a slot with a
     non-finite loss or gradient at any of its ``grad_steps`` steps, or with
     non-finite adapted tensors after them, is skipped and its q and optimizer
-    state are restored to what they were before the update's first step.
-    :meth:`end_episodes` applies the reset policy.
+    state are restored to what they were before the update's first step. A
+    slot whose update left every adapted value as it was (a gradient that is
+    identically zero) is restored too and reported as ``unchanged``, never
+    counted as an update. :meth:`end_episodes` applies the reset policy.
+
+    Built with the default loss, the trainer refuses (``ValueError``, naming
+    the group and the loss) a group the image loss cannot move
+    (``backbone.check_group(group, loss="image_loss")``: the reference model's
+    ``action_queries``) and one whose loss needs inputs the pairs do not store
+    (``backbone.check_pair_inputs``: a prefix group without ``prepare_group``),
+    before the first pair arrives.
 
     Args:
         backbone: the VF backbone (its slots must already be allocated).
@@ -123,7 +135,10 @@ class TTTTrainer:
         self.backbone = backbone
         self.loss_fn = loss_fn
         self.config = config or TTTConfig()
-        backbone.check_group(self.config.group)
+        # a custom loss_fn is the caller's: only the name is checked (a no-op update is still never counted)
+        backbone.check_group(self.config.group, loss="image_loss" if loss_fn is None else None)
+        if loss_fn is None:
+            backbone.check_pair_inputs(self.config.group)
         self.params = backbone.adapted_parameters(self.config.group)
         self.optimizer = SlotQueryOptimizer(
             self.params,
@@ -144,6 +159,7 @@ class TTTTrainer:
         )
         self.num_updates = torch.zeros(self.num_slots, dtype=torch.long)
         self.num_skipped = 0
+        self.num_unchanged = 0  # slot updates that moved nothing (not in num_updates)
 
     # -- pairs -----------------------------------------------------------------------------
     def observe(self, pairs: TensorDictBase, valid: torch.Tensor | None = None) -> int:
@@ -212,24 +228,43 @@ class TTTTrainer:
                 skipped[slots[~ok]] = True
                 self.optimizer.step(slots[ok])
                 self.optimizer.zero_grad()
-        for name in names:  # the result must be finite too (a huge step can overflow)
-            res_ok = torch.isfinite(self.params[name].detach()[slots].flatten(1)).all(1).to(skipped.device)
-            skipped[slots[~res_ok]] = True
-        if skipped.any():
-            self.optimizer.restore(snapshot, skipped.nonzero().squeeze(-1))
+        still = self._settle(slots, snapshot, skipped)
         self.backbone.train(was_training)
-        done = slots[~skipped[slots]]
+        counted = ~skipped[slots] & ~still[slots]
+        done = slots[counted]
         self.num_updates[done] += 1
-        n_skip = int(skipped.sum())
+        return UpdateResult(
+            slots=done,
+            losses=first_losses[counted],
+            skipped=skipped.nonzero().squeeze(-1),
+            unchanged=still.nonzero().squeeze(-1),
+            seconds=time.perf_counter() - start,
+        )
+
+    def _settle(self, slots: torch.Tensor, snapshot: dict, skipped: torch.Tensor) -> torch.Tensor:
+        """After the steps: mark the slots that ended non-finite as ``skipped`` (in place), find those
+        that moved nothing, restore both from ``snapshot``; returns the latter, ``bool [num_slots]``."""
+        moved = torch.zeros(slots.numel(), dtype=torch.bool, device=skipped.device)
+        for name, p in self.params.items():  # the result must be finite too (a huge step can overflow)
+            after = p.detach()[slots]
+            res_ok = torch.isfinite(after.flatten(1)).all(1).to(skipped.device)
+            skipped[slots[~res_ok]] = True
+            moved |= (after != snapshot["params"][name]).flatten(1).any(1).to(skipped.device)
+        # an update that moved nothing is no update: restored (optimizer state too), never counted
+        still = torch.zeros_like(skipped)
+        still[slots[~moved & ~skipped[slots]]] = True
+        if (skipped | still).any():
+            self.optimizer.restore(snapshot, (skipped | still).nonzero().squeeze(-1))
+        n_skip, n_still = int(skipped.sum()), int(still.sum())
         if n_skip:
             self.num_skipped += n_skip
             logger.warning("TTT: skipped %d slot update(s) with a non-finite loss or gradient", n_skip)
-        return UpdateResult(
-            slots=done,
-            losses=first_losses[~skipped[slots]],
-            skipped=skipped.nonzero().squeeze(-1),
-            seconds=time.perf_counter() - start,
-        )
+        if n_still:
+            if not self.num_unchanged:  # once per trainer: the cause is the group or the loss, not the step
+                logger.warning("TTT: %d slot update(s) of group %r changed nothing (zero gradient?); not "
+                               "counted as updates", n_still, self.config.group)
+            self.num_unchanged += n_still
+        return still
 
     # -- episodes ----------------------------------------------------------------------------
     def end_episodes(self, slots: torch.Tensor) -> None:

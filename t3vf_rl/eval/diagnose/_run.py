@@ -59,7 +59,7 @@ def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
     suite = load_suite(config.suite)
     backbone = load_backbone(config.checkpoint, config.device)
     try:
-        backbone.check_group(config.group)
+        backbone.check_group(config.group, loss="image_loss")  # a group the TTT loss moves
     except ValueError as err:
         raise ConfigError(f"--group: {err}") from None
     episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions, levels=config.levels,

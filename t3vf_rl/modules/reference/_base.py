@@ -44,9 +44,11 @@ from torch import nn
 from torchrl.data import TensorSpec, Unbounded
 
 from t3vf_rl import keys as K
+from t3vf_rl._finite import check_forward
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone, check_input_keys, default_in_keys
 from t3vf_rl.modules.heads import FlowMatchingActionHead, ForesightImageHead, low_res_context
 from t3vf_rl.modules.queries import SlotQueries
+from t3vf_rl.modules.reference._groups import PREFIX_GROUPS, AdaptedGroups
 from t3vf_rl.modules.reference._layers import (
     ImageTokenizer,
     SlotAffine,
@@ -73,8 +75,6 @@ CHUNK_MASK_KEY: NestedKey = (K.T3VF_KEY, "chunk_mask")
 
 #: ``image_loss(group=ADAPTABLE)``: differentiable in every adaptable group, constant elsewhere.
 ADAPTABLE = "adaptable"
-#: Adapted groups that live in the prefix: their image loss recomputes the prefix from the raw inputs.
-PREFIX_GROUPS: tuple[str, ...] = ("encoder_norm",)
 
 # Token groups (for the attention masks).
 INSTR, STATE, GAP, IMG, IQ, AQ = range(6)
@@ -210,7 +210,7 @@ class Prefix(NamedTuple):
     context: torch.Tensor  # [B, 3, g, g] in [0, 1]
 
 
-class ForesightVLABase(VFBackbone):
+class ForesightVLABase(AdaptedGroups, VFBackbone):
 
     reads_action_noise = True  # forward() samples from ACTION_NOISE_KEY when it is present
 
@@ -418,14 +418,6 @@ class ForesightVLABase(VFBackbone):
                 keys.insert(0, K.IMAGE_KEY)
             return keys
         return list(self.in_keys)
-
-    #: Also store the raw inputs in each pair (needed to adapt a prefix group with the cache on).
-    store_raw_inputs: bool = False
-
-    def prepare_group(self, group: str) -> None:
-        """Make :attr:`pair_input_keys` hold what adapting ``group`` needs (call before building envs)."""
-        self.check_group(group)
-        self.store_raw_inputs = group in PREFIX_GROUPS
 
     def pair_input_specs(self) -> dict[NestedKey, TensorSpec]:
         """Unbatched spec of the policy-written prefix cache (the env has no spec for it)."""
@@ -720,6 +712,8 @@ class ForesightVLABase(VFBackbone):
             noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
             cache_time=self._shortcuts(),
         )
+        check_forward(tensordict, {K.IMAGE_KEY: inp["image"], K.STATE_KEY: inp["state"]},
+                      {K.ACTION_SAMPLES_KEY: samples}, n=samples.shape[0], who=who)  # NaN/inf: refused
         tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, *samples.shape[1:]))
         if c.cache_prefix:
             flat = self._pack(prefix)
