@@ -290,7 +290,38 @@ def check_output_dir(arg: str, value: str | os.PathLike, *, must_not_exist: bool
     if readonly or not os.access(ancestor, os.W_OK | os.X_OK):
         why = "a read-only filesystem" if readonly else "not writable"
         raise ConfigError(f"{arg}: cannot write {text!r}: {str(ancestor)!r} is {why}")
+    if path.is_dir():
+        blocked = _unwritable_entry(path)
+        if blocked is not None:
+            raise ConfigError(f"{arg}: cannot write {text!r}: {str(blocked)!r} in it is not writable by this "
+                              "user; fix its permissions or use another directory")
     return path
+
+
+#: Entries of an existing output directory checked by :func:`check_output_dir` (a run directory,
+#: a dataset or a training run holds a few hundred at most).
+_MAX_CHECKED_ENTRIES = 20_000
+
+
+def _unwritable_entry(root: Path) -> Path | None:
+    """The first file or directory under ``root`` this user cannot write (or list), else ``None``.
+
+    A run rewrites, appends to or deletes what its output directory holds
+    (resume, ``--overwrite``, old checkpoints), so one entry it cannot change
+    would fail the run midway, after part of the directory was rewritten.
+    """
+    seen = 0
+    for top, dirs, files in os.walk(root, onerror=lambda err: None):
+        if not os.access(top, os.W_OK | os.X_OK | os.R_OK):
+            return Path(top)
+        for name, mode in [*((d, os.R_OK | os.W_OK | os.X_OK) for d in dirs), *((f, os.W_OK) for f in files)]:
+            entry = Path(top) / name
+            if not entry.is_symlink() and not os.access(entry, mode):
+                return entry
+            seen += 1
+            if seen >= _MAX_CHECKED_ENTRIES:
+                return None
+    return None
 
 
 def check_memory(arg: str, parts: Mapping[str, float], limit_gb: float) -> float:

@@ -44,7 +44,7 @@ from typing import Any
 
 import torch
 
-from t3vf_rl.cli._args import check_device_available, check_memory
+from t3vf_rl.cli._args import check_device_available, check_memory, check_output_dir
 from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig, effective_rho
 from t3vf_rl.eval.report import eval_info, rows_to_csv, success_table, summary_rows
 from t3vf_rl.eval.runner import (
@@ -332,6 +332,8 @@ def run_evaluation(
     if config.threads:
         torch.set_num_threads(config.threads)
     check_device_available("--device", config.device)
+    run_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
+    check_output_dir("--output-dir", run_dir)  # the default one too, before anything is loaded or written
     suite = load_suite(config.suite)
     if episodes is None:
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
@@ -340,7 +342,6 @@ def run_evaluation(
         raise ConfigError("no episode matches --split/--dimensions/--levels/--tasks")
     estimate = check_memory("--max-memory-gb", estimate_memory(config, episodes, suite, method_episodes),
                             config.max_memory_gb)
-    run_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
     _prepare_run_dir(run_dir)
     with RunLock(run_dir):
         return _run_locked(config, run_dir, suite, episodes, method_episodes, backbone, stop_after, on_record,

@@ -305,9 +305,18 @@ def write_dataset(
                 f.write(json.dumps(line) + "\n")
         with open(tmp / "meta.json", "w") as f:
             json.dump(meta, f, indent=2)
-        if output.exists():
-            shutil.rmtree(output)
-        os.replace(tmp, output)
+        old = None
+        if output.exists():  # moved aside, not deleted in place: a failed delete never leaves half a dataset
+            old = output.parent / f".{output.name}.old-{uuid.uuid4().hex[:8]}"
+            os.replace(output, old)
+        try:
+            os.replace(tmp, output)
+        except BaseException:
+            if old is not None:
+                os.replace(old, output)  # the previous dataset back in place
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

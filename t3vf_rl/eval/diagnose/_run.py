@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from t3vf_rl.cli._args import check_output_dir
 from t3vf_rl.eval.config import ConfigError
 from t3vf_rl.eval.diagnose._config import DiagnoseConfig
 from t3vf_rl.eval.diagnose._record import Trajectory, run_method
@@ -255,8 +256,9 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     """
     config.validate()
     start = time.perf_counter()
-    suite, backbone, episodes = _setup(config)
     out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
+    check_output_dir("--output-dir", out_dir)  # the default one too, before the suite and checkpoint load
+    suite, backbone, episodes = _setup(config)
     out_dir.mkdir(parents=True, exist_ok=True)
     ks = list(config.updates)
     if config.backend == "ray":
