@@ -33,6 +33,7 @@ __all__ = [
     "scalar_type",
     "DEFAULT_MAX_MEMORY_GB",
     "USER_ERRORS",
+    "is_user_error",
     "did_you_mean",
     "check_choice",
     "check_int",
@@ -64,6 +65,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 #: Names of the exception types :func:`run_command` reports as user errors (exit code 2).
 USER_ERRORS: tuple[str, ...] = ("ConfigError", "CheckpointError", "NonFiniteError")
+
+
+def is_user_error(err: BaseException | None) -> bool:
+    """Whether ``err`` is one of :data:`USER_ERRORS` (reported in one line with exit code 2, not a traceback).
+
+    Examples:
+        >>> is_user_error(ConfigError("--lr: got 0")), is_user_error(KeyError("x"))
+        (True, False)
+    """
+    return err is not None and isinstance(err, _user_errors())
 
 
 def did_you_mean(value: str, choices: Sequence[str]) -> str:
@@ -372,7 +383,7 @@ def run_command(prog: str, body: Callable[[], int]) -> int:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # noqa: BLE001 - re-raised below unless it is a user error
-        if isinstance(err, _user_errors()):
+        if is_user_error(err):
             message = " ".join(str(err).split("\n")[0].split()) if str(err) else type(err).__name__
             print(f"{prog}: error: {message}", file=sys.stderr)
             return 2

@@ -43,6 +43,13 @@ class NonFiniteError(RuntimeError):
         self.episode_id = episode_id
         self.key = key
 
+    def __reduce__(self):  # picklable (keyword-only fields): it crosses from a Ray worker to the driver
+        return _rebuild_non_finite, (str(self), self.env, self.episode_id, self.key)
+
+
+def _rebuild_non_finite(message: str, env: int, episode_id: int, key: NestedKey) -> NonFiniteError:
+    return NonFiniteError(message, env=env, episode_id=episode_id, key=key)
+
 
 class FiniteGuard(TensorDictModuleBase):
     """Run ``policy``, then refuse non-finite float observations or actions with :class:`NonFiniteError`.

@@ -48,9 +48,11 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
+from t3vf_rl.cli._args import is_user_error
 from t3vf_rl.eval.config import ConfigError, EvalConfig
 
-__all__ = ["RayEvaluator", "evaluate_ray", "diagnose_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS"]
+__all__ = ["RayEvaluator", "evaluate_ray", "diagnose_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS",
+           "portable_user_error", "user_error_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -72,10 +74,41 @@ def shard_episodes(episodes: Sequence[Any], workers: int) -> list[list[Any]]:
     return [list(episodes[w::workers]) for w in range(workers)]
 
 
+def portable_user_error(err: BaseException) -> BaseException:
+    """``err`` itself if it survives pickling (Ray ships it to the driver), else a :class:`ConfigError`
+    with the same message: a user error must reach the CLI as one line and exit code 2, never as
+    Ray's ``UnserializableException``.
+
+    Examples:
+        >>> portable_user_error(ConfigError("--lr: got 0")).args
+        ('--lr: got 0',)
+    """
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:  # noqa: BLE001 - whatever breaks the round trip, the message still goes
+        return ConfigError(str(err))
+
+
+def user_error_of(err: BaseException) -> BaseException | None:
+    """The user error (:data:`~t3vf_rl.cli._args.USER_ERRORS`) a Ray task error carries, else ``None``.
+
+    Ray wraps what a task raises in a ``RayTaskError`` whose ``cause`` is the
+    original exception (unpickled on the driver, its module imported with it).
+    """
+    cause = getattr(err, "cause", None)
+    return cause if is_user_error(cause) else None
+
+
 class EvalWorker:
     """One Ray worker: the suite and the checkpoint, loaded once; runs shards and streams their records.
 
     Wrapped by ``ray.remote`` in :class:`RayEvaluator` (plain here, so importing this module needs no Ray).
+    A user error while loading (a suite or checkpoint only the worker fails to load) is kept and raised
+    by the first :meth:`run` / :meth:`diagnose`, so it reaches the driver as that task's error: an actor
+    whose constructor raised would die and be restarted in vain.
     """
 
     def __init__(self, config: EvalConfig, backbone: Any = None, sys_path: Sequence[str] = ()) -> None:
@@ -89,9 +122,15 @@ class EvalWorker:
         if config.threads:
             torch.set_num_threads(config.threads)
         self.config = config
-        self.suite = load_suite(config.suite)
-        self.backbone = backbone if backbone is not None else load_backbone(config.checkpoint, config.device)
-        self.backbone = self.backbone.to(config.device).eval()
+        self.error: BaseException | None = None
+        try:
+            self.suite = load_suite(config.suite)
+            self.backbone = backbone if backbone is not None else load_backbone(config.checkpoint, config.device)
+            self.backbone = self.backbone.to(config.device).eval()
+        except Exception as err:
+            if not is_user_error(err):
+                raise
+            self.error = portable_user_error(err)
 
     def pid(self) -> int:
         return os.getpid()
@@ -102,18 +141,32 @@ class EvalWorker:
         from t3vf_rl.eval.runner import iter_records
 
         seconds: dict[str, float] = {}
-        for record, frames in iter_records(self.config, episodes, suite=self.suite, backbone=self.backbone,
-                                           done=done, fixed_threshold=fixed_threshold,
-                                           method_episodes=method_episodes, video_keys=video_keys,
-                                           seconds=seconds):
-            yield "record", record, frames
+        with self._user_errors():
+            for record, frames in iter_records(self.config, episodes, suite=self.suite, backbone=self.backbone,
+                                               done=done, fixed_threshold=fixed_threshold,
+                                               method_episodes=method_episodes, video_keys=video_keys,
+                                               seconds=seconds):
+                yield "record", record, frames
         yield "seconds", seconds, None
 
     def diagnose(self, episodes: Sequence[Any]):
         """Yield ``("stage", message)`` per stage of the diagnosis of ``episodes``, then ``("result", (rows, sums))``."""
         from t3vf_rl.eval.diagnose._run import iter_diagnose
 
-        yield from iter_diagnose(self.config, self.suite, self.backbone, episodes)
+        with self._user_errors():
+            yield from iter_diagnose(self.config, self.suite, self.backbone, episodes)
+
+    @contextlib.contextmanager
+    def _user_errors(self) -> Iterator[None]:
+        """Raise the loading error, if any; make a user error raised inside portable (see :func:`portable_user_error`)."""
+        if self.error is not None:
+            raise self.error
+        try:
+            yield
+        except Exception as err:
+            if not is_user_error(err):
+                raise
+            raise portable_user_error(err) from None
 
 
 class RayEvaluator:
@@ -228,6 +281,11 @@ class RayEvaluator:
                         del gens[w]
                         yield w, None
                         continue
+                    except ray.exceptions.RayTaskError as err:
+                        user = user_error_of(err)
+                        if user is None:
+                            raise
+                        raise user from None  # what the local backend raises: one line, exit code 2
                     except ray.exceptions.RayActorError as err:
                         failures[w] += 1
                         self.restarts += 1

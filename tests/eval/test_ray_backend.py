@@ -140,3 +140,71 @@ def test_cli_eval_on_ray(tmp_path, ray_cluster, capsys, monkeypatch):
 def test_missing_ray_names_the_extra():
     with pytest.raises(ConfigError, match=r'needs the optional extra ray \(pip install -e "\.\[ray\]"\)'):
         config_from_args(["--backend", "ray"])
+
+
+# ------------------------------------------------------------------ user errors cross Ray unchanged
+def test_user_errors_survive_the_trip_to_the_driver():
+    """What a worker raises is pickled to the driver: NonFiniteError (keyword-only fields) must round-trip."""
+    import pickle
+
+    from t3vf_rl.eval.guard import NonFiniteError
+    from t3vf_rl.eval.ray_backend import portable_user_error, user_error_of
+
+    err = NonFiniteError("env 1 (episode id 3): non-finite action", env=1, episode_id=3, key=("action",))
+    back = pickle.loads(pickle.dumps(err))
+    assert type(back) is NonFiniteError and str(back) == str(err)
+    assert (back.env, back.episode_id, back.key) == (1, 3, ("action",))
+    assert portable_user_error(err) is err
+
+    class Unpicklable(ConfigError):
+        def __init__(self, message, *, extra):
+            super().__init__(message)
+
+    odd = portable_user_error(Unpicklable("--x: bad", extra=1))  # still one line, exit code 2
+    assert type(odd) is ConfigError and str(odd) == "--x: bad"
+
+    class Wrapped(Exception):  # what Ray raises: the task's exception at .cause
+        cause = err
+
+    assert user_error_of(Wrapped()) is err
+    Wrapped.cause = KeyError("a bug")
+    assert user_error_of(Wrapped()) is None  # a bug keeps Ray's traceback
+
+
+def _cli(main, argv, capsys):
+    rc = main(argv)
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@needs_ray
+@pytest.mark.parametrize("command, local_checkpoint, ray_checkpoint, suite, extra, expected", [
+    # NonFiniteError from the rollout (the guard): the issue's case
+    ("eval", "eval.fakes:tiny_backbone", None, "eval.fakes_nonfinite:NaNStateSuite", [],
+     "non-finite observation ('observation', 'state')"),
+    # ConfigError raised where the rollout starts (inside the worker under Ray)
+    ("eval", "eval.fakes_errors:fixed_k_backbone", None, "eval.fakes:FakeSuite", ["--num-samples", "3"],
+     "--num-samples: _FixedK cannot draw K=3 (K is fixed at 5)"),
+    # CheckpointError while a worker loads the checkpoint (the driver loaded it fine)
+    ("eval", "eval.fakes_errors:checkpoint_error_backbone", "eval.fakes_errors:actor_checkpoint_error_backbone",
+     "eval.fakes:FakeSuite", [], "fake checkpoint: weights for a 9-D state"),
+    ("diagnose", "eval.fakes_errors:checkpoint_error_backbone", "eval.fakes_errors:actor_checkpoint_error_backbone",
+     "eval.fakes:FakeSuite", ["--split", "validation"], "fake checkpoint: weights for a 9-D state"),
+])
+def test_user_error_in_a_worker_is_the_local_one_line_rc_2(tmp_path, ray_cluster, capsys, monkeypatch, command,
+                                                          local_checkpoint, ray_checkpoint, suite, extra, expected):
+    """One worker (so the episode -> env assignment, named in a NonFiniteError, is the local one)."""
+    import importlib
+
+    main = importlib.import_module(f"t3vf_rl.cli.{command}").main
+    monkeypatch.chdir(TESTS)
+    base = ["--suite", suite, "--episodes", "2", "--num-envs", "2", "--batch-size", "2", "--no-plots", *extra]
+    if command == "eval":
+        base += ["--videos", "0"]
+    local = _cli(main, [*base, "--checkpoint", local_checkpoint, "--output-dir", str(tmp_path / "local")], capsys)
+    assert f"t3vf-rl {command}: error: " in local and expected in local, local
+    remote = _cli(main, [*base, "--checkpoint", ray_checkpoint or local_checkpoint, "--backend", "ray",
+                         "--workers", "1", "--output-dir", str(tmp_path / "ray")], capsys)
+    assert remote == local
