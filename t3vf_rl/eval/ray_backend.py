@@ -18,6 +18,13 @@ stores what arrives:
   the worker's shard minus the episodes already stored. Records are keyed by
   ``(method, episode)``, so none is lost or counted twice.
 
+* **User errors cross unchanged**: what a worker raises that the local backend
+  reports in one line with exit code 2 (``ConfigError``, ``CheckpointError``,
+  ``NonFiniteError``, an ``OSError`` on a path) is re-raised on the driver as
+  itself (:func:`user_error_of`), not as Ray's ``RayTaskError`` traceback; one
+  raised while a worker loads the suite or checkpoint waits for its first task
+  (an actor whose constructor raised would be restarted in vain).
+
 Why results do not depend on the sharding: an episode's action noise is keyed
 by the episode (:mod:`t3vf_rl.eval.seeding`), and q, its optimizer state and
 the gate's window are reset at every episode start. ``--reset-policy never``
@@ -92,14 +99,20 @@ def portable_user_error(err: BaseException) -> BaseException:
         return ConfigError(str(err))
 
 
+def _rc2(err: BaseException | None) -> bool:
+    """What :func:`~t3vf_rl.cli._args.run_command` reports in one line with exit code 2: a user error
+    (:data:`~t3vf_rl.cli._args.USER_ERRORS`) or an ``OSError`` on a named path."""
+    return is_user_error(err) or (isinstance(err, OSError) and bool(getattr(err, "filename", None)))
+
+
 def user_error_of(err: BaseException) -> BaseException | None:
-    """The user error (:data:`~t3vf_rl.cli._args.USER_ERRORS`) a Ray task error carries, else ``None``.
+    """The user error a Ray task error carries (one the CLI reports with exit code 2), else ``None``.
 
     Ray wraps what a task raises in a ``RayTaskError`` whose ``cause`` is the
     original exception (unpickled on the driver, its module imported with it).
     """
     cause = getattr(err, "cause", None)
-    return cause if is_user_error(cause) else None
+    return cause if _rc2(cause) else None
 
 
 class EvalWorker:
@@ -128,7 +141,7 @@ class EvalWorker:
             self.backbone = backbone if backbone is not None else load_backbone(config.checkpoint, config.device)
             self.backbone = self.backbone.to(config.device).eval()
         except Exception as err:
-            if not is_user_error(err):
+            if not _rc2(err):
                 raise
             self.error = portable_user_error(err)
 
@@ -164,7 +177,7 @@ class EvalWorker:
         try:
             yield
         except Exception as err:
-            if not is_user_error(err):
+            if not _rc2(err):
                 raise
             raise portable_user_error(err) from None
 

@@ -167,6 +167,8 @@ def test_user_errors_survive_the_trip_to_the_driver():
         cause = err
 
     assert user_error_of(Wrapped()) is err
+    Wrapped.cause = FileNotFoundError(2, "No such file or directory", "/no/such/checkpoint")
+    assert user_error_of(Wrapped()) is Wrapped.cause  # an OSError on a path: rc 2 locally too
     Wrapped.cause = KeyError("a bug")
     assert user_error_of(Wrapped()) is None  # a bug keeps Ray's traceback
 
