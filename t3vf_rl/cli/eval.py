@@ -44,7 +44,7 @@ def _run(config: EvalConfig) -> int:
     result = run_evaluation(config)
     n_eps = len({r["key"] for r in result.records})
     print(f"\n{config.checkpoint}: {n_eps} episodes x {len(config.methods)} methods "
-          f"({result.new_records} run now), split {config.split!r}\n")
+          f"({result.new_records} run now), split {result.split or config.split!r}\n")
     print(result.table)
     print("\nsuccess % [95% Wilson CI]; Δ in points vs base, p = exact McNemar (paired episodes)")
     skipped = sum(int(r.get("skipped_updates") or 0) for r in result.records)

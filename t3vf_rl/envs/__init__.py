@@ -1,5 +1,6 @@
 """MuJoCo tabletop manipulation suite with language goals, scripted experts and
-LIBERO-Plus-style perturbations (7 dimensions x 5 levels, train/eval pools).
+LIBERO-Plus-style perturbations (7 dimensions x 5 levels, train/eval pools), and
+a dynamics family (gain, bias, rotation of the commanded motion) with its own sets.
 
 Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
 See ``docs/envs.md``.
@@ -11,9 +12,11 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
+from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift  # noqa: E402
 from t3vf_rl.envs.experts import ScriptedExpert, expert_action, expert_actions, find_sims  # noqa: E402
 from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs  # noqa: E402
 from t3vf_rl.envs.perturbations import (  # noqa: E402
+    ALL_DIMENSIONS,
     DIMENSIONS,
     LEVELS,
     POOLS,
@@ -29,11 +32,14 @@ from t3vf_rl.envs.torchrl_env import TabletopEnv  # noqa: E402
 register_envs()
 
 __all__ = [
+    "ALL_DIMENSIONS",
     "DIMENSIONS",
+    "DYNAMICS_DIMENSIONS",
     "LEVELS",
     "POOLS",
     "TASKS",
     "EPISODE_SET_NAMES",
+    "DynamicsShift",
     "EpisodeConfig",
     "EpisodeQueue",
     "EpisodeSpec",

@@ -22,6 +22,9 @@ set                          seeds        content
 ``train-clean``              100000-      8 tasks x 1000 seeds = 8000 clean episodes
 ``train-perturbed``          200000-      7 dims x 8 tasks x 5 levels x 25 seeds, train pool
 ``train-<dim>``              200000-      the ``<dim>`` slice of ``train-perturbed``
+``*-dynamics``, ``*-<dyn>``  20000-20019, the dynamics family (gain, bias, rotation): see
+                             60000-60019, :mod:`~t3vf_rl.envs.dynamics_sets`
+                             300000-
 ============================ ============ =============================================
 
 Examples:
@@ -36,6 +39,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Sequence
 
+from t3vf_rl.envs.dynamics_sets import dynamics_set_builders
 from t3vf_rl.envs.perturbations import DIMENSIONS, LEVELS, EpisodeSpec, validate_dimension
 from t3vf_rl.envs.tasks import TASKS, get_task
 
@@ -78,6 +82,7 @@ def _builders() -> dict[str, callable]:
         b[f"eval-{d}"] = lambda d=d: _perturbed((d,), _EVAL_SEEDS_PER_LEVEL, 0, "eval")
         b[f"validation-{d}"] = lambda d=d: _perturbed((d,), 1, _VAL_BASE, "train")
         b[f"train-{d}"] = lambda d=d: _perturbed((d,), _TRAIN_PERT_SEEDS, _TRAIN_PERT_BASE, "train")
+    b.update(dynamics_set_builders())
     return b
 
 

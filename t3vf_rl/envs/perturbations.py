@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift, sample_dynamics
 from t3vf_rl.envs.scene import (
     BACKGROUND_TEXTURES,
     BLOCK_HALF,
@@ -64,6 +65,8 @@ from t3vf_rl.envs.tasks import GRIPPER_START, JITTER, NOMINAL_LAYOUT, TaskDef, g
 
 __all__ = [
     "DIMENSIONS",
+    "DYNAMICS_DIMENSIONS",
+    "ALL_DIMENSIONS",
     "LEVELS",
     "POOLS",
     "EpisodeSpec",
@@ -86,6 +89,9 @@ DIMENSIONS: tuple[str, ...] = (
     "noise",
     "layout",
 )
+#: Every dimension an :class:`EpisodeSpec` accepts: the visual ones, then the dynamics
+#: shifts of :mod:`~t3vf_rl.envs.dynamics` (a second family with its own sets and table).
+ALL_DIMENSIONS: tuple[str, ...] = (*DIMENSIONS, *DYNAMICS_DIMENSIONS)
 LEVELS: tuple[int, ...] = (1, 2, 3, 4, 5)
 POOLS: tuple[str, ...] = ("train", "eval")
 
@@ -107,12 +113,12 @@ def validate_dimension(dimension: str) -> tuple[str, ...]:
         return ()
     parts = tuple(dimension.split("+"))
     for p in parts:
-        if p not in DIMENSIONS:
-            close = difflib.get_close_matches(p, (*DIMENSIONS, "clean"), n=3)
+        if p not in ALL_DIMENSIONS:
+            close = difflib.get_close_matches(p, (*ALL_DIMENSIONS, "clean"), n=3)
             hint = f" Did you mean {close}?" if close else ""
             raise ValueError(
                 f"Unknown dimension {p!r} in dimension={dimension!r}.{hint} "
-                f"Expected 'clean', one of {list(DIMENSIONS)}, or a '+'-joined combination."
+                f"Expected 'clean', one of {list(ALL_DIMENSIONS)}, or a '+'-joined combination."
             )
     return parts
 
@@ -123,7 +129,7 @@ class EpisodeSpec:
 
     Attributes:
         task: a key of :data:`~t3vf_rl.envs.TASKS`.
-        dimension: ``"clean"``, one of :data:`DIMENSIONS`, or ``"+"``-joined
+        dimension: ``"clean"``, one of :data:`ALL_DIMENSIONS`, or ``"+"``-joined
             dimensions (composed at the same level).
         level: 0 for ``"clean"``, else 1-5.
         seed: the episode seed (object jitter and perturbation draws).
@@ -186,6 +192,7 @@ class EpisodeConfig:
     noise: tuple[str, float] | None  # (kind, severity)
     noise_seed: int = 0
     distractors: list[tuple[int, tuple[float, ...], np.ndarray]] = field(default_factory=list)
+    dynamics: DynamicsShift | None = None  # actuation shift (see envs.dynamics); None: clean dynamics
 
     @property
     def structure(self) -> tuple:
@@ -698,6 +705,7 @@ def sample_episode(spec: EpisodeSpec, pool: str = "eval") -> EpisodeConfig:
         noise=noise,
         noise_seed=noise_seed,
         distractors=distractors,
+        dynamics=sample_dynamics(spec.seed, dims, L, pool),
     )
 
 

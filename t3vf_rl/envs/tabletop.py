@@ -16,7 +16,9 @@ gripper opening in ``[0, 1]`` (0 closed, 1 fully open).
 Action (float32, 4) in ``[-1, 1]``: ``a[:3] * 0.025`` m displacement of the
 mocap target (clipped to the workspace box), ``a[3]`` the absolute gripper
 command (-1 fully open, +1 fully closed). Out-of-range actions are clipped to
-``[-1, 1]``; NaN/inf raise ``ValueError``.
+``[-1, 1]``; NaN/inf raise ``ValueError``. An episode with a dynamics dimension
+(``gain``, ``bias``, ``rotation``; :mod:`~t3vf_rl.envs.dynamics`) maps the clipped
+xyz command through its :class:`~t3vf_rl.envs.dynamics.DynamicsShift` first.
 """
 
 from __future__ import annotations
@@ -256,6 +258,8 @@ class TabletopSim:
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}.")
         a = np.clip(a, -1.0, 1.0)  # documented clipping of out-of-bounds actions
+        if self.config.dynamics is not None:  # the episode's actuation shift (envs.dynamics)
+            a = self.config.dynamics.apply(a)
         m, d, h = self.model, self.data, self._s.h
         hand = d.xpos[h.hand_body]
         start = self._mocap
@@ -307,8 +311,16 @@ class TabletopSim:
         )
 
     def expert_action(self) -> np.ndarray:
-        """The scripted expert's action for the current state."""
-        return expert_action(self.task, self.scene_state())
+        """The scripted expert's action for the current state.
+
+        Under a dynamics shift it is the *compensated* command (what the robot
+        must send so that, after the shift, it moves as the expert intends):
+        demonstrations record it and the oracle labels of ``diagnose`` use it.
+        """
+        a = expert_action(self.task, self.scene_state())
+        if self.config is not None and self.config.dynamics is not None:
+            a = self.config.dynamics.compensate(a)
+        return a
 
     def render_clean(self) -> np.ndarray:
         """The ``[H, W, 3]`` uint8 frame of the main camera, before sensor noise."""

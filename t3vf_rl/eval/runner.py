@@ -26,6 +26,7 @@ keys are skipped (the queue, or every env's list, keeps its order minus the done
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import hashlib
 import importlib
@@ -166,6 +167,22 @@ class TabletopSuite:
 
         return tuple(DIMENSIONS)
 
+    def split_for(self, split: str, dimensions: Sequence[str]) -> str:
+        """``split``, or its dynamics counterpart when ``--dimensions`` asks for dynamics dims only.
+
+        Optional part of a :class:`Suite` (see :func:`resolve_split`).
+
+        Examples:
+            >>> TabletopSuite().split_for("eval", ["gain"])
+            'eval-dynamics'
+        """
+        from t3vf_rl.envs.dynamics_sets import dynamics_split_for
+
+        try:
+            return dynamics_split_for(split, dimensions)
+        except ValueError as err:
+            raise ConfigError(f"--dimensions: {err}") from None
+
     def expert_actions(self, env) -> torch.Tensor:
         """The scripted experts' actions ``[N, A]`` for the current state of every sub-env of ``env``.
 
@@ -187,6 +204,26 @@ def _import_object(spec: str, arg: str) -> Any:
             raise ConfigError(f"{arg}: module {module!r} has no attribute {attr!r}")
         obj = getattr(obj, part)
     return obj
+
+
+def resolve_split(config: Any, suite: Any) -> Any:
+    """``config`` with ``split`` replaced by the suite's set holding ``config.dimensions`` (if it has one).
+
+    A suite may offer ``split_for(split, dimensions)`` (the tabletop suite maps
+    ``eval`` to ``eval-dynamics`` for ``--dimensions gain``); the run's config
+    then records the split that actually ran.
+
+    Examples:
+        >>> from t3vf_rl.eval.config import EvalConfig
+        >>> resolve_split(EvalConfig(dimensions=("bias",)), TabletopSuite()).split
+        'eval-dynamics'
+    """
+    pick = getattr(suite, "split_for", None)
+    split = config.split if pick is None else pick(config.split, tuple(config.dimensions))
+    if split == config.split:
+        return config
+    logger.info("--dimensions %s: running split %r instead of %r", list(config.dimensions), split, config.split)
+    return dataclasses.replace(config, split=split)
 
 
 def load_suite(name: str) -> Suite:

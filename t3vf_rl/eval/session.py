@@ -55,6 +55,7 @@ from t3vf_rl.eval.runner import (
     evaluate,
     load_backbone,
     load_suite,
+    resolve_split,
     select_episodes,
 )
 
@@ -79,6 +80,7 @@ class RunResult:
     table: str
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
+    split: str = ""  # the set that ran (``--dimensions gain`` runs the dynamics counterpart of --split)
 
 
 def default_output_dir(config: EvalConfig) -> Path:
@@ -334,6 +336,7 @@ def run_evaluation(
     check_device_available("--device", config.device)
     suite = load_suite(config.suite)
     if episodes is None:
+        config = resolve_split(config, suite)  # --dimensions gain: the dynamics counterpart of --split
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
@@ -427,4 +430,4 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
     records.sort(key=lambda r: (config.methods.index(r["method"]) if r["method"] in config.methods else 99,
                                 r["index"]))
     summary, table = write_outputs(run_dir, records, meta, plots=config.plots)
-    return RunResult(run_dir, records, summary, table, seconds, len(store) - before)
+    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, config.split)

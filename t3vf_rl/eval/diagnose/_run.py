@@ -19,7 +19,14 @@ from t3vf_rl.eval.diagnose._record import Trajectory, run_method
 from t3vf_rl.eval.diagnose._replay import action_shifts, heldout_gains, replay_versions
 from t3vf_rl.eval.diagnose._report import aggregate_cell, markdown_report, write_plots
 from t3vf_rl.eval.foresight_quality import quality_table, summarize_quality, trajectory_quality
-from t3vf_rl.eval.runner import EvalEpisode, load_backbone, load_suite, method_for, select_episodes
+from t3vf_rl.eval.runner import (
+    EvalEpisode,
+    load_backbone,
+    load_suite,
+    method_for,
+    resolve_split,
+    select_episodes,
+)
 from t3vf_rl.ttt.recipe import GateConfig, Method
 from t3vf_rl.ttt.trainer import TTTConfig
 
@@ -255,6 +262,7 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     """
     config.validate()
     start = time.perf_counter()
+    config = resolve_split(config, load_suite(config.suite))  # --dimensions gain: the dynamics sets
     suite, backbone, episodes = _setup(config)
     out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
     out_dir.mkdir(parents=True, exist_ok=True)
