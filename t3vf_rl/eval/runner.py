@@ -142,6 +142,9 @@ class TabletopSuite:
     name = "tabletop"
     calibration_split = "validation-perturbed"
     shares_episodes = True
+    #: metres of hand travel per unit action (``envs.experts.MAX_DELTA``; literal: no env import here),
+    #: for the videos' command-vs-motion panel
+    action_scale = 0.025
 
     def episodes(self, split: str) -> list[EvalEpisode]:
         from t3vf_rl.envs import EPISODE_SET_NAMES, get_episode_set

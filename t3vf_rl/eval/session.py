@@ -397,7 +397,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
 
         path = videos_dir / record["method"] / record["key"].replace("/", "_")
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_video(path, frames, gap=config.gap)
+        write_video(path, frames, gap=config.gap, motion_scale=getattr(suite, "action_scale", None))
 
     def on_rec(record: dict[str, Any]) -> None:
         progress(record)

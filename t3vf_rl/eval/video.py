@@ -8,7 +8,11 @@ Layout of every frame at step t (left to right), each panel labelled above:
    base method, "foresight of o_t / checkpoint q (t-n)";
 3. for adapting methods, "foresight of o_t / checkpoint q (t-n)": the foresight
    of the same inputs under the checkpoint's unadapted queries (what the base
-   model would have predicted).
+   model would have predicted);
+4. when the suite declares ``action_scale`` (metres per unit action; the
+   tabletop does), "command vs motion / top view": the last command beside the
+   hand's attained displacement (:mod:`~t3vf_rl.eval.motion_panel`), which is
+   where a dynamics shift shows.
 
 Low-resolution foresight is upsampled (nearest) to the frame size. Labels are
 drawn with Pillow (a dependency of imageio; without it the panels stay
@@ -106,9 +110,12 @@ class FrameRecorder(TensorDictModuleBase):
             ref_in.set(K.SLOT_KEY, torch.zeros_like(ref_in.get(K.SLOT_KEY)))
             before = _foresight(reference, ref_in)
         steps = sub.get(self.step_count_key).reshape(-1).tolist()
+        state, action = sub.get(K.STATE_KEY, None), sub.get(K.ACTION_KEY, None)
         for j, i in enumerate(idx.tolist()):  # only recorded rows; keyed by step: a re-run step overwrites
             self.frames.setdefault((i, int(ids[i])), {})[int(steps[j])] = (
-                image[j].clone(), adapted[j].clone(), None if before is None else before[j].clone()
+                image[j].clone(), adapted[j].clone(), None if before is None else before[j].clone(),
+                None if state is None else state[j].detach().reshape(-1).clone(),
+                None if action is None else action[j].detach().reshape(-1).clone(),
             )
         return tensordict
 
@@ -124,6 +131,9 @@ class FrameRecorder(TensorDictModuleBase):
         }
         if steps[0][2] is not None:
             out["foresight_before"] = torch.stack([s[2] for s in steps])
+        if steps[0][3] is not None and steps[0][4] is not None:  # for the command-vs-motion panel
+            out["state"] = torch.stack([s[3] for s in steps])
+            out["action"] = torch.stack([s[4] for s in steps])
         return out
 
 
@@ -148,6 +158,8 @@ def panel_labels(frames: dict[str, torch.Tensor]) -> list[tuple[str, str]]:
         labels.append(("foresight of o_t", "adapted q (t-n)" if adapted else "checkpoint q (t-n)"))
     if adapted:
         labels.append(("foresight of o_t", "checkpoint q (t-n)"))
+    if "motion" in frames:
+        labels.append(("command vs motion", "top view"))
     return labels
 
 
@@ -180,13 +192,14 @@ def _label_strip(lines: tuple[str, ...], width: int, height: int) -> torch.Tenso
 
 
 def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2, sep: int = 8,
-                   labels: bool = True, label_height: int = 26) -> torch.Tensor:
+                   labels: bool = True, label_height: int = 26, motion_scale: float | None = None) -> torch.Tensor:
     """Side-by-side video frames ``[T, H, W, 3]`` uint8 (see the module docstring for the layout).
 
     The foresight made at step t predicts o_{t+gap}, so it is shown ``gap``
     steps later, beside the frame it predicted (black before that). With
     ``labels`` a ``label_height`` strip above the panels names each of them
-    (:func:`panel_labels`).
+    (:func:`panel_labels`). With ``motion_scale`` (metres per unit action) and
+    recorded ``state`` / ``action``, the command-vs-motion panel is added.
 
     Examples:
         >>> f = {"attained": torch.zeros(6, 3, 8, 8, dtype=torch.uint8),
@@ -208,8 +221,14 @@ def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2,
         if t > gap:
             shifted[gap:] = pred[: t - gap]
         cols.append(shifted)
+    named = dict(frames)
+    if motion_scale is not None and "state" in frames and "action" in frames:
+        from t3vf_rl.eval.motion_panel import motion_panels
+
+        named["motion"] = motion_panels(frames["state"], frames["action"], action_scale=motion_scale, size=size)
+        cols.append(named["motion"])
     if labels:
-        names = panel_labels(frames)
+        names = panel_labels(named)
         cols = [torch.cat([_label_strip(lines, size, label_height).expand(t, -1, -1, -1), c], dim=2)
                 for lines, c in zip(names, cols, strict=True)]
     bar = torch.full((t, 3, cols[0].shape[2], sep), 255, dtype=torch.uint8)
@@ -221,8 +240,11 @@ def compose_frames(frames: dict[str, torch.Tensor], gap: int, *, scale: int = 2,
     return torch.cat(parts, dim=-1).permute(0, 2, 3, 1).contiguous()
 
 
-def write_video(path: str | Path, frames: dict[str, torch.Tensor], *, gap: int, fps: int = 10) -> Path | None:
+def write_video(path: str | Path, frames: dict[str, torch.Tensor], *, gap: int, fps: int = 10,
+                motion_scale: float | None = None) -> Path | None:
     """Write an episode's video as mp4 (imageio-ffmpeg) or, failing that, GIF; returns the path written.
+
+    ``motion_scale``: metres per unit action, to add the command-vs-motion panel (:func:`compose_frames`).
 
     Returns ``None`` (with a warning naming the extra to install) when imageio is missing.
     """
@@ -231,7 +253,7 @@ def write_video(path: str | Path, frames: dict[str, torch.Tensor], *, gap: int, 
     except ImportError:
         logger.warning("videos need imageio: pip install 't3vf-rl[video]'")
         return None
-    array = compose_frames(frames, gap).numpy()
+    array = compose_frames(frames, gap, motion_scale=motion_scale).numpy()
     # pad to the codec's 8-pixel macro blocks ourselves (white, below/right): no resize, no ffmpeg warning
     pad_h, pad_w = -array.shape[1] % 8, -array.shape[2] % 8
     if pad_h or pad_w:

@@ -193,7 +193,8 @@ def test_sets_sizes_pools_pairing_and_disjoint_seeds():
     assert not visual & (seeds["eval"] | seeds["val"] | seeds["train"])
 
 
-@pytest.mark.parametrize("name", ["t3vf_rl.envs.dynamics", "t3vf_rl.envs.dynamics_sets"])
+@pytest.mark.parametrize("name", ["t3vf_rl.envs.dynamics", "t3vf_rl.envs.dynamics_sets", "t3vf_rl.envs.dynamics_sheet",
+                                  "t3vf_rl.eval.motion_panel"])
 def test_doctests(name):
     import doctest
     import importlib

@@ -32,16 +32,23 @@ def test_dynamics_dimensions_pick_the_dynamics_counterpart_of_the_split():
     assert diag.split == "validation-dynamics"  # never an eval set: the diagnosis picks hyperparameters
 
 
-def test_eval_runs_a_dynamics_dimension(tmp_path, capsys):
+def test_eval_runs_a_dynamics_dimension(tmp_path, capsys, monkeypatch):
+    from t3vf_rl.eval import video
+
+    written = []
+    monkeypatch.setattr(video, "write_video", lambda path, frames, **kw: written.append((frames, kw)))
     out = tmp_path / "run"
     rc = cli_eval.main([*TINY, "--dimensions", "gain", "--episodes", "1", "--num-envs", "1",
-                        "--methods", "base", "--videos", "0", "--no-plots", "--output-dir", str(out)])
+                        "--methods", "base", "--videos", "1", "--no-plots", "--output-dir", str(out)])
     printed = capsys.readouterr()
     assert rc == 0, printed.err
     assert "split 'eval-dynamics'" in printed.out and "| Gain |" in printed.out
     assert json.loads((out / "config.json").read_text())["config"]["split"] == "eval-dynamics"
     (record,) = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert record["dimension"] == "gain"
+    # the video gets what its command-vs-motion panel needs: states, actions, the tabletop's scale
+    ((frames, kw),) = written
+    assert kw["motion_scale"] == 0.025 and frames["state"].shape[0] == frames["action"].shape[0] > 1
 
 
 def test_visual_and_dynamics_dimensions_together_are_refused(tmp_path, capsys):
@@ -49,3 +56,9 @@ def test_visual_and_dynamics_dimensions_together_are_refused(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "--dimensions: visual dimensions ['camera'] and dynamics dimensions ['gain']" in err
+
+
+def test_tabletop_action_scale_is_the_envs():
+    from t3vf_rl.envs.experts import MAX_DELTA
+
+    assert TabletopSuite.action_scale == MAX_DELTA

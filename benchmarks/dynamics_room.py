@@ -1,0 +1,147 @@
+"""Prove the room of the dynamics family (issue 17, item 2a/2b): base drop vs clean, expert success.
+
+Per dynamics dimension and level, on the VALIDATION sets (train pool; the
+eval sets are never used to tune magnitudes):
+
+* the base policy of each checkpoint (no test-time training; the executed
+  action is the mean of K = 5 sampled chunks, as every method executes) on
+  ``validation-<dim>`` at that level and on the paired clean episodes
+  (``clean-validation-dynamics``, same (task, seed)), so the drop is paired;
+* the shift-aware scripted expert (the compensated command,
+  :meth:`~t3vf_rl.envs.dynamics.DynamicsShift.compensate`) and, for reference,
+  the same expert sending its intended action uncompensated.
+
+``--seeds`` picks the first S of the 4 seeds per (task, level) of the set.
+
+Run (2 shared cores: nice, one torch thread)::
+
+    nice -n 10 python benchmarks/dynamics_room.py --checkpoints tabletop-perturbed \\
+        tabletop-clean tabletop-meta --seeds 2 --out runs/dynamics_room.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from t3vf_rl.envs import (
+    DYNAMICS_DIMENSIONS,
+    LEVELS,
+    EpisodeSpec,
+    TabletopSim,
+    expert_action,
+    get_episode_set,
+)
+
+
+def _episodes(dim: str, levels: Sequence[int], seeds: int, split: str) -> list[EpisodeSpec]:
+    eps = [e for e in get_episode_set(f"{split}-{dim}") if e.level in levels]
+    by_group: dict[tuple, list[EpisodeSpec]] = defaultdict(list)
+    for e in eps:
+        by_group[e.task, e.level].append(e)
+    return [e for g in by_group.values() for e in sorted(g, key=lambda x: x.seed)[:seeds]]
+
+
+def _expert(sim: TabletopSim, spec: EpisodeSpec, compensate: bool) -> bool:
+    sim.reset(spec)
+    while True:
+        a = sim.expert_action() if compensate else expert_action(sim.task, sim.scene_state())
+        _, _, terminated, truncated = sim.step(a)
+        if terminated or truncated:
+            return bool(terminated)
+
+
+def _rate(xs: Sequence[bool]) -> float:
+    return 100.0 * sum(xs) / max(1, len(xs))
+
+
+def measure(checkpoints: Sequence[str], dims: Sequence[str], levels: Sequence[int], seeds: int,
+            split: str = "validation", num_envs: int = 8) -> dict:
+    """All the numbers: ``{"expert": {dim: {level: {...}}}, "base": {ckpt: {...}}}`` (percent)."""
+    from t3vf_rl.modules.checkpoint import load_checkpoint
+    from t3vf_rl.train.evaluate import evaluate_episodes
+
+    shifted = {d: _episodes(d, levels, seeds, split) for d in dims}
+    pairs = sorted({(e.task, e.seed) for eps in shifted.values() for e in eps})
+    clean = [EpisodeSpec(t, "clean", 0, s) for t, s in pairs]
+    out: dict = {"split": split, "seeds_per_level": seeds, "episodes_per_cell": 8 * seeds,
+                 "expert": {}, "base": {}}
+    sim = TabletopSim()
+    for d, eps in shifted.items():
+        out["expert"][d] = {}
+        for lv in levels:
+            cell = [e for e in eps if e.level == lv]
+            out["expert"][d][lv] = {"compensated": _rate([_expert(sim, e, True) for e in cell]),
+                                    "uncompensated": _rate([_expert(sim, e, False) for e in cell])}
+    sim.close()
+    for ckpt in checkpoints:
+        model = load_checkpoint(ckpt)
+        t0 = time.perf_counter()
+        ok_clean = {(r["task"], r["seed"]): r["success"]
+                    for r in evaluate_episodes(model, clean, num_envs=num_envs)["per_episode"]}
+        res: dict = {"clean": _rate(list(ok_clean.values())), "episodes_clean": len(clean)}
+        for d, eps in shifted.items():
+            rows = evaluate_episodes(model, eps, num_envs=num_envs)["per_episode"]
+            res[d] = {}
+            for lv in levels:
+                cell = [r for r in rows if r["level"] == lv]
+                base = [bool(r["success"]) for r in cell]
+                paired = [bool(ok_clean[r["task"], r["seed"]]) for r in cell]
+                res[d][lv] = {"base": _rate(base), "clean": _rate(paired),
+                              "drop": _rate(paired) - _rate(base), "episodes": len(cell)}
+        res["seconds"] = time.perf_counter() - t0
+        out["base"][ckpt] = res
+    return out
+
+
+def to_markdown(data: dict) -> str:
+    """One table per checkpoint (base, paired clean, drop) and the expert table."""
+    lines = [f"Split `{data['split']}-<dim>` (train pool), {data['episodes_per_cell']} episodes per cell "
+             f"(8 tasks x {data['seeds_per_level']} seeds); success %."]
+    dims = list(data["expert"])
+    levels = list(next(iter(data["expert"].values())))
+    head = "| | " + " | ".join(f"L{lv}" for lv in levels) + " |"
+    sep = "|---|" + "---:|" * len(levels)
+    lines += ["", "Shift-aware expert (compensated / uncompensated):", "", head, sep]
+    for d in dims:
+        cells = [f"{data['expert'][d][lv]['compensated']:.0f} / {data['expert'][d][lv]['uncompensated']:.0f}"
+                 for lv in levels]
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    for ckpt, res in data["base"].items():
+        lines += ["", f"`{ckpt}` base (drop vs the paired clean episodes, points); clean overall "
+                  f"{res['clean']:.1f} % of {res['episodes_clean']}:", "", head, sep]
+        for d in dims:
+            cells = [f"{res[d][lv]['base']:.0f} ({-res[d][lv]['drop']:+.0f})" for lv in levels]
+            lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoints", nargs="*", default=["tabletop-perturbed", "tabletop-clean", "tabletop-meta"])
+    p.add_argument("--dims", nargs="*", default=list(DYNAMICS_DIMENSIONS), choices=DYNAMICS_DIMENSIONS)
+    p.add_argument("--levels", nargs="*", type=int, default=list(LEVELS), choices=LEVELS)
+    p.add_argument("--seeds", type=int, default=2, choices=(1, 2, 3, 4), help="seeds per (task, level)")
+    p.add_argument("--split", default="validation", choices=("validation",),
+                   help="only validation: magnitudes are never tuned on eval")
+    p.add_argument("--out", default="", help="write the JSON here (and the table next to it as .md)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    data = measure(args.checkpoints, args.dims, args.levels, args.seeds, args.split)
+    md = to_markdown(data)
+    print(md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(data, indent=1))
+        Path(args.out).with_suffix(".md").write_text(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

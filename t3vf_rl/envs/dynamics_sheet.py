@@ -1,0 +1,144 @@
+"""Contact strip of the dynamics family: what a shift does to the same commands.
+
+A dynamics shift is invisible in any one frame (the first frame of a shifted
+episode is the clean one), so each tile replays one fixed command sequence
+(an L-shaped path: right, then towards the camera) from the episode's start
+and draws two trails of the hand on the last frame, projected into the main
+camera: white, where the commands take the hand in the clean episode; red,
+where they take it under the shift. Rows are tasks, columns clean plus every
+dynamics dimension at the chosen levels.
+
+Run ``python -m t3vf_rl.envs.dynamics_sheet --out docs/dynamics_strip.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS
+from t3vf_rl.envs.perturbations import EpisodeSpec
+from t3vf_rl.envs.tabletop import TabletopSim
+
+__all__ = ["COMMANDS", "project", "replay_trail", "draw_trail", "dynamics_strip_array", "main"]
+
+#: The replayed commands: 4 full steps to the right (+x), then 4 towards the camera (-y), gripper open.
+COMMANDS: np.ndarray = np.array([[1.0, 0.0, 0.0, -1.0]] * 4 + [[0.0, -1.0, 0.0, -1.0]] * 4)
+
+
+def project(sim: TabletopSim, points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates ``[N, 2]`` (column, row) of world points ``[N, 3]`` in the main camera's image.
+
+    Examples:
+        >>> sim = TabletopSim(image_size=64)
+        >>> _ = sim.reset(EpisodeSpec("lift_red"))
+        >>> uv = project(sim, sim.state()[None, :3])
+        >>> bool(((0 <= uv) & (uv < 64)).all())
+        True
+    """
+    cam = sim.handles.camera
+    pos, mat = sim.data.cam_xpos[cam], sim.data.cam_xmat[cam].reshape(3, 3)
+    rel = (np.asarray(points, dtype=np.float64) - pos) @ mat  # camera frame: x right, y up, looks along -z
+    size = sim.image_size
+    f = 0.5 * size / math.tan(math.radians(sim.model.cam_fovy[cam]) / 2)
+    depth = np.maximum(-rel[:, 2], 1e-6)
+    return np.stack([size / 2 + f * rel[:, 0] / depth, size / 2 - f * rel[:, 1] / depth], axis=1)
+
+
+def replay_trail(sim: TabletopSim, spec: EpisodeSpec, commands: np.ndarray = COMMANDS) -> np.ndarray:
+    """Hand positions ``[len(commands) + 1, 3]`` when ``commands`` are sent from ``spec``'s start."""
+    sim.reset(spec)
+    trail = [sim.state()[:3].astype(np.float64)]
+    for a in commands:
+        sim.step(a)
+        trail.append(sim.state()[:3].astype(np.float64))
+    return np.stack(trail)
+
+
+def draw_trail(tile: np.ndarray, uv: np.ndarray, colour: tuple[int, int, int], scale: int = 1) -> np.ndarray:
+    """``tile`` (``[H, W, 3]`` uint8, the frame upsampled ``scale`` times) with the polyline ``uv`` and its end dot.
+
+    ``uv`` is in the pixels of the frame before upsampling (:func:`project`).
+    """
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(tile)
+    draw = ImageDraw.Draw(img)
+    pts = [tuple(float(c) * scale for c in p) for p in uv]
+    draw.line(pts, fill=colour, width=max(1, scale))
+    x, y = pts[-1]
+    r = max(1.5, scale * 0.9)
+    draw.ellipse([x - r, y - r, x + r, y + r], fill=colour)
+    return np.asarray(img)
+
+
+def dynamics_strip_array(
+    tasks: Sequence[str] = ("lift_red", "push_green_to_zone"),
+    levels: Sequence[int] = (1, 3, 5),
+    *,
+    seed: int = 20000,
+    image_size: int = 96,
+    scale: int = 2,
+    pool: str = "eval",
+) -> tuple[np.ndarray, list[str], list[str]]:
+    """The strip as one uint8 array, with row labels (tasks) and column labels.
+
+    Examples:
+        >>> grid, rows, cols = dynamics_strip_array(tasks=("lift_red",), levels=(5,), image_size=32, scale=1)
+        >>> grid.shape, cols
+        ((32, 128, 3), ['clean', 'gain\\nL5', 'bias\\nL5', 'rotation\\nL5'])
+    """
+    sim = TabletopSim(image_size=image_size, pool=pool)
+    columns = [("clean", 0)] + [(d, lv) for d in DYNAMICS_DIMENSIONS for lv in levels]
+    rows = []
+    for task in tasks:
+        clean_trail = replay_trail(sim, EpisodeSpec(task, "clean", 0, seed))
+        tiles = []
+        for dim, lv in columns:
+            spec = EpisodeSpec(task, dim, lv, seed)
+            trail = replay_trail(sim, spec) if dim != "clean" else clean_trail
+            tile = np.repeat(np.repeat(sim.image, scale, 0), scale, 1)
+            tile = draw_trail(tile, project(sim, clean_trail), (255, 255, 255), scale)
+            if dim != "clean":
+                tile = draw_trail(tile, project(sim, trail), (255, 40, 40), scale)
+            tiles.append(tile)
+        rows.append(np.concatenate(tiles, axis=1))
+    sim.close()
+    labels = ["clean"] + [f"{d}\nL{lv}" for d, lv in columns[1:]]
+    return np.concatenate(rows, axis=0), list(tasks), labels
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="docs/dynamics_strip.png", help="output PNG path")
+    parser.add_argument("--seed", type=int, default=20000, help="episode seed of every tile")
+    parser.add_argument("--tasks", nargs="*", default=["lift_red", "push_green_to_zone"], help="rows")
+    parser.add_argument("--image-size", type=int, default=96, help="render size of a tile")
+    args = parser.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scale = 2
+    grid, rows, cols = dynamics_strip_array(args.tasks, seed=args.seed, image_size=args.image_size, scale=scale)
+    s = args.image_size * scale
+    fig, ax = plt.subplots(figsize=(len(cols) * 1.1 + 1.4, len(rows) * 1.1 + 1.0), dpi=120)
+    ax.imshow(grid, interpolation="nearest")
+    ax.set_xticks(np.arange(len(cols)) * s + s / 2, cols, fontsize=6)
+    ax.set_yticks(np.arange(len(rows)) * s + s / 2, rows, fontsize=6)
+    ax.xaxis.tick_top()
+    for i in range(1, len(cols)):
+        ax.axvline(i * s - 0.5, color="white", lw=0.3 if (i - 1) % 3 else 1.2)
+    ax.set_title(f"dynamics shifts: the same 8 commands, clean (white) vs shifted (red) hand trail "
+                 f"(seed {args.seed}, eval pool)", fontsize=7, pad=22)
+    fig.tight_layout()
+    fig.savefig(args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
