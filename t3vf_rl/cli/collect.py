@@ -37,6 +37,8 @@ IMAGE_SIZES: tuple[int, int] = (8, 1024)
 #: Measured: one tabletop env ~20 MB at 64x64 plus ~16 bytes per pixel of its render size (~+16 MB at
 #: 1024x1024); one planned episode (spec, env list, noise flag) well under 1 KB.
 ENV_MB, PIXEL_BYTES, EPISODE_KB = 20.0, 16.0, 1.0
+#: Where packaged checkpoints live (``t3vf_rl.modules.checkpoint.PACKAGED_DIR``, without importing torch).
+PACKAGED_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
 def check(values: dict[str, Any]) -> None:
@@ -54,6 +56,27 @@ def check(values: dict[str, Any]) -> None:
         raise ConfigError("--tasks: needs at least one task name, or 'all'")
     check_output_dir("--output", values["output"], must_not_exist=not values["overwrite"],
                      hint=" (pass --overwrite true to replace it)")
+    check_float("--beta", values["beta"], min=0.0, max=1.0, what=" (the probability of executing the expert)")
+    if values["policy"]:
+        _check_policy(values["policy"])
+    elif values["beta"] > 0:
+        raise ConfigError(f"--beta: got {values['beta']} without --policy; beta mixes the expert into a "
+                          "policy's rollouts: give --policy <checkpoint>, or leave --beta at 0")
+    if not values["dimensions"]:
+        raise ConfigError("--dimensions: needs at least one dimension name, or 'all'")
+    if values["pool"] == "none" and values["dimensions"] not in (["all"], "all"):
+        raise ConfigError(f"--dimensions: got {values['dimensions']} with --pool none (clean scenes only); "
+                          "pass --pool train to collect perturbed episodes")
+
+
+def _check_policy(policy: str) -> None:
+    """``--policy`` names a checkpoint directory or a packaged checkpoint (torch-free)."""
+    path = Path(policy).expanduser()
+    if (path / "config.json").is_file() or (PACKAGED_DIR / policy / "config.json").is_file():
+        return
+    names = sorted(p.name for p in PACKAGED_DIR.iterdir() if (p / "config.json").is_file())
+    raise ConfigError(f"--policy: invalid value {policy!r}{did_you_mean(policy, names)} (expected a "
+                      f"checkpoint directory or one of {names})")
 
 
 def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
@@ -63,6 +86,14 @@ def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
         if t not in tasks:
             raise ConfigError(f"--tasks: invalid value {t!r}{did_you_mean(t, list(tasks))} "
                               f"(expected 'all' or some of {list(tasks)})")
+    from t3vf_rl.envs.perturbations import validate_dimension
+
+    if values["dimensions"] not in (["all"], "all"):
+        for d in values["dimensions"]:
+            try:
+                validate_dimension(d)
+            except ValueError as err:
+                raise ConfigError(f"--dimensions: {err}") from None
     episodes = len(names) * values["episodes_per_task"]
     envs = min(values["num_envs"], episodes)
     env_mb = ENV_MB + PIXEL_BYTES * values["image_size"] ** 2 / 1024**2

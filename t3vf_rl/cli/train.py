@@ -33,6 +33,12 @@ def check(values: dict[str, Any]) -> None:
     if not (data / "meta.json").is_file():
         why = "no such directory" if not data.exists() else "no meta.json in it"
         raise ConfigError(f"--dataset: {values['dataset']!r}: {why}; expected a dataset written by t3vf-rl collect")
+    if values.get("base_dataset"):
+        base = Path(values["base_dataset"]).expanduser()
+        if not (base / "meta.json").is_file():
+            why = "no such directory" if not base.exists() else "no meta.json in it"
+            raise ConfigError(f"--base-dataset: {values['base_dataset']!r}: {why}; expected a dataset written by "
+                              "t3vf-rl collect (or empty: --dataset)")
     check_output_dir("--output", values["output"])
     if not values.get("init_checkpoint"):
         check_choice("--preset", values["preset"], ("default", "tiny"))

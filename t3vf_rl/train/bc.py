@@ -63,6 +63,9 @@ class TrainConfig:
 
     dataset: str = "runs/demos/clean"
     """Dataset directory written by ``t3vf-rl collect``."""
+    base_dataset: str = ""
+    """Dataset of the plain-loss batches (empty: ``dataset``); e.g. expert demonstrations beside an
+    on-policy ``dataset`` (``collect --policy``) whose episodes feed the ttt-meta batches."""
     output: str = "runs/bc"
     """Run directory (metrics, checkpoints, final model)."""
     preset: str = "default"
@@ -379,6 +382,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     data = DemoDataset(cfg.dataset, episodes=train_eps, in_memory=True)
     held = DemoDataset(cfg.dataset, episodes=held_eps) if held_eps else None
     logger.info("training on %s (%d held-out episodes)", data, len(held_eps))
+    plain = DemoDataset(cfg.base_dataset, in_memory=True) if cfg.base_dataset else data
 
     model = build_model(cfg)
     gap = model.config.foresight_gap if cfg.gap < 0 else cfg.gap
@@ -421,7 +425,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             with torch.no_grad():
                 meta.log_inner_lr.fill_(float(extra["log_inner_lr"]))
         logger.info("resumed from %s (step %d)", ckpt, start)
-    sampler = EpisodeSampler(data, cfg.batch_size, seed=cfg.seed)
+    sampler = EpisodeSampler(plain, cfg.batch_size, seed=cfg.seed)
     log = _Logger(run_dir, start, cfg.tensorboard, meta=meta is not None)
 
     from tqdm.auto import tqdm
@@ -446,7 +450,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             shutil.rmtree(old, ignore_errors=True)
 
     while step < cfg.steps:
-        batch = data.batch(sampler.rows(step), gap=gap, chunk=chunk)
+        batch = plain.batch(sampler.rows(step), gap=gap, chunk=chunk)
         if meta is None:
             loss, info = model.training_loss(batch)
         else:
@@ -495,6 +499,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         "held_out_episodes": len(held_eps),
         "final_loss_ema": ema,
     }
+    if cfg.base_dataset:
+        summary["base_dataset"] = {"path": cfg.base_dataset,
+                                   **{k: plain.meta[k] for k in ("num_episodes", "num_transitions")}}
     if stopped_early and cfg.stop_after:
         return summary
     model.eval()

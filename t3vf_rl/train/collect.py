@@ -348,6 +348,15 @@ class CollectConfig:
     """Replace an existing dataset at ``output``."""
     progress: bool = True
     """Show a progress bar."""
+    dimensions: list[str] = field(default_factory=lambda: ["all"])
+    """With ``pool=train``: dimensions of the perturbed episodes (cycled with the levels), ``all`` for the
+    seven visual ones, or names (dynamics ones and ``a+b`` combinations included)."""
+    policy: str = ""
+    """On-policy data (DAgger): roll this checkpoint's base policy instead of the expert, label every
+    state with the shift-aware expert's action, keep failed episodes (``t3vf_rl.train.onpolicy``);
+    the noise options are then unused. Empty: expert demonstrations."""
+    beta: float = 0.0
+    """With ``policy``: probability of executing the expert's action at a step (beta-DAgger; 0: pure on-policy)."""
 
 
 #: ``label`` written by :class:`NoisyExpert` next to the executed action.
@@ -402,10 +411,14 @@ def episode_specs(cfg: CollectConfig) -> list:
     (disjoint from every evaluation and validation seed).
     """
     from t3vf_rl.envs import DIMENSIONS, LEVELS, TASKS, EpisodeSpec, get_task
+    from t3vf_rl.envs.perturbations import validate_dimension
 
     tasks = list(TASKS) if cfg.tasks in (["all"], "all") else [get_task(t).name for t in cfg.tasks]
     if cfg.pool not in ("none", "train"):
         raise ValueError(f"pool={cfg.pool!r}; expected 'none' or 'train'")
+    dims = DIMENSIONS if cfg.dimensions in (["all"], "all") else tuple(cfg.dimensions)
+    for d in dims:
+        validate_dimension(d)
     specs = []
     for task in tasks:
         n_clean = cfg.episodes_per_task if cfg.pool == "none" else int(round(cfg.clean_fraction * cfg.episodes_per_task))
@@ -414,19 +427,31 @@ def episode_specs(cfg: CollectConfig) -> list:
                 specs.append(EpisodeSpec(task, "clean", 0, 100_000 + cfg.seed + j))
             else:
                 k = j - n_clean
-                dim = DIMENSIONS[k % len(DIMENSIONS)]
-                level = LEVELS[(k // len(DIMENSIONS)) % len(LEVELS)]
+                dim = dims[k % len(dims)]
+                level = LEVELS[(k // len(dims)) % len(LEVELS)]
                 specs.append(EpisodeSpec(task, dim, level, 200_000 + cfg.seed + j, "train"))
     return specs
 
 
+def dimension_vocabulary(specs: Sequence) -> list[str]:
+    """``meta["dimensions"]`` of a dataset of ``specs``: ``none``, the seven visual dimensions (their
+    indices as in every expert dataset so far), then any other dimension of ``specs`` (sorted)."""
+    from t3vf_rl.envs import DIMENSIONS
+
+    return ["none", *DIMENSIONS, *sorted({s.dimension for s in specs} - {"clean", *DIMENSIONS})]
+
+
 def collect(cfg: CollectConfig) -> dict[str, Any]:
-    """Collect ``cfg``'s expert episodes into a dataset at ``cfg.output``; return its meta."""
+    """Collect ``cfg``'s expert episodes (or, with ``cfg.policy``, on-policy ones) into ``cfg.output``; return its meta."""
+    if cfg.policy:
+        from t3vf_rl.train.onpolicy import collect_onpolicy
+
+        return collect_onpolicy(cfg)
     from functools import partial
 
     from torchrl.envs import SerialEnv
 
-    from t3vf_rl.envs import DIMENSIONS, TASKS, TabletopEnv
+    from t3vf_rl.envs import TASKS, TabletopEnv
 
     torch.set_num_threads(1)
     specs = episode_specs(cfg)
@@ -478,7 +503,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     capacity = sum(TASKS[s.task].horizon + 1 for s in specs)
     try:
         meta = write_dataset(
-            cfg.output, episodes(), capacity=capacity, tasks=list(TASKS), dimensions=["none", *DIMENSIONS],
+            cfg.output, episodes(), capacity=capacity, tasks=list(TASKS), dimensions=dimension_vocabulary(specs),
             config=_jsonable(cfg), overwrite=cfg.overwrite,
         )
     finally:
