@@ -218,7 +218,11 @@ def test_eval_defaults_agree_with_ttt_and_gate_configs():
     from t3vf_rl.ttt import OPTIMIZERS, RESET_POLICIES, TTTConfig
     from t3vf_rl.ttt.recipe import GateConfig
 
+    from t3vf_rl.eval.ttt_settings import TTT_SETTINGS, resolve_ttt_settings
+
     cfg, ttt, gate = EvalConfig(), TTTConfig(), GateConfig()
+    assert all(getattr(cfg, name) is None for name in TTT_SETTINGS)  # unset: the checkpoint's, else the paper's
+    resolve_ttt_settings(cfg)  # tabletop-perturbed has no ttt metadata: the paper's defaults
     for name in ("batch_size", "lr", "optimizer", "weight_decay", "grad_steps", "group", "reset_policy"):
         assert getattr(cfg, name) == getattr(ttt, name), name
     assert (cfg.window, cfg.warmup) == (gate.window, gate.warmup)

@@ -51,6 +51,9 @@ def _run(config: DiagnoseConfig) -> int:
 
     result = run_diagnose(config, on_stage=stage)
     print(result.markdown)
+    from t3vf_rl.eval.ttt_settings import describe_ttt_settings
+
+    print(f"\ntest-time settings: {describe_ttt_settings(result.data['ttt_settings'])}")
     print(f"\nwall time {result.seconds:.0f} s; output directory: {result.output_dir}")
     return 0
 

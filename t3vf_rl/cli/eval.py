@@ -46,6 +46,10 @@ def _run(config: EvalConfig) -> int:
     print(f"\n{config.checkpoint}: {n_eps} episodes x {len(config.methods)} methods "
           f"({result.new_records} run now), split {config.split!r}\n")
     print(result.table)
+    if any(m != "base" for m in config.methods):
+        from t3vf_rl.eval.ttt_settings import describe_ttt_settings
+
+        print(f"\ntest-time settings: {describe_ttt_settings(result.ttt_settings)}")
     print("\nsuccess % [95% Wilson CI]; Δ in points vs base, p = exact McNemar (paired episodes)")
     skipped = sum(int(r.get("skipped_updates") or 0) for r in result.records)
     if skipped:

@@ -187,7 +187,14 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
                 f"Run time of this invocation: {elapsed / 60:.1f} min (resumed runs count only the new part).\n"]
     if chosen:
         sections.append(f"TTT hyperparameters from `{config.hparams}`: `{json.dumps(chosen)}`\n")
-    payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen}
+    from t3vf_rl.eval.ttt_settings import describe_ttt_settings
+
+    # each checkpoint runs the rule it was trained for unless an option (or --hparams) says otherwise
+    sections.append("Test-time settings (source: option, checkpoint metadata or the paper's default):\n\n"
+                    + "\n".join(f"- `{c}`: {describe_ttt_settings(r.ttt_settings)}" for c, r in results.items())
+                    + "\n")
+    payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen,
+                               "ttt_settings": {c: r.ttt_settings for c, r in results.items()}}
 
     if "table1" in config.tables:
         blocks, rows, js = [], [], {}

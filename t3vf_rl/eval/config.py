@@ -58,6 +58,8 @@ MAX_OVERLAP: int = 64
 
 #: Defaults shared with :class:`~t3vf_rl.ttt.TTTConfig` and :class:`~t3vf_rl.ttt.recipe.GateConfig`,
 #: written out here so that parsing imports no torch (``tests/test_hardening_cli.py`` checks they agree).
+#: optimizer, lr, batch_size, group and grad_steps are unset (None) in :class:`EvalConfig`: a run takes them
+#: from the checkpoint's ``ttt`` metadata, else these (:mod:`t3vf_rl.eval.ttt_settings`).
 _TTT_DEFAULTS: dict[str, Any] = {"batch_size": 4, "lr": 5e-2, "optimizer": "adam", "weight_decay": 0.0,
                                  "grad_steps": 1, "group": "image_queries", "reset_policy": "episode"}
 _GATE_DEFAULTS: dict[str, Any] = {"window": 10, "warmup": 10}
@@ -126,8 +128,8 @@ class EvalConfig:
     """Torch device of the model."""
     gap: int = 4
     """n: prediction gap (steps between o_t and the attained o_{t+n})."""
-    batch_size: int = _TTT_DEFAULTS["batch_size"]
-    """B: accepted pairs per query update."""
+    batch_size: int | None = None
+    """B: accepted pairs per query update (unset: the checkpoint's ttt setting, else 4, the paper's)."""
     num_samples: int = 5
     """K: action samples per step (the executed action is their mean, for every method)."""
     window: int = _GATE_DEFAULTS["window"]
@@ -138,16 +140,16 @@ class EvalConfig:
     """history gate: accept-all steps at episode start."""
     fixed_threshold: float | None = None
     """tau of ttt-fixed (default: the rho-quantile of base variances on validation episodes)."""
-    lr: float = _TTT_DEFAULTS["lr"]
-    """Learning rate of the query optimizer."""
-    optimizer: str = _TTT_DEFAULTS["optimizer"]
-    """Query optimizer: adam, adamw or sgd."""
+    lr: float | None = None
+    """Learning rate of the query optimizer (unset: the checkpoint's ttt setting, else 5e-2, the paper's)."""
+    optimizer: str | None = None
+    """Query optimizer: adam, adamw, sgd or nsgd (unset: the checkpoint's ttt setting, else adam, the paper's)."""
     weight_decay: float = _TTT_DEFAULTS["weight_decay"]
     """Weight decay of the query optimizer."""
-    grad_steps: int = _TTT_DEFAULTS["grad_steps"]
-    """Gradient steps per update on the same B pairs."""
-    group: str = _TTT_DEFAULTS["group"]
-    """Adapted parameter group of the backbone."""
+    grad_steps: int | None = None
+    """Gradient steps per update on the same B pairs (unset: the checkpoint's ttt setting, else 1)."""
+    group: str | None = None
+    """Adapted parameter group of the backbone (unset: the checkpoint's ttt setting, else image_queries)."""
     reset_policy: str = _TTT_DEFAULTS["reset_policy"]
     """episode: restore q at every episode start (the paper); never: continual adaptation."""
     chunk: int = 0
@@ -186,7 +188,8 @@ class EvalConfig:
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"--methods: duplicate methods in {list(self.methods)}")
         check_choice("--gate-mode", self.gate_mode, GATE_MODES)
-        check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
+        if self.optimizer is not None:  # None: resolved from the checkpoint (eval.ttt_settings)
+            check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
         check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
@@ -218,7 +221,8 @@ class EvalConfig:
         elif importlib.util.find_spec("ray") is None:  # last: bad values are named first
             raise ConfigError('--backend ray: needs the optional extra ray (pip install -e ".[ray]")')
         for name in ("num_envs", "gap", "batch_size", "window", "grad_steps"):
-            check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
+            if getattr(self, name) is not None:
+                check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
         if self.num_samples < 2:
             raise ConfigError(f"--num-samples: got {self.num_samples}; the action variance needs K >= 2")
         for name in ("episodes", "chunk", "videos", "warmup", "threads"):
@@ -228,7 +232,8 @@ class EvalConfig:
         if self.fixed_threshold is not None:
             check_float("--fixed-threshold", self.fixed_threshold, min=0.0,
                         what=" (a threshold on the action variance sigma^2, which is >= 0)")
-        check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
+        if self.lr is not None:
+            check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
         check_float("--weight-decay", self.weight_decay, min=0.0, max=MAX_WEIGHT_DECAY)
         check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
         for level in self.levels:

@@ -475,9 +475,12 @@ class MethodRun:
         from torchrl.envs import ParallelEnv, SerialEnv, StepCounter
 
         from t3vf_rl.eval.seeding import EpisodeNoise, SeededPolicy, noise_dim
+        from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
         from t3vf_rl.eval.video import FrameRecorder
         from t3vf_rl.ttt.recipe import make_policy, make_t3vf_env
         from t3vf_rl.ttt.trainer import TTTConfig, TTTTrainer
+
+        resolve_ttt_settings(config)  # unset options: the checkpoint's ttt metadata, else the paper's
 
         self.name = name
         self.lists = [list(lst) for lst in lists if lst]

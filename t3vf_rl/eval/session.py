@@ -4,7 +4,8 @@ Run directory layout::
 
     <output_dir>/
       .lock                held (flock) by the run writing here: its PID, host and start time
-      config.json          the EvalConfig + resolved values (tau, rho, checkpoint sha256, episodes)
+      config.json          the EvalConfig + resolved values (tau, rho, checkpoint sha256, episodes, and the
+                           test-time settings with their sources: option, checkpoint or default)
       episodes.jsonl       one record per finished (method, episode), append-only (resume key)
       episodes.csv         the same records as CSV
       eval_info.json       LeRobot-style: per_episode + aggregated (per dimension, level, task)
@@ -57,6 +58,7 @@ from t3vf_rl.eval.runner import (
     load_suite,
     select_episodes,
 )
+from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
 
 __all__ = ["RunResult", "RunLock", "run_evaluation", "default_output_dir", "write_outputs", "estimate_memory",
            "backbone_fingerprint"]
@@ -79,6 +81,8 @@ class RunResult:
     table: str
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
+    ttt_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """The test-time settings used, each with its source (:func:`~t3vf_rl.eval.ttt_settings.resolve_ttt_settings`)."""
 
 
 def default_output_dir(config: EvalConfig) -> Path:
@@ -329,6 +333,7 @@ def run_evaluation(
         (6, ['base', 't3vf'])
     """
     config.validate()
+    resolve_ttt_settings(config)  # before anything reads them (the run's config.json records the sources)
     if config.threads:
         torch.set_num_threads(config.threads)
     check_device_available("--device", config.device)
@@ -374,6 +379,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
         "num_parameters": sum(p.numel() for p in backbone.parameters()),
         "checkpoint_sha256": fingerprint,
         "memory_estimate_gb": round(estimate, 3),
+        "ttt_settings": resolve_ttt_settings(config),
     })
     meta = {"config": config.to_dict(), "resolved": resolved,
             "started": saved.get("started") if saved else time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -427,4 +433,4 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
     records.sort(key=lambda r: (config.methods.index(r["method"]) if r["method"] in config.methods else 99,
                                 r["index"]))
     summary, table = write_outputs(run_dir, records, meta, plots=config.plots)
-    return RunResult(run_dir, records, summary, table, seconds, len(store) - before)
+    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, resolved["ttt_settings"])

@@ -147,6 +147,12 @@ def _p(p: float | None) -> str:
     return "" if p is None else f" (p={p:.2g})"
 
 
+def _sources(table: Mapping[str, Any]) -> str:
+    from t3vf_rl.eval.ttt_settings import describe_ttt_settings
+
+    return describe_ttt_settings(dict(table))
+
+
 def markdown_report(result: Mapping[str, Any], quality_table: str) -> str:
     """``diagnose.md``: the per-dimension tables of a diagnose.json dict."""
     ks = list(result["overall"]["heldout_gain"])
@@ -155,9 +161,12 @@ def markdown_report(result: Mapping[str, Any], quality_table: str) -> str:
     lines = [
         f"# Adaptation diagnosis: `{result['checkpoint']}` on `{result['split']}`",
         "",
-        f"Method `{result['method']}` (group `{cfg.get('group')}`, B={cfg.get('batch_size')}, lr={cfg.get('lr')}, "
+        f"Method `{result['method']}` (group `{cfg.get('group')}`, optimizer `{cfg.get('optimizer')}`, "
+        f"B={cfg.get('batch_size')}, lr={cfg.get('lr')}, "
         f"n={cfg.get('gap')}); {result['overall']['episodes']} episodes, paired with the base policy "
-        "(same episodes, same per-episode action noise). 95% intervals in brackets.",
+        "(same episodes, same per-episode action noise). 95% intervals in brackets."
+        + (f" Test-time settings and their sources: {_sources(result['ttt_settings'])}." if result.get("ttt_settings")
+           else ""),
         "",
         "## Held-out foresight gain 1 − L_adapted / L_checkpoint",
         "",

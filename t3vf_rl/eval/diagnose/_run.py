@@ -20,6 +20,7 @@ from t3vf_rl.eval.diagnose._replay import action_shifts, heldout_gains, replay_v
 from t3vf_rl.eval.diagnose._report import aggregate_cell, markdown_report, write_plots
 from t3vf_rl.eval.foresight_quality import quality_table, summarize_quality, trajectory_quality
 from t3vf_rl.eval.runner import EvalEpisode, load_backbone, load_suite, method_for, select_episodes
+from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
 from t3vf_rl.ttt.recipe import GateConfig, Method
 from t3vf_rl.ttt.trainer import TTTConfig
 
@@ -54,6 +55,7 @@ def _ttt_config(config: DiagnoseConfig) -> TTTConfig:
 
 
 def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
+    resolve_ttt_settings(config)  # unset options: the checkpoint's ttt metadata, else the paper's
     if config.threads:
         torch.set_num_threads(config.threads)
     suite = load_suite(config.suite)
@@ -138,6 +140,7 @@ def iter_diagnose(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episo
     What the Ray workers run (:meth:`~t3vf_rl.eval.ray_backend.RayEvaluator.diagnose` streams the stages).
     """
     ks = list(config.updates)
+    resolve_ttt_settings(config)
     ttt_cfg = _ttt_config(config)
     t0 = time.perf_counter()
     yield "stage", f"base: {len(episodes)} episodes"
@@ -277,6 +280,7 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
         "per_level": cells["per_level"],
         "method": config.method,
         "config": config.to_dict(),
+        "ttt_settings": resolve_ttt_settings(config),
         "seconds": seconds,
     })
     (out_dir / "diagnose.json").write_text(json.dumps(data, indent=2))

@@ -1,0 +1,127 @@
+"""The test-time settings a run uses: the options given, else the checkpoint's ``ttt`` metadata, else the paper's.
+
+A checkpoint meta-trained for test-time training (``t3vf-rl train --objective
+ttt-meta``) was trained for one update rule: its inner step (optimizer ``nsgd``
+with the learned step size, B pairs, the adapted group, the inner steps). The
+run writes it into the checkpoint's ``config.json`` as ``metadata["ttt"]``::
+
+    {"optimizer": "nsgd", "lr": 0.0469, "batch_size": 4, "group": "image_queries", "grad_steps": 1}
+
+``t3vf-rl eval``, ``reproduce`` and ``diagnose`` leave these five options unset
+by default (``None``); :func:`resolve_ttt_settings` fills each unset one from
+that metadata, or, for a checkpoint without it (``tabletop-clean``,
+``tabletop-perturbed``, a ``module:function`` backbone), from the paper's
+defaults (Adam, lr 5e-2, B = 4, image queries, one step: exactly what those
+checkpoints ran before). An option given explicitly always wins. The returned
+table (value and source per setting) goes into the run's ``config.json``
+(``resolved.ttt_settings``) and the command's output.
+
+Examples:
+    >>> from t3vf_rl.eval.config import EvalConfig
+    >>> cfg = EvalConfig(checkpoint="tabletop-meta", lr=0.01)
+    >>> table = resolve_ttt_settings(cfg)
+    >>> cfg.optimizer, table["optimizer"]["source"], cfg.lr, table["lr"]["source"]
+    ('nsgd', 'checkpoint', 0.01, 'option')
+    >>> table = resolve_ttt_settings(EvalConfig(checkpoint="tabletop-perturbed"))
+    >>> table["optimizer"], table["lr"]
+    ({'value': 'adam', 'source': 'default'}, {'value': 0.05, 'source': 'default'})
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from t3vf_rl.cli._args import ConfigError
+from t3vf_rl.eval.config import _TTT_DEFAULTS
+
+__all__ = ["TTT_SETTINGS", "PAPER_TTT_SETTINGS", "checkpoint_ttt", "resolve_ttt_settings", "describe_ttt_settings"]
+
+#: The options a checkpoint's ``ttt`` metadata may set (``--optimizer --lr --batch-size --group --grad-steps``).
+TTT_SETTINGS: tuple[str, ...] = ("optimizer", "lr", "batch_size", "group", "grad_steps")
+#: The paper's values (``t3vf_rl.ttt.TTTConfig``'s defaults), used where neither an option nor the checkpoint says.
+PAPER_TTT_SETTINGS: dict[str, Any] = {n: _TTT_DEFAULTS[n] for n in TTT_SETTINGS}
+#: Attribute of a resolved config holding the table (not a dataclass field: never an option).
+_TABLE_ATTR = "_ttt_settings"
+
+
+def _valid(name: str, value: Any) -> bool:
+    if name in ("optimizer", "group"):
+        return isinstance(value, str) and bool(value)
+    if name == "lr":
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def checkpoint_ttt(checkpoint: str, names: Sequence[str] = TTT_SETTINGS) -> dict[str, Any]:
+    """The ``metadata["ttt"]`` settings ``names`` of a checkpoint directory or packaged name (``{}``: none).
+
+    A ``module:function`` backbone, or a path that is no checkpoint, has none
+    (loading it reports that). A malformed entry among ``names`` raises
+    :class:`ConfigError` naming the checkpoint, the setting and the value.
+    """
+    if ":" in checkpoint and not Path(checkpoint).exists():
+        return {}
+    from t3vf_rl.modules.checkpoint import CONFIG_NAME, CheckpointError, resolve_checkpoint
+
+    try:
+        path = resolve_checkpoint(checkpoint) / CONFIG_NAME
+        data = json.loads(path.read_text())
+    except (CheckpointError, OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return {}  # not a checkpoint (or unreadable): load_backbone names the problem
+    ttt = (data.get("metadata") or {}).get("ttt") if isinstance(data, dict) else None
+    if not isinstance(ttt, dict):
+        return {}
+    out = {}
+    for name in names:
+        if name in ttt:
+            if not _valid(name, ttt[name]):
+                raise ConfigError(f"--checkpoint: {path}: metadata ttt.{name} = {ttt[name]!r} is not a valid "
+                                  f"--{name.replace('_', '-')}; fix the checkpoint or pass the option explicitly")
+            out[name] = float(ttt[name]) if name == "lr" else ttt[name]
+    return out
+
+
+def resolve_ttt_settings(config: Any) -> dict[str, dict[str, Any]]:
+    """Fill ``config``'s unset test-time settings in place; return ``{name: {"value", "source"}}``.
+
+    ``source`` is ``option`` (given explicitly), ``checkpoint`` (its ``ttt``
+    metadata) or ``default`` (the paper's). Idempotent: a second call returns
+    the first call's table.
+    """
+    table = getattr(config, _TABLE_ATTR, None)
+    if table is not None and all(getattr(config, n) == table[n]["value"] for n in TTT_SETTINGS):
+        return table
+    unset = [n for n in TTT_SETTINGS if getattr(config, n) is None]
+    from_ckpt = checkpoint_ttt(config.checkpoint, unset) if unset else {}
+    table = {}
+    for name in TTT_SETTINGS:
+        if name not in unset:
+            source = "option"
+        elif name in from_ckpt:
+            setattr(config, name, from_ckpt[name])
+            source = "checkpoint"
+        else:
+            setattr(config, name, PAPER_TTT_SETTINGS[name])
+            source = "default"
+        table[name] = {"value": getattr(config, name), "source": source}
+    object.__setattr__(config, _TABLE_ATTR, table)
+    if unset and hasattr(config, "validate"):
+        config.validate()  # a checkpoint's value must pass the same checks as the option
+    return table
+
+
+def describe_ttt_settings(table: dict[str, dict[str, Any]]) -> str:
+    """One line for the command's output, e.g. ``optimizer nsgd (checkpoint), lr 0.0469 (checkpoint), ...``.
+
+    Examples:
+        >>> describe_ttt_settings({"lr": {"value": 0.05, "source": "default"}})
+        'lr 0.05 (default)'
+    """
+    def fmt(v: Any) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    return ", ".join(f"{n.replace('_', '-')} {fmt(e['value'])} ({e['source']})" for n, e in table.items())
