@@ -44,7 +44,7 @@ def _run(config: EvalConfig) -> int:
     result = run_evaluation(config)
     n_eps = len({r["key"] for r in result.records})
     print(f"\n{config.checkpoint}: {n_eps} episodes x {len(config.methods)} methods "
-          f"({result.new_records} run now), split {config.split!r}\n")
+          f"({result.new_records} run now), split {result.split or config.split!r}\n")
     print(result.table)
     if any(m != "base" for m in config.methods):
         from t3vf_rl.eval.ttt_settings import describe_ttt_settings

@@ -56,6 +56,7 @@ from t3vf_rl.eval.runner import (
     evaluate,
     load_backbone,
     load_suite,
+    resolve_split,
     select_episodes,
 )
 from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
@@ -81,6 +82,7 @@ class RunResult:
     table: str
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
+    split: str = ""  # the set that ran (``--dimensions gain`` runs the dynamics counterpart of --split)
     ttt_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     """The test-time settings used, each with its source (:func:`~t3vf_rl.eval.ttt_settings.resolve_ttt_settings`)."""
 
@@ -339,6 +341,7 @@ def run_evaluation(
     check_device_available("--device", config.device)
     suite = load_suite(config.suite)
     if episodes is None:
+        config = resolve_split(config, suite)  # --dimensions gain: the dynamics counterpart of --split
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
@@ -433,4 +436,5 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
     records.sort(key=lambda r: (config.methods.index(r["method"]) if r["method"] in config.methods else 99,
                                 r["index"]))
     summary, table = write_outputs(run_dir, records, meta, plots=config.plots)
-    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, resolved["ttt_settings"])
+    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, config.split,
+                     resolved["ttt_settings"])
