@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -416,20 +417,28 @@ def episode_specs(cfg: CollectConfig) -> list:
     tasks = list(TASKS) if cfg.tasks in (["all"], "all") else [get_task(t).name for t in cfg.tasks]
     if cfg.pool not in ("none", "train"):
         raise ValueError(f"pool={cfg.pool!r}; expected 'none' or 'train'")
-    dims = DIMENSIONS if cfg.dimensions in (["all"], "all") else tuple(cfg.dimensions)
+    chosen = cfg.dimensions not in (["all"], "all")
+    dims = tuple(cfg.dimensions) if chosen else DIMENSIONS
     for d in dims:
         validate_dimension(d)
+    n_dims, n_levels = len(dims), len(LEVELS)
+    period = n_dims * n_levels // math.gcd(n_dims, n_levels)
     specs = []
-    for task in tasks:
+    for t, task in enumerate(tasks):
         n_clean = cfg.episodes_per_task if cfg.pool == "none" else int(round(cfg.clean_fraction * cfg.episodes_per_task))
         for j in range(cfg.episodes_per_task):
             if j < n_clean:
                 specs.append(EpisodeSpec(task, "clean", 0, 100_000 + cfg.seed + j))
-            else:
-                k = j - n_clean
-                dim = dims[k % len(dims)]
-                level = LEVELS[(k // len(dims)) % len(LEVELS)]
-                specs.append(EpisodeSpec(task, dim, level, 200_000 + cfg.seed + j, "train"))
+                continue
+            k = j - n_clean
+            if chosen:
+                # dimension and level both change every episode, and each task goes on where the previous
+                # one stopped, so even a few episodes per task cover every (dimension, level) pair
+                k += t * (cfg.episodes_per_task - n_clean)
+                dim, level = dims[k % n_dims], LEVELS[(k + k // period) % n_levels]
+            else:  # the order every shipped dataset was collected in (kept: byte-identical datasets)
+                dim, level = dims[k % n_dims], LEVELS[(k // n_dims) % n_levels]
+            specs.append(EpisodeSpec(task, dim, level, 200_000 + cfg.seed + j, "train"))
     return specs
 
 
