@@ -335,7 +335,6 @@ def run_evaluation(
         (6, ['base', 't3vf'])
     """
     config.validate()
-    resolve_ttt_settings(config)  # before anything reads them (the run's config.json records the sources)
     if config.threads:
         torch.set_num_threads(config.threads)
     check_device_available("--device", config.device)
@@ -346,6 +345,9 @@ def run_evaluation(
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
         raise ConfigError("no episode matches --split/--dimensions/--levels/--tasks")
+    # after resolve_split (a new config object): unset options from the checkpoint's ttt metadata, else the
+    # paper's; the run's config.json records each value's source
+    resolve_ttt_settings(config)
     estimate = check_memory("--max-memory-gb", estimate_memory(config, episodes, suite, method_episodes),
                             config.max_memory_gb)
     run_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)

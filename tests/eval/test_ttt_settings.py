@@ -32,10 +32,17 @@ META = {"optimizer": "nsgd", "lr": 0.3, "batch_size": 2, "group": "image_queries
 
 
 class SizedFakeSuite(FakeSuite):
-    """The fake suite at the checkpoint's image size (the tiny reference model reads 32x32 images)."""
+    """The fake suite at the checkpoint's image size (the tiny reference model reads 32x32 images).
+
+    Like the tabletop suite's dynamics dimensions, ``--dimensions light`` runs another split (a new
+    config object, which must keep the resolved settings' sources).
+    """
 
     def make_env(self, episodes, *, image_size: int):
         return FakeListEnv(episodes, image_size=image_size)
+
+    def split_for(self, split: str, dimensions: tuple) -> str:
+        return "validation" if dimensions == ("light",) and split == "eval" else split
 
 
 def _checkpoint(path, ttt=None):
@@ -113,6 +120,13 @@ def test_eval_runs_the_checkpoint_rule_and_records_where_it_came_from(ckpts, tmp
     mixed = run_evaluation(_cfg(meta, tmp_path / "mixed", optimizer="adam"))
     assert mixed.ttt_settings["optimizer"] == {"value": "adam", "source": "option"}
     assert mixed.ttt_settings["lr"] == {"value": 0.3, "source": "checkpoint"}
+
+
+def test_sources_survive_a_split_resolved_by_the_suite(ckpts, tmp_path):
+    meta, _ = ckpts
+    res = run_evaluation(_cfg(meta, tmp_path / "light", dimensions=("light",), lr=0.2))
+    assert res.split == "validation"
+    assert res.ttt_settings["optimizer"]["source"] == "checkpoint" and res.ttt_settings["lr"]["source"] == "option"
 
 
 def test_checkpoint_without_metadata_is_bit_identical_to_the_paper_defaults(ckpts, tmp_path):
