@@ -4,7 +4,8 @@ Run directory layout::
 
     <output_dir>/
       .lock                held (flock) by the run writing here: its PID, host and start time
-      config.json          the EvalConfig + resolved values (tau, rho, checkpoint sha256, episodes)
+      config.json          the EvalConfig + resolved values (tau, rho, checkpoint sha256, episodes, and the
+                           test-time settings with their sources: option, checkpoint or default)
       episodes.jsonl       one record per finished (method, episode), append-only (resume key)
       episodes.csv         the same records as CSV
       eval_info.json       LeRobot-style: per_episode + aggregated (per dimension, level, task)
@@ -58,6 +59,7 @@ from t3vf_rl.eval.runner import (
     resolve_split,
     select_episodes,
 )
+from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
 
 __all__ = ["RunResult", "RunLock", "run_evaluation", "default_output_dir", "write_outputs", "estimate_memory",
            "backbone_fingerprint"]
@@ -81,6 +83,8 @@ class RunResult:
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
     split: str = ""  # the set that ran (``--dimensions gain`` runs the dynamics counterpart of --split)
+    ttt_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """The test-time settings used, each with its source (:func:`~t3vf_rl.eval.ttt_settings.resolve_ttt_settings`)."""
 
 
 def default_output_dir(config: EvalConfig) -> Path:
@@ -343,6 +347,9 @@ def run_evaluation(
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:
         raise ConfigError("no episode matches --split/--dimensions/--levels/--tasks")
+    # after resolve_split (a new config object): unset options from the checkpoint's ttt metadata, else the
+    # paper's; the run's config.json records each value's source
+    resolve_ttt_settings(config)
     estimate = check_memory("--max-memory-gb", estimate_memory(config, episodes, suite, method_episodes),
                             config.max_memory_gb)
     _prepare_run_dir(run_dir)
@@ -378,6 +385,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
         "num_parameters": sum(p.numel() for p in backbone.parameters()),
         "checkpoint_sha256": fingerprint,
         "memory_estimate_gb": round(estimate, 3),
+        "ttt_settings": resolve_ttt_settings(config),
     })
     meta = {"config": config.to_dict(), "resolved": resolved,
             "started": saved.get("started") if saved else time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -431,4 +439,5 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
     records.sort(key=lambda r: (config.methods.index(r["method"]) if r["method"] in config.methods else 99,
                                 r["index"]))
     summary, table = write_outputs(run_dir, records, meta, plots=config.plots)
-    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, config.split)
+    return RunResult(run_dir, records, summary, table, seconds, len(store) - before, config.split,
+                     resolved["ttt_settings"])
