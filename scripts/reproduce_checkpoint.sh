@@ -10,9 +10,13 @@
 # when the BC reproduction is byte-identical, as measured for tabletop-clean).
 #
 # Env vars: WORK (default runs/reproduce) holds the dataset and the run; INSTALL=1 copies the
-# final model into t3vf_rl/checkpoints/<name>/ (default 0: leave the shipped one alone).
+# final model into t3vf_rl/checkpoints/<name>/ (default 0: leave the shipped one alone);
+# T3VF_RL is the t3vf-rl to run (default: the clone's .venv/bin/t3vf-rl from the README's set-up line,
+# else t3vf-rl on PATH, e.g. in an activated virtualenv). Run it from the clone's root.
 # Budget on a 2-core CPU machine: ~3 min collection + <= 80 min training (--max-minutes guard) + ~1 min evaluation.
 set -euo pipefail
+t3vf="${T3VF_RL:-$(cd "$(dirname "$0")/.." && pwd)/.venv/bin/t3vf-rl}"
+if [ -z "${T3VF_RL:-}" ] && [ ! -x "$t3vf" ]; then t3vf=t3vf-rl; fi
 name="${1:?usage: $0 tabletop-clean|tabletop-perturbed}"
 work="${WORK:-runs/reproduce}"
 case "$name" in
@@ -41,7 +45,7 @@ if [ "$name" = "tabletop-meta" ]; then
   run="$work/$name/run"
   mkdir -p "$work/$name"
   start=$(date +%s)
-  t3vf-rl train --dataset "$data" --output "$run" --objective ttt-meta --init-checkpoint "$init" \
+  "$t3vf" train --dataset "$data" --output "$run" --objective ttt-meta --init-checkpoint "$init" \
     --model-overrides '{"change_weight": 2.0}' --steps "${STEPS:-1200}" --batch-size 16 --lr 2e-4 \
     --warmup-steps 100 --min-lr-ratio 0.05 --weight-decay 0.01 --log-every 25 --checkpoint-every 200 \
     --meta-inner-rule nsgd --meta-inner-lr 0.05 --meta-oracle-weight 1.0 --meta-align-weight 0.5 \
@@ -57,11 +61,11 @@ run="$work/$name/run"
 mkdir -p "$work/$name"
 start=$(date +%s)
 if [ ! -f "$data/meta.json" ]; then
-  t3vf-rl collect --output "$data" --pool "$pool" --episodes-per-task 200 --clean-fraction 0.25 \
+  "$t3vf" collect --output "$data" --pool "$pool" --episodes-per-task 200 --clean-fraction 0.25 \
     --seed "$seed" --num-envs 8 --noise-std 0.2 --noise-fraction 0.5
 fi
 collected=$(date +%s)
-t3vf-rl train --dataset "$data" --output "$run" --steps "${STEPS:-5000}" --batch-size 32 --lr 5e-4 \
+"$t3vf" train --dataset "$data" --output "$run" --steps "${STEPS:-5000}" --batch-size 32 --lr 5e-4 \
   --warmup-steps 300 --min-lr-ratio 0.05 --weight-decay 0.01 --action-weight 1.0 --image-weight 1.0 \
   --seed "$seed" --held-out 0.05 --checkpoint-every 1000 --eval-episodes 10 --eval-mode random --max-minutes "${MAX_MINUTES:-80}"
 end=$(date +%s)

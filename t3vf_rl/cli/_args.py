@@ -59,11 +59,13 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         errors.append(sys.modules["t3vf_rl.modules.checkpoint"].CheckpointError)
     if "t3vf_rl.eval.guard" in sys.modules:
         errors.append(sys.modules["t3vf_rl.eval.guard"].NonFiniteError)
+    if "t3vf_rl.envs._gl" in sys.modules:  # the offscreen GL context could not start (system packages)
+        errors.append(sys.modules["t3vf_rl.envs._gl"].GLContextError)
     return tuple(errors)
 
 
 #: Names of the exception types :func:`run_command` reports as user errors (exit code 2).
-USER_ERRORS: tuple[str, ...] = ("ConfigError", "CheckpointError", "NonFiniteError")
+USER_ERRORS: tuple[str, ...] = ("ConfigError", "CheckpointError", "NonFiniteError", "GLContextError")
 
 
 def did_you_mean(value: str, choices: Sequence[str]) -> str:
@@ -328,8 +330,9 @@ def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:
 def run_command(prog: str, body: Callable[[], int]) -> int:
     """Run a command's ``body``; a user error becomes ``<prog>: error: <message>`` on stderr and exit code 2.
 
-    User errors: :class:`ConfigError`, the checkpoint loader's ``CheckpointError``
-    and the evaluation's ``NonFiniteError`` (whichever are imported), plus
+    User errors: :class:`ConfigError`, the checkpoint loader's ``CheckpointError``,
+    the evaluation's ``NonFiniteError`` and the renderer's ``GLContextError``
+    (whichever are imported), plus
     ``OSError`` on a path the user named (shown with its path, no traceback).
     Anything else is a bug and keeps its traceback.
     """

@@ -26,7 +26,15 @@ from dataclasses import dataclass  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
+
+from t3vf_rl.envs._gl import gl_context_error  # noqa: E402
+
+try:  # dm_control starts its EGL display when imported (MUJOCO_GL=egl): the first place a missing EGL shows
+    from dm_control import mjcf
+except Exception as err:  # noqa: BLE001 - re-raised: as it is when dm_control itself is missing
+    if isinstance(err, ModuleNotFoundError) and (err.name or "").startswith("dm_control"):
+        raise
+    raise gl_context_error(err, os.environ.get("MUJOCO_GL", "egl")) from err
 
 __all__ = [
     "SharedContextRenderer",
@@ -507,10 +515,13 @@ class SharedContextRenderer:
     def _current(cls) -> Iterator[None]:
         """Hold the lock with the shared context current in this thread; release both after."""
         with cls._lock:
-            if cls._context is None:
-                ensure_gl_backend()
-                cls._context = _gl_context_module().GLContext(MAX_GL_SIZE, MAX_GL_SIZE)
-            cls._context.make_current()
+            try:
+                if cls._context is None:
+                    ensure_gl_backend()
+                    cls._context = _gl_context_module().GLContext(MAX_GL_SIZE, MAX_GL_SIZE)
+                cls._context.make_current()
+            except Exception as err:  # missing EGL/GL libraries or device: one line naming the packages
+                raise gl_context_error(err, os.environ.get("MUJOCO_GL", "egl")) from err
             try:
                 yield
             finally:
