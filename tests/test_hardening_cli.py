@@ -215,10 +215,9 @@ def test_train_missing_dataset_and_output_file(dataset, tmp_path, capsys):
 def test_eval_defaults_agree_with_ttt_and_gate_configs():
     """eval/config.py writes the defaults out (no torch at parse time); they must stay equal."""
     from t3vf_rl.eval.config import OPTIMIZER_CHOICES, RESET_CHOICES, EvalConfig
+    from t3vf_rl.eval.ttt_settings import TTT_SETTINGS, resolve_ttt_settings
     from t3vf_rl.ttt import OPTIMIZERS, RESET_POLICIES, TTTConfig
     from t3vf_rl.ttt.recipe import GateConfig
-
-    from t3vf_rl.eval.ttt_settings import TTT_SETTINGS, resolve_ttt_settings
 
     cfg, ttt, gate = EvalConfig(), TTTConfig(), GateConfig()
     assert all(getattr(cfg, name) is None for name in TTT_SETTINGS)  # unset: the checkpoint's, else the paper's
