@@ -63,7 +63,7 @@ def _is_missing(top: str) -> bool:
 
 
 def _missing_extras(recorder: _ImportRecorder) -> list[str]:
-    return sorted(f"{EXTRAS[top]} ({top})" for top in recorder.seen if _is_missing(top))
+    return sorted(f"{EXTRAS[top]} ({top} is not installed)" for top in recorder.seen if _is_missing(top))
 
 
 def _module_names() -> dict[str, pathlib.Path]:
@@ -82,7 +82,7 @@ def _import(name: str):
         except Exception:
             missing = _missing_extras(recorder)
             if missing:
-                pytest.skip(f"{name} needs the optional extra {', '.join(missing)}, not installed")
+                pytest.skip(f"{name} needs the optional extra {', '.join(missing)}")
             raise
 
 
@@ -137,7 +137,7 @@ def _run(test: doctest.DocTest) -> tuple[bool, str]:
     if result.failed:
         missing = _missing_extras(recorder)
         if missing:
-            pytest.skip(f"{test.name} needs the optional extra {', '.join(missing)}, not installed")
+            pytest.skip(f"{test.name} needs the optional extra {', '.join(missing)}")
     return bool(result.failed), "".join(out)
 
 
@@ -184,7 +184,7 @@ def hidden_extra(monkeypatch):
 
 
 def test_a_docstring_needing_a_missing_extra_is_skipped(hidden_extra) -> None:
-    with pytest.raises(pytest.skip.Exception, match=r"optional extra video \(imageio\)"):
+    with pytest.raises(pytest.skip.Exception, match=r"optional extra video \(imageio is not installed\)"):
         _run(_doctest(">>> import imageio.v2\n>>> 1 + 1\n2\n"))
 
 

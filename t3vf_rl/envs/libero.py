@@ -256,8 +256,8 @@ class LiberoEnv(EnvBase):
         device: device of the output tensors.
 
     Examples:
-        >>> env = LiberoEnv("libero_spatial", task_id=0, image_size=64)  # doctest: +SKIP
-        >>> env.rollout(3)["observation", "image"].shape  # doctest: +SKIP
+        >>> env = LiberoEnv("libero_spatial", task_id=0, image_size=64)
+        >>> env.rollout(3)["observation", "image"].shape
         torch.Size([3, 3, 64, 64])
     """
 
@@ -554,8 +554,8 @@ class LiberoSuite:
         wrist_image: give the envs a wrist camera.
 
     Examples:
-        >>> suite = LiberoSuite("libero_spatial")  # doctest: +SKIP
-        >>> len(suite.episodes("eval"))  # doctest: +SKIP
+        >>> suite = LiberoSuite("libero_spatial")
+        >>> len(suite.episodes("eval"))
         10500
     """
 
