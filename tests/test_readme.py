@@ -29,13 +29,17 @@ def test_ci_runs_the_readme_commands():
     assert install in ci and tests in ci
 
 
-def _readme_pipeline(monkeypatch, env_class) -> dict:
-    """Run the README example up to its loop, in this process, with ``TabletopEnv`` replaced by ``env_class``."""
+def _readme_pipeline(monkeypatch, env_class, group: str | None = None) -> dict:
+    """Run the README example up to its loop, in this process, with ``TabletopEnv`` replaced by ``env_class``
+    (and the trainer adapting ``group``)."""
     import t3vf_rl.envs
 
     monkeypatch.setattr(t3vf_rl.envs, "TabletopEnv", env_class)
     block = README.split("<!-- readme-example -->", 1)[1]
     code = re.search(r"```python\n(.*?)```", block, re.S).group(1)
+    if group is not None:
+        assert code.count("TTTConfig(") == 1
+        code = code.replace("TTTConfig(", f"TTTConfig(group={group!r}, ")
     namespace: dict = {}
     exec(code.split("for record in run_ttt")[0], namespace)  # noqa: S102 - the README's own code
     return namespace
@@ -93,3 +97,12 @@ def test_readme_pipeline_refuses_a_nan_action_before_the_env_steps_it(monkeypatc
         assert [e.stepped for e in env.base_env._envs] == [1, 1]
     finally:
         ns["collector"].shutdown()
+
+
+def test_readme_pipeline_with_a_prefix_group_is_refused_when_the_trainer_is_built(monkeypatch):
+    # the README composes the pairing from pair_input_keys without prepare_group: encoder_norm's pairs would
+    # hold only the prefix cache, so the trainer refuses it when built (it used to be a KeyError at the 1st update)
+    with pytest.raises(ValueError, match=r"group='encoder_norm' adapts the prefix.*prepare_group\('encoder_norm'\)"):
+        _readme_pipeline(monkeypatch, _counting_tabletop(), group="encoder_norm")
+    with pytest.raises(ValueError, match=r"group='action_queries' cannot be adapted with ReferenceVF.image_loss"):
+        _readme_pipeline(monkeypatch, _counting_tabletop(), group="action_queries")
