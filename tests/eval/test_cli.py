@@ -93,7 +93,7 @@ def test_killed_run_resumes_without_loss_or_double_count(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(TESTS) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.Popen(argv, cwd=TESTS, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     jsonl = out / "episodes.jsonl"
-    deadline = time.time() + 40
+    deadline = time.time() + 180  # generous: start-up (torch import) takes minutes on a loaded 2-core machine
     while time.time() < deadline and proc.poll() is None:
         if jsonl.exists() and jsonl.read_text().count("\n") >= 5:
             break
