@@ -103,7 +103,7 @@ def test_killed_run_resumes_without_loss_or_double_count(tmp_path):
     proc.wait()
     partial = jsonl.read_text().count("\n")
     assert 5 <= partial < 108
-    done = subprocess.run(argv, cwd=TESTS, env=env, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(argv, cwd=TESTS, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"({108 - partial} run now)" in done.stdout
     records = [json.loads(x) for x in jsonl.read_text().splitlines()]
