@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from t3vf_rl import keys as K
+from t3vf_rl.validation import UserError
 
 __all__ = ["NonFiniteError", "bad_rows", "first_bad", "episode_id_at", "magnitudes", "rows_text", "check_forward"]
 
@@ -29,7 +30,7 @@ __all__ = ["NonFiniteError", "bad_rows", "first_bad", "episode_id_at", "magnitud
 _MAX_LISTED = 8
 
 
-class NonFiniteError(ValueError):
+class NonFiniteError(UserError, ValueError):
     """A NaN/inf observation, action or model output, refused before it reaches the env or the model.
 
     Attributes:

@@ -1,38 +1,45 @@
-"""One argument-validation layer for every ``t3vf-rl`` command: checks, resource limits, exit codes, logging.
+"""The commands' shell: logging set-up and the exit-code wrapper every ``t3vf-rl`` command runs in.
 
-Nothing here imports torch: every command parses and validates its options
-with these helpers first, so a bad argument is refused in well under a second
-(importing torch and torchrl takes 4-12 s). Every check raises
-:class:`ConfigError` with the option, the value received and what is expected;
-:func:`run_command` turns it (and the other user errors listed in
-:data:`USER_ERRORS`) into one line on stderr and exit code 2, never a traceback.
-
-Resource limits: a command estimates the memory its options will allocate
-before allocating it (:func:`check_memory`) and refuses, with the estimate and
-the parts it is made of, when the estimate exceeds ``--max-memory-gb``
-(default :data:`DEFAULT_MAX_MEMORY_GB`, raise it to go further).
+The validation vocabulary (:class:`ConfigError`, the ``check_*`` helpers,
+resource limits) lives in :mod:`t3vf_rl.validation`, the ground layer the
+library's configs use too; it is re-exported here for old imports. Nothing here
+imports torch: every command parses and validates its options first, so a bad
+argument is refused in well under a second. :func:`run_command` turns a
+:class:`~t3vf_rl.validation.UserError` into one line on stderr and exit code 2,
+never a traceback.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import difflib
 import logging
-import math
 import os
-import re
 import sys
-import typing
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+
+# Re-exported for old imports (``from t3vf_rl.cli._args import ConfigError``); new code imports t3vf_rl.validation.
+from t3vf_rl.validation import (  # noqa: F401
+    DEFAULT_MAX_MEMORY_GB,
+    ConfigError,
+    UserError,
+    check_choice,
+    check_device,
+    check_device_available,
+    check_float,
+    check_int,
+    check_memory,
+    check_output_dir,
+    check_types,
+    did_you_mean,
+    is_user_error,
+    scalar_type,
+    unwrap_optional,
+)
 
 __all__ = [
     "ConfigError",
+    "UserError",
     "scalar_type",
     "DEFAULT_MAX_MEMORY_GB",
-    "USER_ERRORS",
     "is_user_error",
     "did_you_mean",
     "check_choice",
@@ -45,315 +52,6 @@ __all__ = [
     "configure_logging",
     "run_command",
 ]
-
-#: Default of every ``--max-memory-gb``: estimates above it are refused before anything is allocated.
-DEFAULT_MAX_MEMORY_GB: float = 8.0
-
-
-class ConfigError(ValueError):
-    """A bad command-line argument or config value (the message names both)."""
-
-
-def _user_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [ConfigError]
-    if "t3vf_rl.modules.checkpoint" in sys.modules:  # only if already imported: never pulls in torch
-        errors.append(sys.modules["t3vf_rl.modules.checkpoint"].CheckpointError)
-    if "t3vf_rl._finite" in sys.modules:  # the env's FiniteCheck and the backbones raise it
-        errors.append(sys.modules["t3vf_rl._finite"].NonFiniteError)
-    if "t3vf_rl.envs._gl" in sys.modules:  # the offscreen GL context could not start (system packages)
-        errors.append(sys.modules["t3vf_rl.envs._gl"].GLContextError)
-    return tuple(errors)
-
-
-#: Names of the exception types :func:`run_command` reports as user errors (exit code 2).
-USER_ERRORS: tuple[str, ...] = ("ConfigError", "CheckpointError", "NonFiniteError", "GLContextError")
-
-
-def is_user_error(err: BaseException | None) -> bool:
-    """Whether ``err`` is one of :data:`USER_ERRORS` (reported in one line with exit code 2, not a traceback).
-
-    Examples:
-        >>> is_user_error(ConfigError("--lr: got 0")), is_user_error(KeyError("x"))
-        (True, False)
-    """
-    return err is not None and isinstance(err, _user_errors())
-
-
-def did_you_mean(value: str, choices: Sequence[str]) -> str:
-    """``"; did you mean 'x'?"`` for the closest choice, or ``""``.
-
-    Examples:
-        >>> did_you_mean("tt3vf", ["base", "t3vf"])
-        "; did you mean 't3vf'?"
-    """
-    close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
-
-
-def check_choice(arg: str, value: Any, choices: Sequence[str]) -> Any:
-    """Return ``value`` if it is one of ``choices``, else raise a :class:`ConfigError` naming ``arg``.
-
-    Examples:
-        >>> check_choice("--pool", "eval", ["none", "train"])
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --pool: invalid value 'eval' (expected one of ['none', 'train'])
-    """
-    if value not in choices:
-        raise ConfigError(
-            f"{arg}: invalid value {value!r}{did_you_mean(value, choices)} (expected one of {list(choices)})"
-        )
-    return value
-
-
-def scalar_type(tp: type, optional: bool = False) -> Callable[[str], Any]:
-    """An argparse ``type=`` converting to ``tp`` (``optional``: "none"/"" gives None), named for its errors.
-
-    Examples:
-        >>> scalar_type(float, optional=True)("none") is None, scalar_type(int)("3")
-        (True, 3)
-    """
-
-    def convert(text: str) -> Any:
-        if optional and text.lower() in ("none", ""):
-            return None
-        try:
-            return tp(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
-
-    convert.__name__ = tp.__name__
-    return convert
-
-
-def check_int(arg: str, value: Any, *, min: int | None = None, max: int | None = None, what: str = "") -> int:
-    """``value`` if it is an int (not a bool) in ``[min, max]``.
-
-    Examples:
-        >>> check_int("--steps", 0, min=1)
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --steps: got 0; expected an integer >= 1
-    """
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{arg}: got {value!r}; expected an integer{what}")
-    if (min is not None and value < min) or (max is not None and value > max):
-        if max is None:
-            bound = f">= {min}"
-        elif min is None:
-            bound = f"<= {max}"
-        else:
-            bound = f"in {min}..{max}"
-        raise ConfigError(f"{arg}: got {value}; expected an integer {bound}{what}")
-    return value
-
-
-def check_float(arg: str, value: Any, *, min: float | None = None, max: float | None = None,
-                min_open: bool = False, max_open: bool = False, what: str = "") -> float:
-    """``value`` if it is a finite number in the interval (``*_open``: bound excluded).
-
-    Examples:
-        >>> check_float("--lr", float("nan"), min=0, min_open=True)
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --lr: got nan; expected a finite number > 0
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{arg}: got {value!r}; expected a number{what}")
-    lo = "" if min is None else (f"> {min:g}" if min_open else f">= {min:g}")
-    hi = "" if max is None else (f"< {max:g}" if max_open else f"<= {max:g}")
-    expected = "expected a finite number" + (" " + " and ".join(x for x in (lo, hi) if x) if lo or hi else "")
-    if not math.isfinite(value):
-        raise ConfigError(f"{arg}: got {value}; {expected}{what}")
-    if min is not None and (value < min or (min_open and value == min)):
-        raise ConfigError(f"{arg}: got {value}; {expected}{what}")
-    if max is not None and (value > max or (max_open and value == max)):
-        raise ConfigError(f"{arg}: got {value}; {expected}{what}")
-    return float(value)
-
-
-def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
-    import types
-
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1:
-            return args[0], True
-    return tp, False
-
-
-def _fits(value: Any, tp: Any) -> bool:
-    if tp is Any:
-        return True
-    origin = typing.get_origin(tp)
-    if origin is typing.Literal:
-        return value in typing.get_args(tp)
-    if origin in (tuple, list):
-        inner = (typing.get_args(tp) or (Any,))[0]
-        return isinstance(value, (tuple, list)) and all(_fits(v, inner) for v in value)
-    if tp is bool:
-        return isinstance(value, bool)
-    if tp is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if tp is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if isinstance(tp, type):
-        return isinstance(value, tp)
-    return True
-
-
-def check_types(config: Any, *, exclude: Sequence[str] = ()) -> None:
-    """Every field of the dataclass ``config`` has its annotated type (ints are not bools, bools are strict).
-
-    Catches values set from JSON (``--hparams``, a saved config) that argparse never converted.
-
-    Examples:
-        >>> from dataclasses import dataclass
-        >>> @dataclass
-        ... class C:
-        ...     lr: float = 0.1
-        >>> check_types(C(lr="fast"))
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --lr: got 'fast'; expected float
-    """
-    hints = typing.get_type_hints(type(config))
-    for f in dataclasses.fields(config):
-        if f.name in exclude:
-            continue
-        tp, optional = _unwrap_optional(hints[f.name])
-        value = getattr(config, f.name)
-        if value is None and optional:
-            continue
-        if not _fits(value, tp):
-            name = getattr(tp, "__name__", str(tp))
-            raise ConfigError(f"--{f.name.replace('_', '-')}: got {value!r}; expected {name}")
-
-
-_DEVICE = re.compile(r"^(cpu|meta|mps|(cuda|xpu|npu|hpu)(:\d+)?)$")
-
-
-def check_device(arg: str, value: str) -> str:
-    """The syntax of a torch device string, checked without importing torch (availability is checked later).
-
-    Examples:
-        >>> check_device("--device", "cuda:1")
-        'cuda:1'
-    """
-    if not isinstance(value, str) or not _DEVICE.match(value):
-        raise ConfigError(f"{arg}: invalid value {value!r}; expected a torch device such as cpu, cuda or cuda:0")
-    return value
-
-
-def check_device_available(arg: str, value: str) -> None:
-    """After torch is imported: the device exists on this machine."""
-    import torch
-
-    kind = value.split(":")[0]
-    if kind == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError(f"{arg}: got {value!r} but CUDA is not available on this machine (use --device cpu)")
-        index = int(value.split(":")[1]) if ":" in value else 0
-        if index >= torch.cuda.device_count():
-            raise ConfigError(f"{arg}: got {value!r}; this machine has {torch.cuda.device_count()} CUDA device(s)")
-    elif kind == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
-        raise ConfigError(f"{arg}: got {value!r} but MPS is not available on this machine")
-    elif kind not in ("cpu", "meta", "cuda", "mps"):
-        try:
-            torch.empty(0, device=value)
-        except (RuntimeError, AssertionError) as err:
-            raise ConfigError(f"{arg}: device {value!r} is not usable here ({err})") from None
-
-
-#: Virtual filesystems no run output can live on.
-_VIRTUAL = ("/proc", "/sys", "/dev")
-
-
-def check_output_dir(arg: str, value: str | os.PathLike, *, must_not_exist: bool = False,
-                     hint: str = "") -> Path:
-    """A directory that is (or can be created) writable: not a file, not under /proc, not read-only.
-
-    Nothing is created. ``must_not_exist``: an existing path is refused (``hint`` says how to override).
-
-    Examples:
-        >>> check_output_dir("--output-dir", "/proc/run")
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --output-dir: '/proc/run' is on a virtual filesystem (/proc); expected a writable directory
-    """
-    text = os.fspath(value)
-    if not text.strip():
-        raise ConfigError(f"{arg}: got an empty path; expected a directory")
-    path = Path(text).expanduser()
-    real = os.path.realpath(path)
-    for root in _VIRTUAL:
-        if real == root or real.startswith(root + "/"):
-            raise ConfigError(f"{arg}: {text!r} is on a virtual filesystem ({root}); expected a writable directory")
-    if path.exists():
-        if must_not_exist:
-            raise ConfigError(f"{arg}: {text!r} already exists{hint}")
-        if not path.is_dir():
-            raise ConfigError(f"{arg}: {text!r} is a file; expected a directory")
-    ancestor = path if path.exists() else path.parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise ConfigError(f"{arg}: {text!r} lies under {str(ancestor)!r}, which is a file; expected a directory")
-    readonly = bool(os.statvfs(ancestor).f_flag & os.ST_RDONLY)
-    if readonly or not os.access(ancestor, os.W_OK | os.X_OK):
-        why = "a read-only filesystem" if readonly else "not writable"
-        raise ConfigError(f"{arg}: cannot write {text!r}: {str(ancestor)!r} is {why}")
-    if path.is_dir():
-        blocked = _unwritable_entry(path)
-        if blocked is not None:
-            raise ConfigError(f"{arg}: cannot write {text!r}: {str(blocked)!r} in it is not writable by this "
-                              "user; fix its permissions or use another directory")
-    return path
-
-
-#: Entries of an existing output directory checked by :func:`check_output_dir` (a run directory,
-#: a dataset or a training run holds a few hundred at most).
-_MAX_CHECKED_ENTRIES = 20_000
-
-
-def _unwritable_entry(root: Path) -> Path | None:
-    """The first file or directory under ``root`` this user cannot write (or list), else ``None``.
-
-    A run rewrites, appends to or deletes what its output directory holds
-    (resume, ``--overwrite``, old checkpoints), so one entry it cannot change
-    would fail the run midway, after part of the directory was rewritten.
-    """
-    seen = 0
-    for top, dirs, files in os.walk(root, onerror=lambda err: None):
-        if not os.access(top, os.W_OK | os.X_OK | os.R_OK):
-            return Path(top)
-        for name, mode in [*((d, os.R_OK | os.W_OK | os.X_OK) for d in dirs), *((f, os.W_OK) for f in files)]:
-            entry = Path(top) / name
-            if not entry.is_symlink() and not os.access(entry, mode):
-                return entry
-            seen += 1
-            if seen >= _MAX_CHECKED_ENTRIES:
-                return None
-    return None
-
-
-def check_memory(arg: str, parts: Mapping[str, float], limit_gb: float) -> float:
-    """Refuse an estimated allocation above ``limit_gb``; ``parts`` maps a description to its GB.
-
-    Returns the total estimate (GB).
-
-    Examples:
-        >>> check_memory("--max-memory-gb", {"10000 envs x 3.5 MB": 35.0}, 8.0)
-        Traceback (most recent call last):
-        ...
-        t3vf_rl.cli._args.ConfigError: --max-memory-gb: these options need about 35.0 GB (10000 envs x 3.5 MB: 35.0 GB), above the limit of 8 GB; lower them or raise --max-memory-gb
-    """
-    total = float(sum(parts.values()))
-    if total > limit_gb:
-        detail = ", ".join(f"{k}: {v:.1f} GB" for k, v in sorted(parts.items(), key=lambda kv: -kv[1]) if v >= 0.05)
-        raise ConfigError(f"{arg}: these options need about {total:.1f} GB ({detail}), above the limit of "
-                          f"{limit_gb:g} GB; lower them or raise --max-memory-gb")
-    return total
 
 
 def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:
@@ -372,9 +70,9 @@ def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:
 def run_command(prog: str, body: Callable[[], int]) -> int:
     """Run a command's ``body``; a user error becomes ``<prog>: error: <message>`` on stderr and exit code 2.
 
-    User errors: :class:`ConfigError`, the checkpoint loader's ``CheckpointError``,
-    the evaluation's ``NonFiniteError`` and the renderer's ``GLContextError``
-    (whichever are imported), plus
+    User errors: every :class:`~t3vf_rl.validation.UserError` (:class:`ConfigError`,
+    the checkpoint loader's ``CheckpointError``, the evaluation's ``NonFiniteError``,
+    the renderer's ``GLContextError``), plus
     ``OSError`` on a path the user named (shown with its path, no traceback).
     Anything else is a bug and keeps its traceback.
     """
@@ -386,7 +84,7 @@ def run_command(prog: str, body: Callable[[], int]) -> int:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # noqa: BLE001 - re-raised below unless it is a user error
-        if is_user_error(err):
+        if isinstance(err, UserError):
             message = " ".join(str(err).split("\n")[0].split()) if str(err) else type(err).__name__
             print(f"{prog}: error: {message}", file=sys.stderr)
             return 2

@@ -15,12 +15,11 @@ import argparse
 import os
 import sys
 
-from t3vf_rl.cli._args import (
+from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.validation import (
     ConfigError,
     check_device,
     check_int,
-    configure_logging,
-    run_command,
     scalar_type,
 )
 
@@ -66,9 +65,9 @@ def _main(argv: list[str]) -> int:
     configure_logging(args.verbose)
     if os.getcwd() not in sys.path:
         sys.path.insert(0, os.getcwd())  # module:function from the current directory, as python -m
-    from t3vf_rl.cli._args import check_device_available
     from t3vf_rl.eval.runner import load_backbone
     from t3vf_rl.modules.check import BackboneContractError, check_backbone
+    from t3vf_rl.validation import check_device_available
 
     check_device_available("--device", args.device)
     try:

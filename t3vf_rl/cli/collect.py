@@ -13,7 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from t3vf_rl.cli._args import (
+from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.train._cli import VERBOSE, FieldSpec, parse_values
+from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
     ConfigError,
     check_choice,
@@ -21,11 +23,8 @@ from t3vf_rl.cli._args import (
     check_int,
     check_memory,
     check_output_dir,
-    configure_logging,
     did_you_mean,
-    run_command,
 )
-from t3vf_rl.train._cli import VERBOSE, FieldSpec, parse_values
 
 PROG = "t3vf-rl collect"
 DESCRIPTION = ("Run the scripted experts in batched tabletop envs and write a demonstration dataset "

@@ -11,16 +11,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from t3vf_rl.cli._args import (
+from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.train._cli import VERBOSE, parse_values
+from t3vf_rl.validation import (
     ConfigError,
     check_choice,
     check_float,
     check_int,
     check_output_dir,
-    configure_logging,
-    run_command,
 )
-from t3vf_rl.train._cli import VERBOSE, parse_values
 
 PROG = "t3vf-rl train"
 DESCRIPTION = ("Behaviour-clone the reference VF-VLA (L_img + lambda L_act) with AdamW and a cosine "

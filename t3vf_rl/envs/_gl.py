@@ -15,6 +15,8 @@ Examples:
 
 from __future__ import annotations
 
+from t3vf_rl.validation import UserError
+
 __all__ = ["GLContextError", "SYSTEM_PACKAGES", "gl_context_error"]
 
 #: Debian/Ubuntu packages of offscreen rendering per MuJoCo GL backend (EGL: the loader, Mesa's EGL and
@@ -26,7 +28,7 @@ SYSTEM_PACKAGES: dict[str, tuple[str, ...]] = {
 }
 
 
-class GLContextError(RuntimeError):
+class GLContextError(UserError, RuntimeError):
     """The offscreen GL context could not start: system libraries or the device are missing (a user error)."""
 
 

@@ -17,10 +17,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from t3vf_rl._fields import field_docs
-from t3vf_rl.cli._args import (
+from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
     ConfigError,
-    _unwrap_optional,
     check_choice,
     check_device,
     check_float,
@@ -29,6 +28,7 @@ from t3vf_rl.cli._args import (
     check_types,
     did_you_mean,
     scalar_type,
+    unwrap_optional,
 )
 
 __all__ = [
@@ -292,7 +292,7 @@ def build_parser(cls: type = EvalConfig, *, prog: str = "t3vf-rl eval", descript
     for f in dataclasses.fields(cls):
         if f.name in exclude:
             continue
-        tp, optional = _unwrap_optional(hints[f.name])
+        tp, optional = unwrap_optional(hints[f.name])
         opt = "--" + f.name.replace("_", "-")
         default = getattr(base, f.name)
         helptext = docs.get(f.name, "")

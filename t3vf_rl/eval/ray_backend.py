@@ -55,8 +55,8 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from t3vf_rl.cli._args import is_user_error
 from t3vf_rl.eval.config import ConfigError, EvalConfig
+from t3vf_rl.validation import is_user_error
 
 __all__ = ["RayEvaluator", "evaluate_ray", "diagnose_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS",
            "portable_user_error", "user_error_of"]
@@ -101,7 +101,7 @@ def portable_user_error(err: BaseException) -> BaseException:
 
 def _rc2(err: BaseException | None) -> bool:
     """What :func:`~t3vf_rl.cli._args.run_command` reports in one line with exit code 2: a user error
-    (:data:`~t3vf_rl.cli._args.USER_ERRORS`) or an ``OSError`` on a named path."""
+    (a :class:`~t3vf_rl.validation.UserError`) or an ``OSError`` on a named path."""
     return is_user_error(err) or (isinstance(err, OSError) and bool(getattr(err, "filename", None)))
 
 

@@ -45,7 +45,6 @@ from typing import Any
 
 import torch
 
-from t3vf_rl.cli._args import check_device_available, check_memory, check_output_dir
 from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig, effective_rho
 from t3vf_rl.eval.report import eval_info, rows_to_csv, success_table, summary_rows
 from t3vf_rl.eval.runner import (
@@ -60,6 +59,7 @@ from t3vf_rl.eval.runner import (
     select_episodes,
 )
 from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
+from t3vf_rl.validation import check_device_available, check_memory, check_output_dir
 
 __all__ = ["RunResult", "RunLock", "run_evaluation", "default_output_dir", "write_outputs", "estimate_memory",
            "backbone_fingerprint"]
@@ -107,7 +107,7 @@ class RunLock:
         ...     RunLock(run_dir).acquire()
         Traceback (most recent call last):
         ...
-        t3vf_rl.cli._args.ConfigError: --output-dir: ... is in use by another run (pid ... on ...); ...
+        t3vf_rl.validation.ConfigError: --output-dir: ... is in use by another run (pid ... on ...); ...
     """
 
     NAME = ".lock"

@@ -35,8 +35,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from t3vf_rl.cli._args import ConfigError
 from t3vf_rl.eval.config import _TTT_DEFAULTS
+from t3vf_rl.validation import ConfigError
 
 __all__ = ["TTT_SETTINGS", "PAPER_TTT_SETTINGS", "checkpoint_ttt", "resolve_ttt_settings", "describe_ttt_settings"]
 

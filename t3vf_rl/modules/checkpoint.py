@@ -31,6 +31,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from t3vf_rl.validation import UserError
+
 __all__ = [
     "save_checkpoint",
     "load_checkpoint",
@@ -53,7 +55,7 @@ FORMAT_VERSION = 1
 PACKAGED_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint file is missing, truncated, foreign or does not fit the model."""
 
 

@@ -5,7 +5,7 @@ literal default, attribute docstring) from its module's source with
 :mod:`ast`: the dataclass stays the single source of truth for options, types,
 defaults and ``--help``, and ``t3vf-rl collect`` / ``t3vf-rl train`` can parse
 and refuse a bad argument before torch is imported. :func:`parse_values` gives
-the option values; the command checks them (:mod:`t3vf_rl.cli._args`), then
+the option values; the command checks them (:mod:`t3vf_rl.validation`), then
 imports the module and builds the dataclass.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl._fields import field_docs
-from t3vf_rl.cli._args import ConfigError, did_you_mean, scalar_type
+from t3vf_rl.validation import ConfigError, did_you_mean, scalar_type
 
 __all__ = ["VERBOSE", "FieldSpec", "field_docs", "fields_from_source", "parser_for", "parse_values", "parse_config"]
 

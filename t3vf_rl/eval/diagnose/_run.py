@@ -13,7 +13,6 @@ from typing import Any
 import torch
 from torch import nn
 
-from t3vf_rl.cli._args import check_output_dir
 from t3vf_rl.eval.config import ConfigError
 from t3vf_rl.eval.diagnose._config import DiagnoseConfig
 from t3vf_rl.eval.diagnose._record import Trajectory, run_method
@@ -31,6 +30,7 @@ from t3vf_rl.eval.runner import (
 from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
 from t3vf_rl.ttt.recipe import GateConfig, Method
 from t3vf_rl.ttt.trainer import TTTConfig
+from t3vf_rl.validation import check_output_dir
 
 __all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "iter_diagnose", "base_foresight_quality",
            "merge_quality_sums", "summarize_quality_sums", "default_output_dir"]
@@ -82,7 +82,7 @@ def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
 
 def _check_memory(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episodes: int) -> None:
     """Refuse a selection whose recorded trajectories would exceed ``--max-memory-gb`` (estimated up front)."""
-    from t3vf_rl.cli._args import check_memory
+    from t3vf_rl.validation import check_memory
 
     size = int(backbone.image_size or 64)
     steps = int(getattr(suite, "max_episode_steps", MAX_STEPS_GUESS))
