@@ -134,6 +134,8 @@ def check_forward(td: TensorDictBase, inputs: Mapping[NestedKey, torch.Tensor],
         ...
         t3vf_rl._finite.NonFiniteError: M: output 'out' is non-finite in batch rows [1] from finite inputs ...
     """
+    if n == 0:  # an empty batch has nothing to refuse (and reshape(0, -1) is undefined)
+        return
     ins = [(k, b) for k, v in inputs.items() if (b := bad_rows(v, n)) is not None]
     outs = [(k, b) for k, v in outputs.items() if (b := bad_rows(v, n)) is not None]
     if first_bad(ins + outs) is None:  # the one host sync

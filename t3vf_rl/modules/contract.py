@@ -62,8 +62,8 @@ the members below; nothing reads a private attribute or duck-types a config.
    and their outputs are bit-identical with or without the check (it only
    reads: one ``isfinite`` reduction per float tensor, one host sync per
    forward). The losses do not check: a non-finite loss makes the trainer skip
-   that slot's update. The reference and HF backbones do this
-   (``t3vf_rl._finite.check_forward``); the env side has
+   that slot's update. The reference and HF backbones and the Mantis adapter
+   do this (``t3vf_rl._finite.check_forward``); the env side has
    :class:`~t3vf_rl.transforms.FiniteCheck`.
 
 :class:`VFBackbone` is the abstract base; ``tests/`` hold a tiny backbone that

@@ -1,4 +1,4 @@
-"""Fake suites whose envs emit a non-finite (or absurd) state mid-episode (the FiniteGuard tests)."""
+"""Fake suites whose envs emit a non-finite (or absurd) state mid-episode (the FiniteCheck tests)."""
 
 from __future__ import annotations
 

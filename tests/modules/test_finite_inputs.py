@@ -102,3 +102,31 @@ def test_unbatched_input_is_checked_too():
     td[K.STATE_KEY][0] = float("nan")
     with pytest.raises(NonFiniteError, match=r"batch rows \[0\]"):
         model(td)
+
+
+def test_mantis_adapter_refuses_a_nan_state_too():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from mantis_standin import TinyMantis
+
+    from t3vf_rl.modules.adapters import MantisAdapter
+
+    model = TinyMantis()
+    backbone = MantisAdapter(model, model.meta_query_ids, num_samples=4, num_slots=2)
+    td = TensorDict({
+        K.IMAGE_KEY: torch.zeros(2, 3, 8, 8, dtype=torch.uint8), K.STATE_KEY: torch.zeros(2, 2),
+        K.INSTRUCTION_TOKENS_KEY: torch.full((2, 16), 5), K.SLOT_KEY: torch.arange(2),
+    }, [2])
+    backbone(td.clone())  # finite: fine
+    td[K.STATE_KEY][1, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"MantisAdapter.forward: input \('observation', 'state'\) .* rows \[1\]"):
+        backbone(td)
+
+
+def test_an_empty_batch_passes_the_check():
+    from t3vf_rl._finite import check_forward
+
+    empty = torch.zeros(0, 4)
+    check_forward(TensorDict({}, [0]), {K.STATE_KEY: empty}, {K.ACTION_SAMPLES_KEY: empty}, n=0, who="M")

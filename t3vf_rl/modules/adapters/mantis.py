@@ -39,6 +39,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from t3vf_rl import keys as K
+from t3vf_rl._finite import check_forward
 from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone, check_input_keys
 from t3vf_rl.modules.queries import EmbeddingRowQueries
 
@@ -175,6 +176,8 @@ class MantisAdapter(VFBackbone):
         if samples.shape != (b, k, c, a):
             raise ValueError(f"{type(self.model).__name__}.sample_actions returned {tuple(samples.shape)}; "
                              f"expected [B, K, chunk, action_dim] = {[b, k, c, a]}")
+        check_forward(flat, {key: flat.get(key) for key in self.in_keys}, {K.ACTION_SAMPLES_KEY: samples}, n=b,
+                      who=f"{type(self).__name__}.forward")  # NaN/inf input or output: refused (contract item 7)
         tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, k, c, a))
         return tensordict
 
