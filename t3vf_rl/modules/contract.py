@@ -53,9 +53,9 @@ the members below; nothing reads a private attribute or duck-types a config.
    and :class:`~t3vf_rl.ttt.TTTTrainer` calls it, with :meth:`check_pair_inputs`
    (the stored pairs hold what the group's loss reads), when it is built.
 7. **Non-finite inputs**: a forward given a NaN or inf in a float input it
-   reads (the state, a float image) raises ``NonFiniteError`` (a
+   reads (the state, a float image) should raise ``NonFiniteError`` (a
    ``ValueError``; :mod:`t3vf_rl.transforms` exports it) naming the key and the
-   batch rows, and writes nothing. So does one whose action samples come out
+   batch rows, and write nothing; so should one whose action samples come out
    non-finite from finite inputs: a finite but huge input (a state of 1e30)
    overflows inside the model, and the error gives the inputs' magnitudes.
    Finite inputs that stay finite are the model's business (no range check),
@@ -63,8 +63,9 @@ the members below; nothing reads a private attribute or duck-types a config.
    reads: one ``isfinite`` reduction per float tensor, one host sync per
    forward). The losses do not check: a non-finite loss makes the trainer skip
    that slot's update. The reference and HF backbones and the Mantis adapter
-   do this (``t3vf_rl._finite.check_forward``); the env side has
-   :class:`~t3vf_rl.transforms.FiniteCheck`.
+   do this (``t3vf_rl._finite.check_forward``). The pipeline does not rely on
+   it: :class:`~t3vf_rl.transforms.FiniteCheck` on the env refuses non-finite
+   observations and actions whatever the backbone (``make_t3vf_env`` adds it).
 
 :class:`VFBackbone` is the abstract base; ``tests/`` hold a tiny backbone that
 satisfies it (and ``tests/contract_backbone.py`` one written only against this
