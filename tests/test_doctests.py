@@ -14,6 +14,7 @@ MODULES = [
     "t3vf_rl.eval.report",
     "t3vf_rl.modules.queries",
     "t3vf_rl.envs.libero",
+    "t3vf_rl.envs._gl",
     "t3vf_rl.envs.queue",
     "t3vf_rl.tokenizer",
     "t3vf_rl.transforms.action_variance",

@@ -77,7 +77,7 @@ def _main(argv: list[str]) -> int:
         raise ConfigError(str(err).replace("--checkpoint: ", "backbone: ", 1)) from None
     try:
         report = check_backbone(backbone, state_dim=args.state_dim, instruction_length=args.instruction_length,
-                                seed=args.seed)
+                                seed=args.seed, inplace=True)  # loaded for the check only: no copy
     except BackboneContractError as err:
         print(f"{PROG}: error: {args.backbone}: {err.backbone} fails {len(err.failures)} check(s) of the "
               "backbone contract:", file=sys.stderr)

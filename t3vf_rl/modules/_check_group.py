@@ -128,6 +128,14 @@ def _loss_ok(ck: Any, member: str, loss: Any, group: str, params: dict[str, nn.P
         return False
     if all(g is None or not g.abs().max() > 0 for g in grads):
         ck.notes.append(f"group {group!r}: the image loss gives it zero gradient (an update cannot move it)")
+    ids = {id(p) for p in tensors}
+    others = [p for p in ck.model.parameters() if p.requires_grad and id(p) not in ids]
+    if others:  # allowed (the optimizer steps only the group) but backward work spent on frozen weights
+        reached = torch.autograd.grad(loss.sum(), others, allow_unused=True, retain_graph=True)
+        n_other = sum(g is not None for g in reached)
+        if n_other:
+            ck.notes.append(f"{member} also sends gradient to {n_other} parameter(s) outside the group "
+                            "(allowed: only the group is stepped; a backbone may skip that work)")
     ck.moving[group] = any(g is not None and bool(g.abs().max() > 0) for g in grads)
     one = ck.slots == 1
     per_slot = torch.autograd.grad(loss[one.to(loss.device)].sum(), tensors, allow_unused=True)

@@ -166,7 +166,8 @@ def check_backbone(backbone: nn.Module, inputs: TensorDictBase | None = None, *,
             LIBERO's state is 8-D).
         seed: seeds the checker's draws; torch's global RNG is restored afterwards.
         inplace: check ``backbone`` itself (it is left with 3 slots and changed
-            values) instead of a deep copy.
+            values) instead of a deep copy, which doubles the memory: for a large
+            model you will not use afterwards (``t3vf-rl check-backbone`` does this).
 
     Returns:
         a :class:`BackboneReport` (checks run, notes) when everything passes.
