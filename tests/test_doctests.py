@@ -121,7 +121,7 @@ PARAMS = _params()
 def test_docstring_examples(module_name: str, test_name: str | None, monkeypatch) -> None:
     monkeypatch.chdir(ROOT)  # examples import tests/mocks.py and tests/eval/fakes.py from "tests"
     module = _import(module_name)
-    assert test_name is not None, f"{module_name} imported at the second try only"
+    assert test_name is not None, f"{module_name} failed to import at collection, imported when retried"
     (test,) = [t for t in doctest.DocTestFinder().find(module) if t.name == test_name]
     failed, report = _run(test)
     if failed:
@@ -188,12 +188,22 @@ def test_a_docstring_needing_a_missing_extra_is_skipped(hidden_extra) -> None:
         _run(_doctest(">>> import imageio.v2\n>>> 1 + 1\n2\n"))
 
 
-def test_a_docstring_that_fails_for_another_reason_fails(hidden_extra) -> None:
-    failed, report = _run(_doctest(">>> 1 + 1\n3\n"))
+def _run_unskipped(text: str) -> tuple[bool, str]:
+    try:
+        return _run(_doctest(text))
+    except pytest.skip.Exception as skip:  # a skip here would hide the failure this checks for
+        pytest.fail(f"skipped: {skip}")
+
+
+def test_a_docstring_that_fails_for_another_reason_fails(hidden_extra, monkeypatch, tmp_path) -> None:
+    failed, report = _run_unskipped(">>> 1 + 1\n3\n")
     assert failed and "Expected:\n    3\nGot:\n    2" in report
-    # a wrong example that merely looks for an extra which is installed is no skip either
-    failed, _ = _run(_doctest(">>> import importlib.util; importlib.util.find_spec('torch') is None\nTrue\n"))
-    assert failed
+    # a wrong example that imports an extra which is installed is no skip either
+    (tmp_path / "installed_extra_x.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(EXTRAS, "installed_extra_x", "x")
+    failed, report = _run_unskipped(">>> import installed_extra_x\n>>> 1 + 1\n3\n")
+    assert failed and "Got:\n    2" in report
 
 
 def test_a_module_that_fails_to_import_fails_unless_an_extra_is_missing(hidden_extra, monkeypatch,
