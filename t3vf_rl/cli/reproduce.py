@@ -145,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any]) -> int:
+    from t3vf_rl.eval.fit import check_backbone_fits
     from t3vf_rl.eval.report import (
         ablation_table,
         efficiency,
@@ -154,13 +155,14 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
         summarize,
         summary_rows,
     )
-    from t3vf_rl.eval.runner import load_suite, select_episodes
+    from t3vf_rl.eval.runner import load_backbone, load_suite, select_episodes
     from t3vf_rl.eval.session import run_evaluation
 
     out = Path(config.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     suite = load_suite(config.suite)
+    for ckpt, _, _ in plan(config):  # every checkpoint fits the suite before the first run starts
+        check_backbone_fits(suite, load_backbone(ckpt, config.device), checkpoint=ckpt)
     episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions, levels=config.levels,
                                tasks=config.tasks, per_dimension=config.episodes)
     ad = config.ablation_dimension
@@ -181,6 +183,7 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
         print(f"[{PROG}] {ckpt}: {', '.join(methods)} on {len(eps)} episodes -> {ecfg.output_dir}", flush=True)
         results[ckpt] = run_evaluation(ecfg, episodes=eps, method_episodes=per_method)
 
+    out.mkdir(parents=True, exist_ok=True)  # the runs made it, unless none ran
     elapsed = time.perf_counter() - start
     command = "t3vf-rl reproduce " + " ".join(shlex.quote(a) for a in argv)
     sections = [f"# Reproduction on the {getattr(suite, 'name', config.suite)} suite\n\nCommand: `{command.strip()}`  \n"

@@ -142,6 +142,15 @@ class TabletopSuite:
     calibration_split = "validation-perturbed"
     shares_episodes = True
 
+    @property
+    def shapes(self):
+        """State, action and image sides of the tabletop envs (:mod:`t3vf_rl.envs.shapes`), no env built."""
+        from t3vf_rl.envs.shapes import SuiteShapes
+        from t3vf_rl.envs.tabletop import ACTION_DIM, MAX_IMAGE_SIZE, STATE_DIM
+
+        return SuiteShapes(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_sizes=(8, MAX_IMAGE_SIZE),
+                           fits="a tabletop checkpoint, e.g. --checkpoint tabletop-perturbed")
+
     def episodes(self, split: str) -> list[EvalEpisode]:
         from t3vf_rl.envs import EPISODE_SET_NAMES, get_episode_set
 
@@ -471,6 +480,22 @@ class MethodRun:
                  suite: Suite, config: EvalConfig, video_targets: Sequence[str] = (),
                  wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None = None,
                  queue: Any = None):
+        threads = torch.get_num_threads()
+        try:
+            self._build(name, method, lists, backbone, suite, config, video_targets, wrap_policy, queue)
+        except BaseException:
+            # close the envs built so far now: left to the garbage collector, a renderer may be freed
+            # at interpreter exit after its GL display is gone (robosuite: EGL_NOT_INITIALIZED tracebacks)
+            env = getattr(self, "env", None)
+            env = getattr(self, "_base_env", None) if env is None else env
+            if env is not None and not env.is_closed:
+                env.close(raise_if_closed=False)
+            torch.set_num_threads(threads)
+            raise
+
+    def _build(self, name: str, method, lists: Sequence[Sequence[EvalEpisode]], backbone: nn.Module,
+               suite: Suite, config: EvalConfig, video_targets: Sequence[str],
+               wrap_policy: Callable[[nn.Module, nn.Module, Any], nn.Module] | None, queue: Any) -> None:
         from torchrl.collectors import Collector
         from torchrl.envs import ParallelEnv, SerialEnv, StepCounter
 
@@ -501,6 +526,7 @@ class MethodRun:
                                    num_threads=torch.get_num_threads())
         else:
             base_env = SerialEnv(n, make, create_env_kwargs=env_kwargs)
+        self._base_env = base_env  # closed by __init__ if the rest of the build fails
         if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
             self.backbone.prepare_group(config.group)
         self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)

@@ -46,6 +46,7 @@ import torch
 
 from t3vf_rl.cli._args import check_device_available, check_memory, check_output_dir
 from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig, effective_rho
+from t3vf_rl.eval.fit import check_backbone_fits
 from t3vf_rl.eval.report import eval_info, rows_to_csv, success_table, summary_rows
 from t3vf_rl.eval.runner import (
     RECORD_FIELDS,
@@ -342,19 +343,20 @@ def run_evaluation(
         raise ConfigError("no episode matches --split/--dimensions/--levels/--tasks")
     estimate = check_memory("--max-memory-gb", estimate_memory(config, episodes, suite, method_episodes),
                             config.max_memory_gb)
-    _prepare_run_dir(run_dir)
-    with RunLock(run_dir):
-        return _run_locked(config, run_dir, suite, episodes, method_episodes, backbone, stop_after, on_record,
-                           estimate)
-
-
-def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequence[EvalEpisode],
-                method_episodes: dict[str, Sequence[EvalEpisode]] | None, backbone: torch.nn.Module | None,
-                stop_after: int | None, on_record: Callable[[dict[str, Any]], None] | None,
-                estimate: float) -> RunResult:
     given_backbone = backbone
     if backbone is None:
         backbone = load_backbone(config.checkpoint, config.device)
+    check_backbone_fits(suite, backbone, checkpoint=config.checkpoint)  # before any env or file is made
+    _prepare_run_dir(run_dir)
+    with RunLock(run_dir):
+        return _run_locked(config, run_dir, suite, episodes, method_episodes, backbone, given_backbone,
+                           stop_after, on_record, estimate)
+
+
+def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequence[EvalEpisode],
+                method_episodes: dict[str, Sequence[EvalEpisode]] | None, backbone: torch.nn.Module,
+                given_backbone: torch.nn.Module | None, stop_after: int | None,
+                on_record: Callable[[dict[str, Any]], None] | None, estimate: float) -> RunResult:
     if any(m != "base" for m in config.methods) and hasattr(backbone, "check_group"):
         try:
             backbone.check_group(config.group)

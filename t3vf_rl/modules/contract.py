@@ -129,6 +129,15 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
         return None
 
     @property
+    def state_dim(self) -> int | None:
+        """Size of the float state at ``STATE_KEY`` the forward reads; ``None``: not declared (not checked).
+
+        The evaluator checks it, with :attr:`action_dim`, :attr:`image_size` and
+        :attr:`chunk_size`, against the suite's declared shapes before building an env.
+        """
+        return None
+
+    @property
     def action_noise_shape(self) -> tuple[int, int]:
         """Per-env shape ``(K, chunk_size * action_dim)`` of the noise read at ``ACTION_NOISE_KEY``."""
         return (int(self.num_samples), int(self.chunk_size) * int(self.action_dim))

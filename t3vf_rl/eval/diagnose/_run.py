@@ -19,6 +19,7 @@ from t3vf_rl.eval.diagnose._config import DiagnoseConfig
 from t3vf_rl.eval.diagnose._record import Trajectory, run_method
 from t3vf_rl.eval.diagnose._replay import action_shifts, heldout_gains, replay_versions
 from t3vf_rl.eval.diagnose._report import aggregate_cell, markdown_report, write_plots
+from t3vf_rl.eval.fit import check_backbone_fits
 from t3vf_rl.eval.foresight_quality import quality_table, summarize_quality, trajectory_quality
 from t3vf_rl.eval.runner import EvalEpisode, load_backbone, load_suite, method_for, select_episodes
 from t3vf_rl.ttt.recipe import GateConfig, Method
@@ -59,6 +60,7 @@ def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
         torch.set_num_threads(config.threads)
     suite = load_suite(config.suite)
     backbone = load_backbone(config.checkpoint, config.device)
+    check_backbone_fits(suite, backbone, checkpoint=config.checkpoint)  # before any env is built
     try:
         backbone.check_group(config.group)
     except ValueError as err:

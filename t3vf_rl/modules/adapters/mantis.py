@@ -136,6 +136,10 @@ class MantisAdapter(VFBackbone):
     def image_size(self) -> int | None:
         return getattr(self.model, "image_size", None)
 
+    @property
+    def state_dim(self) -> int | None:
+        return getattr(self.model, "state_dim", None)
+
     # -- contract: slots -----------------------------------------------------------------------
     @property
     def num_slots(self) -> int:

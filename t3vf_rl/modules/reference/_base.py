@@ -365,6 +365,10 @@ class ForesightVLABase(VFBackbone):
         return self.config.image_size
 
     @property
+    def state_dim(self) -> int:
+        return self.config.state_dim
+
+    @property
     def adaptable_groups(self) -> Sequence[str]:
         return ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
 
