@@ -8,20 +8,13 @@ same seed, and only the episode's own pairs ``(o_t, a_t, o_{t+n})`` reveal the
 shift once the robot moves. This is the setting where per-episode test-time
 adaptation must help (issue 17).
 
-Each shift acts on the xyz part of the commanded action (after the env's
-``[-1, 1]`` clipping, before the mocap target is computed) as an affine map
-
-    ``a' = g * R(theta) @ a + b``    (the gripper command ``a[3]`` is untouched)
-
-and three dimensions each switch on one term:
+A shift acts on the xyz part of the commanded action in ``TabletopSim.step``
+(after the env's ``[-1, 1]`` clipping, before the mocap target is computed):
+the affine map ``a' = g * R(theta) @ a + b``, then a delay line
+(:class:`DelayLine`); the gripper command ``a[3]`` is untouched. Three
+dimensions each switch on one term (``m`` ~ level):
 
 ========== ==================================================================
-gain       ``g = (1 + 0.12 m) ** s``, ``s = +-1`` drawn per episode: the arm
-           moves 1.12x / 0.89x (L1) to 1.6x / 0.63x (L5) of what it is told
-           (a mis-scaled controller or a payload). Log-symmetric, so a slow
-           arm is exactly as far off as a fast one and the expert can still
-           reach every target within the horizon (``g = 1 - 0.12 m`` would
-           leave 0.37x of the speed at L5, a shift about time, not control).
 bias       ``b = 0.05 m * (cos phi, sin phi, 0)`` action units (1.25 mm of
            drift per 10 Hz step per unit of ``m``; L5: 6 mm per step), ``phi``
            uniform per episode: a constant xy drift (an offset in the
@@ -30,39 +23,50 @@ bias       ``b = 0.05 m * (cos phi, sin phi, 0)`` action units (1.25 mm of
 rotation   ``R`` rotates xy by ``theta = +-9 deg * m`` (L5: 45 deg) about z: a
            camera-robot calibration error, the arm moves where it is told
            but in a turned frame, so straight approaches become spirals.
+latency    the motion of a command comes ``0.5 m`` control steps late (L5:
+           2.5 steps, 250 ms at 10 Hz; a fractional delay splits the motion
+           over two steps): a slow controller or a network hop, under which
+           a policy that re-plans from the current frame overshoots.
 ========== ==================================================================
 
 Why these three: each is invisible in any one frame, each is revealed by
 one or two steps of motion (the attained displacement beside the command),
-they cover the three ways a linear actuation error can go wrong (scale,
-offset, direction), and each has an exact inverse, so the shift-aware expert
-(:meth:`DynamicsShift.compensate`) keeps every task solvable. Latency and
-friction/mass were left out: latency breaks the one-step relation the
-expert's waypoints rely on, and a friction change only shows in contact, so
-most pairs of an episode would not reveal it.
+they are three different ways an actuation can go wrong (offset, direction,
+timing), and each has an exact remedy the scripted expert can apply
+(:func:`shift_aware_expert_action`: invert the affine map, plan from the
+hand's position once the commands in flight have acted), so every task stays
+solvable. Left out: a **gain** on the commanded displacement (``(1 + 0.12
+m)^{+-1}``, then ``(1 + 0.3 m)^{+-1}``, up to 2.4x / 0.42x at L5) was tried
+first and dropped, because the closed-loop policies absorb it
+(``tabletop-perturbed`` lost 6 points at L5 on ``validation``, see
+``docs/envs.md``): re-planning every step corrects a mis-scaled step within a
+step or two. :class:`DynamicsShift` keeps its ``gain`` term for custom
+shifts. Friction/mass change only contact, so most of an episode's
+pairs would not reveal them.
 
 Magnitudes follow the suite's scheme: level ``L`` draws ``m ~ U(L - 0.25,
 L + 0.25)`` in the eval pool and ``m ~ U(L - 0.75, L - 0.25)`` in the train
 pool, from a generator of its own seeded by CRC32 of ``(seed, dimension,
 "magnitude", level, pool)``; the choices (sign, direction) come from a
 generator seeded by ``(seed, dimension, pool)``, so a higher level is the same
-shift, only larger, and ``"camera+gain"`` gives each dimension the draw it
+shift, only larger, and ``"camera+bias"`` gives each dimension the draw it
 has alone. Signs and directions are drawn from the same ranges in both pools
-(a model trained on the train pool must see both a fast and a slow arm);
-train and eval differ by magnitude only.
+(a model trained on the train pool must see both turns); train and eval
+differ by magnitude only.
 
 Examples:
-    >>> shift = sample_dynamics(7, ("gain",), 3, "eval")
-    >>> round(shift.gain, 3), shift.bias, shift.rotation_deg
-    (0.742, (0.0, 0.0, 0.0), 0.0)
+    >>> shift = sample_dynamics(7, ("rotation",), 3, "eval")
+    >>> round(shift.rotation_deg, 1), shift.bias, shift.delay
+    (29.2, (0.0, 0.0, 0.0), 0.0)
     >>> import numpy as np
     >>> a = np.array([0.5, 0.0, 0.0, 1.0])
-    >>> shift.apply(shift.compensate(a)).round(6).tolist()
+    >>> (shift.apply(shift.compensate(a)).round(6) + 0.0).tolist()  # + 0.0: no -0.0
     [0.5, 0.0, 0.0, 1.0]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zlib
 from collections.abc import Sequence
@@ -74,27 +78,35 @@ __all__ = [
     "DYNAMICS_DIMENSIONS",
     "DynamicsShift",
     "sample_dynamics",
-    "GAIN_PER_LEVEL",
     "BIAS_PER_LEVEL",
     "ROTATION_DEG_PER_LEVEL",
+    "LATENCY_STEPS_PER_LEVEL",
+    "DelayLine",
+    "delay_line",
+    "shift_aware_expert_action",
 ]
 
 #: The dynamics dimensions (a second family beside the seven visual ones).
-DYNAMICS_DIMENSIONS: tuple[str, ...] = ("gain", "bias", "rotation")
-#: Per unit of magnitude ``m``: gain factor step, bias (action units), rotation (degrees).
-GAIN_PER_LEVEL: float = 0.12
+DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency")
+#: Per unit of magnitude ``m``: bias (action units), rotation (degrees), latency (control steps).
 BIAS_PER_LEVEL: float = 0.05
 ROTATION_DEG_PER_LEVEL: float = 9.0
+LATENCY_STEPS_PER_LEVEL: float = 0.5
+#: Longest accepted delay, control steps (the delay line's buffer length follows from it).
+MAX_DELAY: float = 10.0
 
 
 @dataclass(frozen=True)
 class DynamicsShift:
-    """The affine actuation map ``a'[:3] = gain * R(rotation) @ a[:3] + bias`` of one episode.
+    """One episode's actuation: the affine map ``gain * R(rotation) @ a[:3] + bias``, acting ``delay`` steps late.
 
     Attributes:
         gain: scale of the commanded displacement (1: none).
         bias: constant drift added to every command, action units (xyz).
         rotation_deg: rotation of the commanded xy displacement about z, degrees.
+        delay: control steps between a command and its motion; a fractional
+            delay splits the motion over two steps (:class:`DelayLine`). The
+            gripper command is never delayed.
 
     Examples:
         >>> import numpy as np
@@ -106,6 +118,7 @@ class DynamicsShift:
     gain: float = 1.0
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rotation_deg: float = 0.0
+    delay: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gain) and self.gain > 0):
@@ -114,6 +127,8 @@ class DynamicsShift:
             raise ValueError(f"bias must be 3 finite floats in (-1, 1), got {self.bias!r}.")
         if not math.isfinite(self.rotation_deg):
             raise ValueError(f"rotation_deg must be finite, got {self.rotation_deg!r}.")
+        if not (math.isfinite(self.delay) and 0.0 <= self.delay <= MAX_DELAY):
+            raise ValueError(f"delay must be in [0, {MAX_DELAY}] control steps, got {self.delay!r}.")
 
     @property
     def matrix(self) -> np.ndarray:
@@ -163,6 +178,83 @@ class DynamicsShift:
         return np.array([*c, a[3]], dtype=np.float32)
 
 
+class DelayLine:
+    """The motion commands wait ``delay`` control steps: ``k = floor(delay)`` whole steps, then a split.
+
+    With ``delay = k + f`` the displacement executed at step ``t`` is
+    ``(1 - f) c_{t-k} + f c_{t-k-1}`` (commands before the episode are 0), so
+    the whole of every command is executed, ``delay`` steps late on average.
+
+    Examples:
+        >>> import numpy as np
+        >>> line = DelayLine(1.5)
+        >>> [float(line.push(np.array([1.0, 0, 0]))[0]) for _ in range(4)]
+        [0.0, 0.5, 1.0, 1.0]
+        >>> float(line.pending()[0])  # the last command and half of the one before are on the way
+        1.5
+    """
+
+    def __init__(self, delay: float) -> None:
+        if not (math.isfinite(delay) and 0.0 <= delay <= MAX_DELAY):
+            raise ValueError(f"delay must be in [0, {MAX_DELAY}] control steps, got {delay!r}.")
+        self.k = int(math.floor(delay))
+        self.f = float(delay) - self.k
+        self._buf = [np.zeros(3) for _ in range(self.k + 2)]  # oldest first; the last is the newest command
+
+    def push(self, command: np.ndarray) -> np.ndarray:
+        """Queue this step's (mapped) xyz command; returns the displacement executed this step."""
+        self._buf = [*self._buf[1:], np.asarray(command, dtype=np.float64).copy()]
+        k, f = self.k, self.f
+        return (1.0 - f) * self._buf[-1 - k] + f * self._buf[-2 - k]
+
+    def pending(self) -> np.ndarray:
+        """The displacement already commanded but not executed yet (what the shift-aware expert looks ahead by)."""
+        out = sum((self._buf[-1 - j] for j in range(self.k)), np.zeros(3))
+        return out + self.f * self._buf[-1 - self.k]
+
+
+def delay_line(shift: DynamicsShift | None) -> DelayLine | None:
+    """A fresh :class:`DelayLine` for an episode with a delay, else ``None`` (the env's reset calls it)."""
+    return DelayLine(shift.delay) if shift is not None and shift.delay > 0 else None
+
+
+def shift_aware_expert_action(task, state, shift: DynamicsShift, line: DelayLine | None) -> np.ndarray:
+    """The scripted expert's command under ``shift``: what to send so the arm moves as the expert intends.
+
+    The motion part is planned from where the hand *will* be once the
+    commands still in ``line`` have acted (a Smith predictor: the stateless
+    waypoint expert on the looked-ahead state), then inverted through the
+    affine map (:meth:`DynamicsShift.compensate`); the gripper part is the
+    expert's on the true state (the gripper is never delayed).
+
+    Args:
+        task: the :class:`~t3vf_rl.envs.tasks.TaskDef`.
+        state: the true :class:`~t3vf_rl.envs.tasks.SceneState`.
+        shift: the episode's shift.
+        line: the env's delay line (``None`` without latency).
+    """
+    # experts import torch: not at module level
+    from t3vf_rl.envs.experts import MAX_DELTA, expert_action
+
+    a = expert_action(task, state)
+    if line is not None:
+        a[:3] = expert_action(task, _looked_ahead(task, state, line.pending() * MAX_DELTA))[:3]
+    return shift.compensate(a)
+
+
+def _looked_ahead(task, state, offset: np.ndarray):
+    """``state`` once the hand has moved by ``offset``, carrying the block it holds or pushes."""
+    from t3vf_rl.envs.experts import _held, _in_push_contact
+
+    blocks = dict(state.blocks)
+    obj = task.obj
+    if _held(state, obj):
+        blocks[obj] = blocks[obj] + offset
+    elif task.kind == "push" and _in_push_contact(state, obj, state.zone):
+        blocks[obj] = blocks[obj] + np.array([offset[0], offset[1], 0.0])
+    return dataclasses.replace(state, grip=state.grip + offset, blocks=blocks)
+
+
 # ----------------------------------------------------------------------------- sampling
 def _crc(s: str) -> int:
     return zlib.crc32(s.encode())
@@ -199,16 +291,16 @@ def sample_dynamics(
     dyn = [d for d in dimensions if d in DYNAMICS_DIMENSIONS]
     if not dyn:
         return None
-    gain, bias, rot = 1.0, (0.0, 0.0, 0.0), 0.0
+    bias, rot, delay = (0.0, 0.0, 0.0), 0.0, 0.0
     for dim in dyn:
         choice = _rng(seed, dim, pool)
         m = _magnitude(level, pool, _rng(seed, dim, "magnitude", level, pool))
-        if dim == "gain":
-            gain = (1.0 + GAIN_PER_LEVEL * m) ** (1.0 if choice.random() < 0.5 else -1.0)
-        elif dim == "bias":
+        if dim == "bias":
             phi = choice.uniform(0.0, 2 * math.pi)
             r = BIAS_PER_LEVEL * m
             bias = (r * math.cos(phi), r * math.sin(phi), 0.0)
         elif dim == "rotation":
             rot = (1.0 if choice.random() < 0.5 else -1.0) * ROTATION_DEG_PER_LEVEL * m
-    return DynamicsShift(gain=gain, bias=bias, rotation_deg=rot)
+        elif dim == "latency":
+            delay = LATENCY_STEPS_PER_LEVEL * m  # nothing to choose: only the magnitude
+    return DynamicsShift(bias=bias, rotation_deg=rot, delay=delay)

@@ -26,7 +26,7 @@ per-dimension paired comparison on it (160 episodes) can reach p < 0.05.
 
 Examples:
     >>> from t3vf_rl.envs import get_episode_set
-    >>> len(get_episode_set("eval-dynamics")), len(get_episode_set("validation-gain"))
+    >>> len(get_episode_set("eval-dynamics")), len(get_episode_set("validation-latency"))
     (480, 160)
 """
 
@@ -94,8 +94,8 @@ def dynamics_set_builders() -> dict[str, Callable[[], list[EpisodeSpec]]]:
 def dynamics_split_for(split: str, dimensions: Sequence[str]) -> str:
     """The set to run for ``dimensions``: ``split``, or its dynamics counterpart when only dynamics dims are asked.
 
-    So ``t3vf-rl eval --dimensions gain`` (split ``eval``) runs ``eval-dynamics``'s
-    gain episodes, and ``diagnose --dimensions bias`` (split
+    So ``t3vf-rl eval --dimensions latency`` (split ``eval``) runs ``eval-dynamics``'s
+    latency episodes, and ``diagnose --dimensions bias`` (split
     ``validation-perturbed``) runs ``validation-dynamics``'s.
 
     Raises:
@@ -103,7 +103,7 @@ def dynamics_split_for(split: str, dimensions: Sequence[str]) -> str:
             has a counterpart (they live in different sets: run them separately).
 
     Examples:
-        >>> dynamics_split_for("eval", ["gain", "rotation"]), dynamics_split_for("eval", ["camera"])
+        >>> dynamics_split_for("eval", ["latency", "rotation"]), dynamics_split_for("eval", ["camera"])
         ('eval-dynamics', 'eval')
     """
     dyn = [d for d in dimensions if d in DYNAMICS_DIMENSIONS]

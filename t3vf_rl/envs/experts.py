@@ -82,16 +82,29 @@ def _pick_place(s: SceneState, obj: str, goal_xy: np.ndarray | None, goal_z: flo
     return _move(p, np.array([o[0], o[1], grasp_z]), _CLOSE)
 
 
-def _push(s: SceneState, obj: str, goal_xy: np.ndarray) -> np.ndarray:
-    p, o = s.grip, s.blocks[obj]
+def _push_frame(s: SceneState, obj: str, goal_xy: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """The push direction ``u`` (block to goal), the hand's offset along it and across it."""
+    o = s.blocks[obj]
     d = goal_xy - o[:2]
     u = d / max(float(np.linalg.norm(d)), 1e-6)
+    rel = s.grip[:2] - o[:2]
+    along = float(rel @ u)
+    return u, along, rel - along * u
+
+
+def _in_push_contact(s: SceneState, obj: str, goal_xy: np.ndarray) -> bool:
+    """Whether the hand is behind the block, on the line to the goal and low: pushing it."""
+    _, along, lateral = _push_frame(s, obj, goal_xy)
+    return bool(along < -(BLOCK_HALF + 0.008) and np.linalg.norm(lateral) < 0.012 and s.grip[2] < PUSH_Z + 0.02)
+
+
+def _push(s: SceneState, obj: str, goal_xy: np.ndarray) -> np.ndarray:
+    p, o = s.grip, s.blocks[obj]
+    u, along, lateral = _push_frame(s, obj, goal_xy)
     standoff = BLOCK_HALF + 0.024
     behind = o[:2] - u * standoff
     rel = p[:2] - o[:2]
-    along = float(rel @ u)
-    lateral = rel - along * u
-    if along < -(BLOCK_HALF + 0.008) and np.linalg.norm(lateral) < 0.012 and p[2] < PUSH_Z + 0.02:
+    if _in_push_contact(s, obj, goal_xy):
         # in contact position: push along u, steering back onto the line through the block
         xy = p[:2] + u * MAX_DELTA - lateral
         return _move(p, np.array([xy[0], xy[1], PUSH_Z]), _CLOSE)

@@ -17,7 +17,7 @@ Action (float32, 4) in ``[-1, 1]``: ``a[:3] * 0.025`` m displacement of the
 mocap target (clipped to the workspace box), ``a[3]`` the absolute gripper
 command (-1 fully open, +1 fully closed). Out-of-range actions are clipped to
 ``[-1, 1]``; NaN/inf raise ``ValueError``. An episode with a dynamics dimension
-(``gain``, ``bias``, ``rotation``; :mod:`~t3vf_rl.envs.dynamics`) maps the clipped
+(``bias``, ``rotation``, ``latency``; :mod:`~t3vf_rl.envs.dynamics`) maps the clipped
 xyz command through its :class:`~t3vf_rl.envs.dynamics.DynamicsShift` first.
 """
 
@@ -33,6 +33,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from t3vf_rl.envs.dynamics import DelayLine, delay_line, shift_aware_expert_action  # noqa: E402
 from t3vf_rl.envs.experts import MAX_DELTA, expert_action  # noqa: E402
 from t3vf_rl.envs.perturbations import (  # noqa: E402
     DISTRACTOR_SHAPES,
@@ -138,6 +139,7 @@ class TabletopSim:
         self.task: TaskDef | None = None
         self.steps = 0
         self._noise_rng = np.random.default_rng(0)
+        self._delay: DelayLine | None = None
         self._mocap = np.zeros(3)
         self._success = False
         self._image: np.ndarray | None = None
@@ -238,6 +240,7 @@ class TabletopSim:
         mujoco.mj_forward(m, d)
         self.steps = 0
         self._noise_rng = np.random.default_rng(cfg.noise_seed)
+        self._delay = delay_line(cfg.dynamics)
         self._success = self.task.success(self.scene_state())
         return self._observe()
 
@@ -260,6 +263,8 @@ class TabletopSim:
         a = np.clip(a, -1.0, 1.0)  # documented clipping of out-of-bounds actions
         if self.config.dynamics is not None:  # the episode's actuation shift (envs.dynamics)
             a = self.config.dynamics.apply(a)
+            if self._delay is not None:
+                a[:3] = self._delay.push(a[:3])
         m, d, h = self.model, self.data, self._s.h
         hand = d.xpos[h.hand_body]
         start = self._mocap
@@ -317,10 +322,9 @@ class TabletopSim:
         must send so that, after the shift, it moves as the expert intends):
         demonstrations record it and the oracle labels of ``diagnose`` use it.
         """
-        a = expert_action(self.task, self.scene_state())
-        if self.config is not None and self.config.dynamics is not None:
-            a = self.config.dynamics.compensate(a)
-        return a
+        if self.config is None or self.config.dynamics is None:
+            return expert_action(self.task, self.scene_state())
+        return shift_aware_expert_action(self.task, self.scene_state(), self.config.dynamics, self._delay)
 
     def render_clean(self) -> np.ndarray:
         """The ``[H, W, 3]`` uint8 frame of the main camera, before sensor noise."""

@@ -7,8 +7,8 @@ command as a displacement (blue: ``a_{t-1}[:2] * action_scale`` metres) and
 the displacement the hand attained over that step (red: ``s_t - s_{t-1}``),
 both from the hand's position at ``t - 1`` and magnified alike. In a clean
 episode the arrows nearly coincide (the hand lags its target a little); a
-gain lengthens or shortens the red arrow, a rotation turns it, a bias adds a
-constant offset that remains when the command is zero. The text below gives
+rotation turns the red arrow, a bias adds a constant offset that remains
+when the command is zero, a latency makes it follow the blue one steps late. The text below gives
 the running ratio |motion| / |command| and the mean angle between them over
 the last steps with a clear command (|a_xy| >= 0.3).
 

@@ -176,7 +176,7 @@ class TabletopSuite:
         Optional part of a :class:`Suite` (see :func:`resolve_split`).
 
         Examples:
-            >>> TabletopSuite().split_for("eval", ["gain"])
+            >>> TabletopSuite().split_for("eval", ["latency"])
             'eval-dynamics'
         """
         from t3vf_rl.envs.dynamics_sets import dynamics_split_for
@@ -213,7 +213,7 @@ def resolve_split(config: Any, suite: Any) -> Any:
     """``config`` with ``split`` replaced by the suite's set holding ``config.dimensions`` (if it has one).
 
     A suite may offer ``split_for(split, dimensions)`` (the tabletop suite maps
-    ``eval`` to ``eval-dynamics`` for ``--dimensions gain``); the run's config
+    ``eval`` to ``eval-dynamics`` for ``--dimensions latency``); the run's config
     then records the split that actually ran.
 
     Examples:

@@ -80,7 +80,7 @@ class RunResult:
     table: str
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
-    split: str = ""  # the set that ran (``--dimensions gain`` runs the dynamics counterpart of --split)
+    split: str = ""  # the set that ran (``--dimensions bias`` runs the dynamics counterpart of --split)
 
 
 def default_output_dir(config: EvalConfig) -> Path:
@@ -336,7 +336,7 @@ def run_evaluation(
     check_device_available("--device", config.device)
     suite = load_suite(config.suite)
     if episodes is None:
-        config = resolve_split(config, suite)  # --dimensions gain: the dynamics counterpart of --split
+        config = resolve_split(config, suite)  # --dimensions bias: the dynamics counterpart of --split
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:

@@ -19,8 +19,9 @@ from t3vf_rl.envs import (
 )
 from t3vf_rl.envs.dynamics import (
     BIAS_PER_LEVEL,
-    GAIN_PER_LEVEL,
+    LATENCY_STEPS_PER_LEVEL,
     ROTATION_DEG_PER_LEVEL,
+    DelayLine,
     sample_dynamics,
 )
 from t3vf_rl.envs.evaluate_experts import run_expert
@@ -31,17 +32,17 @@ TASK = "put_red_on_plate"
 
 def _magnitude(dim: str, s: DynamicsShift) -> float:
     """The magnitude m a shift was drawn with (inverts the formulas of envs.dynamics)."""
-    if dim == "gain":
-        return (max(s.gain, 1 / s.gain) - 1) / GAIN_PER_LEVEL
+    if dim == "latency":
+        return s.delay / LATENCY_STEPS_PER_LEVEL
     if dim == "bias":
         return math.hypot(*s.bias) / BIAS_PER_LEVEL
     return abs(s.rotation_deg) / ROTATION_DEG_PER_LEVEL
 
 
 def _direction(dim: str, s: DynamicsShift) -> float:
-    """The level-independent choice of a shift: sign of log-gain / rotation, angle of the bias."""
-    if dim == "gain":
-        return math.copysign(1.0, math.log(s.gain))
+    """The level-independent choice of a shift: sign of the rotation, angle of the bias (latency: none)."""
+    if dim == "latency":
+        return 0.0
     if dim == "bias":
         return math.atan2(s.bias[1], s.bias[0])
     return math.copysign(1.0, s.rotation_deg)
@@ -52,8 +53,8 @@ def test_dimension_names():
     assert len(DYNAMICS_DIMENSIONS) >= 3 and not set(DIMENSIONS) & set(DYNAMICS_DIMENSIONS)
     for d in DYNAMICS_DIMENSIONS:
         EpisodeSpec(TASK, d, 3, 0)
-    with pytest.raises(ValueError, match="'gain'"):  # the hint names the dynamics dims
-        EpisodeSpec(TASK, "gian", 3, 0)
+    with pytest.raises(ValueError, match="'latency'"):  # the hint names the dynamics dims
+        EpisodeSpec(TASK, "latnecy", 3, 0)
 
 
 def test_sampling_is_deterministic_and_only_dynamics_dims_get_a_shift():
@@ -80,18 +81,18 @@ def test_levels_monotone_same_direction_and_pools_disjoint(dim):
         dirs = [_direction(dim, s) for s in ev]  # atan2 of r*(cos, sin) rounds: 1e-12
         assert max(dirs) - min(dirs) < 1e-12
     signs = {_direction(dim, sample_dynamics(s, (dim,), 3, "eval")) for s in range(40)}
-    assert len(signs) > 1  # both signs / many directions are drawn
+    assert len(signs) > 1 or dim == "latency"  # both signs / many directions are drawn
 
 
 def test_composition_keeps_each_dimensions_draw():
-    both = sample_episode(EpisodeSpec(TASK, "camera+gain", 3, 5))
+    both = sample_episode(EpisodeSpec(TASK, "camera+bias", 3, 5))
     cam = sample_episode(EpisodeSpec(TASK, "camera", 3, 5))
-    gain = sample_episode(EpisodeSpec(TASK, "gain", 3, 5))
+    bias = sample_episode(EpisodeSpec(TASK, "bias", 3, 5))
     np.testing.assert_array_equal(both.camera.pos, cam.camera.pos)
-    assert both.dynamics == gain.dynamics
-    three = sample_episode(EpisodeSpec(TASK, "gain+bias+rotation", 3, 5)).dynamics
-    assert three.gain == gain.dynamics.gain
-    assert three.bias == sample_episode(EpisodeSpec(TASK, "bias", 3, 5)).dynamics.bias
+    assert both.dynamics == bias.dynamics
+    three = sample_episode(EpisodeSpec(TASK, "latency+bias+rotation", 3, 5)).dynamics
+    assert three.bias == bias.dynamics.bias
+    assert three.delay == sample_episode(EpisodeSpec(TASK, "latency", 3, 5)).dynamics.delay
     assert three.rotation_deg == sample_episode(EpisodeSpec(TASK, "rotation", 3, 5)).dynamics.rotation_deg
 
 
@@ -119,10 +120,27 @@ def test_compensate_inverts_apply_inside_the_box():
     assert exact > 50
 
 
+def test_delay_line_executes_every_command_late():
+    rng = np.random.default_rng(1)
+    for delay in (0.0, 0.5, 1.0, 2.3):
+        line = DelayLine(delay)
+        cmds = rng.uniform(-1, 1, (12, 3))
+        done = np.stack([line.push(c) for c in cmds] + [line.push(np.zeros(3)) for _ in range(4)])
+        # nothing is lost: all that was commanded is executed once the line drains (float64 sums)
+        np.testing.assert_allclose(done.sum(0), cmds.sum(0), atol=1e-12)
+        k, f = int(delay), delay - int(delay)
+        np.testing.assert_allclose(done[k + 1], (1 - f) * cmds[1] + f * cmds[0], atol=1e-12)
+    line = DelayLine(1.5)
+    line.push(np.ones(3))
+    np.testing.assert_allclose(line.pending(), np.ones(3))  # nothing of it has acted yet
+    with pytest.raises(ValueError, match="delay must be"):
+        DelayLine(-1.0)
+
+
 def test_env_applies_the_shift_and_clean_env_is_untouched(sim):
     a = np.array([0.4, -0.3, 0.2, -1.0])
     moves = {}
-    for dim in ("clean", "camera", "gain", "bias", "rotation"):
+    for dim in ("clean", "camera", "bias", "rotation"):
         spec = EpisodeSpec(TASK, dim, 0 if dim == "clean" else 4, 3)
         sim.reset(spec)
         h = sim.handles
@@ -133,8 +151,19 @@ def test_env_applies_the_shift_and_clean_env_is_untouched(sim):
         want = a[:3] if shift is None else shift.apply(a)[:3]
         np.testing.assert_allclose(moves[dim], want, atol=1e-9)  # float64 arithmetic
     np.testing.assert_allclose(moves["clean"], a[:3], atol=1e-9)
-    for d in DYNAMICS_DIMENSIONS:
+    for d in ("bias", "rotation"):
         assert np.abs(moves[d] - a[:3]).max() > 0.02, d
+    # latency: the first command moves nothing for floor(delay) steps, then all of it arrives
+    spec = EpisodeSpec(TASK, "latency", 4, 3)
+    sim.reset(spec)
+    delay = sim.config.dynamics.delay
+    assert delay > 1.0
+    start = sim.data.mocap_pos[sim.handles.mocap_id].copy()
+    sim.step(a)
+    np.testing.assert_allclose(sim.data.mocap_pos[sim.handles.mocap_id], start, atol=1e-12)
+    for _ in range(int(delay) + 1):
+        sim.step(np.array([0.0, 0.0, 0.0, -1.0]))
+    np.testing.assert_allclose((sim.data.mocap_pos[sim.handles.mocap_id] - start) / MAX_DELTA, a[:3], atol=1e-9)
 
 
 def test_shift_is_invisible_in_the_first_frame(sim):
@@ -146,7 +175,7 @@ def test_shift_is_invisible_in_the_first_frame(sim):
 
 
 def test_expert_compensates(sim):
-    for d in DYNAMICS_DIMENSIONS:
+    for d in ("bias", "rotation"):
         sim.reset(EpisodeSpec(TASK, d, 5, 2))
         intended = expert_action(sim.task, sim.scene_state())
         sent = sim.expert_action()
@@ -163,6 +192,18 @@ def test_expert_succeeds_under_every_shift_at_level5(sim, task):
     for d in DYNAMICS_DIMENSIONS:
         ok, n = run_expert(sim, EpisodeSpec(task, d, 5, 20016))
         assert ok and n <= TASKS[task].horizon, (d, n)
+
+
+def test_expert_looks_ahead_under_latency(sim):
+    # the expert's command plans from where the hand will be once the commands in flight acted
+    sim.reset(EpisodeSpec(TASK, "latency", 5, 2))
+    for _ in range(3):
+        sim.step(sim.expert_action())
+    naive = expert_action(sim.task, sim.scene_state())
+    assert np.abs(sim._delay.pending()).max() > 0.1
+    assert np.abs(sim.expert_action()[:3] - naive[:3]).max() > 0.1
+    ok = [run_expert(sim, EpisodeSpec(t, "latency", 5, 20017))[0] for t in TASKS]
+    assert all(ok), ok
 
 
 def test_sets_sizes_pools_pairing_and_disjoint_seeds():

@@ -1,4 +1,4 @@
-"""``--dimensions gain`` etc.: eval and diagnose run the dynamics sets (issue 17)."""
+"""``--dimensions latency`` etc.: eval and diagnose run the dynamics sets (issue 17)."""
 
 import json
 
@@ -19,10 +19,10 @@ def tiny_tabletop_backbone():
 
 def test_dynamics_dimensions_pick_the_dynamics_counterpart_of_the_split():
     suite = TabletopSuite()
-    for argv, split in ((["--dimensions", "gain"], "eval-dynamics"),
+    for argv, split in ((["--dimensions", "latency"], "eval-dynamics"),
                         (["--dimensions", "bias,rotation", "--split", "validation-perturbed"],
                          "validation-dynamics"),
-                        (["--dimensions", "gain", "--split", "validation-gain"], "validation-gain"),
+                        (["--dimensions", "bias", "--split", "validation-bias"], "validation-bias"),
                         (["--dimensions", "camera"], "eval"), ([], "eval")):
         config = resolve_split(config_from_args(argv), suite)
         assert config.split == split, argv
@@ -38,24 +38,24 @@ def test_eval_runs_a_dynamics_dimension(tmp_path, capsys, monkeypatch):
     written = []
     monkeypatch.setattr(video, "write_video", lambda path, frames, **kw: written.append((frames, kw)))
     out = tmp_path / "run"
-    rc = cli_eval.main([*TINY, "--dimensions", "gain", "--episodes", "1", "--num-envs", "1",
+    rc = cli_eval.main([*TINY, "--dimensions", "latency", "--episodes", "1", "--num-envs", "1",
                         "--methods", "base", "--videos", "1", "--no-plots", "--output-dir", str(out)])
     printed = capsys.readouterr()
     assert rc == 0, printed.err
-    assert "split 'eval-dynamics'" in printed.out and "| Gain |" in printed.out
+    assert "split 'eval-dynamics'" in printed.out and "| Latency |" in printed.out
     assert json.loads((out / "config.json").read_text())["config"]["split"] == "eval-dynamics"
     (record,) = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
-    assert record["dimension"] == "gain"
+    assert record["dimension"] == "latency"
     # the video gets what its command-vs-motion panel needs: states, actions, the tabletop's scale
     ((frames, kw),) = written
     assert kw["motion_scale"] == 0.025 and frames["state"].shape[0] == frames["action"].shape[0] > 1
 
 
 def test_visual_and_dynamics_dimensions_together_are_refused(tmp_path, capsys):
-    rc = cli_eval.main([*TINY, "--dimensions", "camera", "gain", "--output-dir", str(tmp_path / "r")])
+    rc = cli_eval.main([*TINY, "--dimensions", "camera", "bias", "--output-dir", str(tmp_path / "r")])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "--dimensions: visual dimensions ['camera'] and dynamics dimensions ['gain']" in err
+    assert "--dimensions: visual dimensions ['camera'] and dynamics dimensions ['bias']" in err
 
 
 def test_tabletop_action_scale_is_the_envs():

@@ -262,7 +262,7 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     """
     config.validate()
     start = time.perf_counter()
-    config = resolve_split(config, load_suite(config.suite))  # --dimensions gain: the dynamics sets
+    config = resolve_split(config, load_suite(config.suite))  # --dimensions bias: the dynamics sets
     suite, backbone, episodes = _setup(config)
     out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
     out_dir.mkdir(parents=True, exist_ok=True)
