@@ -83,7 +83,7 @@ class RunResult:
     table: str
     seconds: dict[str, float] = field(default_factory=dict)
     new_records: int = 0
-    split: str = ""  # the set that ran (``--dimensions gain`` runs the dynamics counterpart of --split)
+    split: str = ""  # the set that ran (``--dimensions bias`` runs the dynamics counterpart of --split)
     ttt_settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     """The test-time settings used, each with its source (:func:`~t3vf_rl.eval.ttt_settings.resolve_ttt_settings`)."""
 
@@ -343,7 +343,7 @@ def run_evaluation(
     check_output_dir("--output-dir", run_dir)  # the default one too, before anything is loaded or written
     suite = load_suite(config.suite)
     if episodes is None:
-        config = resolve_split(config, suite)  # --dimensions gain: the dynamics counterpart of --split
+        config = resolve_split(config, suite)  # --dimensions bias: the dynamics counterpart of --split
         episodes = select_episodes(suite.episodes(config.split), dimensions=config.dimensions,
                                    levels=config.levels, tasks=config.tasks, per_dimension=config.episodes)
     if not episodes:

@@ -268,7 +268,7 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     """
     config.validate()
     start = time.perf_counter()
-    config = resolve_split(config, load_suite(config.suite))  # --dimensions gain: the dynamics sets
+    config = resolve_split(config, load_suite(config.suite))  # --dimensions bias: the dynamics sets
     out_dir = Path(config.output_dir) if config.output_dir else default_output_dir(config)
     check_output_dir("--output-dir", out_dir)  # the default one too, before the suite and checkpoint load
     suite, backbone, episodes = _setup(config)
