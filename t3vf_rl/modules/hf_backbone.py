@@ -25,7 +25,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from t3vf_rl.modules.reference._base import TINY_SHARED, ForesightVLABase, ForesightVLAConfig
+from t3vf_rl.modules.reference._base import ForesightVLABase
+from t3vf_rl.modules.reference._config import TINY_SHARED, ForesightVLAConfig
 from t3vf_rl.tokenizer import ByteTokenizer
 
 __all__ = ["HFVFConfig", "HFVFBackbone"]

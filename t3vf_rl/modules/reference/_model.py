@@ -10,12 +10,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from t3vf_rl.modules.heads import fast_linear, low_res_context
-from t3vf_rl.modules.reference._base import (
-    TINY_SHARED,
-    ForesightVLABase,
-    ForesightVLAConfig,
-    Prefix,
-)
+from t3vf_rl.modules.reference._base import ForesightVLABase
+from t3vf_rl.modules.reference._cache import Prefix
+from t3vf_rl.modules.reference._config import TINY_SHARED, ForesightVLAConfig
 from t3vf_rl.modules.reference._layers import InstructionPooler, SlotLoRA
 from t3vf_rl.modules.tokenizer import ByteTokenizer
 
@@ -174,7 +171,7 @@ class ReferenceVF(ForesightVLABase):
     actions from the action-query states in one batched call (5 Euler steps).
     With the foresight bottleneck (default) the action queries read the image
     queries, the instruction, state and gap tokens, never the image tokens.
-    See :mod:`t3vf_rl.modules.reference._base` for the masks and the prefix cache.
+    See :mod:`t3vf_rl.modules.reference._masks` for the masks and :mod:`~t3vf_rl.modules.reference._cache` for the prefix cache.
 
     Args:
         config: the configuration (default :class:`ReferenceVFConfig`).
