@@ -21,7 +21,7 @@ import torch
 
 
 def _make(size: int):
-    from t3vf_rl.envs.libero import LiberoEnv
+    from t3vf_rl.eval.suites.libero import LiberoEnv
 
     return LiberoEnv("libero_spatial", task_id=0, image_size=size, seed=0)
 

@@ -53,7 +53,8 @@ from typing import Any
 from torch import nn
 
 from t3vf_rl.eval.config import EvalConfig
-from t3vf_rl.eval.runner import EvalEpisode, MethodRun, Suite
+from t3vf_rl.eval.method_run import MethodRun
+from t3vf_rl.eval.suites import EvalEpisode, Suite
 
 __all__ = ["OverlappedRun", "split_groups"]
 

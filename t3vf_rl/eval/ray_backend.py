@@ -31,8 +31,10 @@ the gate's window are reset at every episode start. ``--reset-policy never``
 (q carried from episode to episode) would make results depend on which worker
 ran what before, so it is refused (:meth:`EvalConfig.validate`).
 
-``t3vf-rl diagnose --backend ray`` (:func:`diagnose_ray`) uses the same
-workers: worker ``j % W`` runs the whole diagnosis
+``t3vf-rl diagnose --backend ray``
+(:func:`~t3vf_rl.eval.diagnose.diagnose_ray`) uses the same workers through
+the generic :meth:`RayEvaluator.run_shards` (the diagnosis plugs in its worker
+function; this module knows no diagnosis): worker ``j % W`` runs the whole diagnosis
 (:func:`~t3vf_rl.eval.diagnose.diagnose_episodes`: base, method, oracle,
 replays) on its shard and returns the shard's per-episode rows and
 foresight-quality sums at the end (stage messages stream meanwhile); the
@@ -58,7 +60,7 @@ from typing import Any
 from t3vf_rl.eval.config import ConfigError, EvalConfig
 from t3vf_rl.validation import is_user_error
 
-__all__ = ["RayEvaluator", "evaluate_ray", "diagnose_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS",
+__all__ = ["RayEvaluator", "evaluate_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS",
            "portable_user_error", "user_error_of"]
 
 logger = logging.getLogger(__name__)
@@ -120,7 +122,7 @@ class EvalWorker:
 
     Wrapped by ``ray.remote`` in :class:`RayEvaluator` (plain here, so importing this module needs no Ray).
     A user error while loading (a suite or checkpoint only the worker fails to load) is kept and raised
-    by the first :meth:`run` / :meth:`diagnose`, so it reaches the driver as that task's error: an actor
+    by the first :meth:`run` / :meth:`stream`, so it reaches the driver as that task's error: an actor
     whose constructor raised would die and be restarted in vain.
     """
 
@@ -162,12 +164,16 @@ class EvalWorker:
                 yield "record", record, frames
         yield "seconds", seconds, None
 
-    def diagnose(self, episodes: Sequence[Any]):
-        """Yield ``("stage", message)`` per stage of the diagnosis of ``episodes``, then ``("result", (rows, sums))``."""
-        from t3vf_rl.eval.diagnose._run import iter_diagnose
+    def stream(self, fn: Callable[[Any, Any, Any, Sequence[Any]], Iterator[Any]], episodes: Sequence[Any]):
+        """Yield what the worker function ``fn(config, suite, backbone, episodes)`` yields.
 
+        The plug-in point of :meth:`RayEvaluator.run_shards`: e.g. the diagnosis
+        (:func:`~t3vf_rl.eval.diagnose.iter_diagnose`) yields ``("stage", message)``
+        per stage, then ``("result", payload)``. ``fn`` must be importable by the
+        workers (a module-level function; Ray pickles it by reference).
+        """
         with self._user_errors():
-            yield from iter_diagnose(self.config, self.suite, self.backbone, episodes)
+            yield from fn(self.config, self.suite, self.backbone, episodes)
 
     @contextlib.contextmanager
     def _user_errors(self) -> Iterator[None]:
@@ -357,13 +363,14 @@ class RayEvaluator:
             return self.actors[w].run.options(num_returns="streaming").remote(
                 base_shards[w], own, done, fixed_threshold, video_keys)
 
+        from t3vf_rl.eval.records import append_records
+
         seconds: dict[str, float] = {}
-        new = 0
 
         def died() -> str:
             return f"the {len(store)} records so far are stored: rerun the command to resume"
 
-        with contextlib.closing(self._stream(submit, workers, died)) as stream:
+        def records(stream: Iterator[tuple[int, Any]]) -> Iterator[tuple[dict[str, Any], Any]]:
             for _, item in stream:
                 if item is None:  # a worker's shard is done
                     continue
@@ -372,47 +379,41 @@ class RayEvaluator:
                     for m, s in payload.items():
                         seconds[m] = seconds.get(m, 0.0) + s
                     continue
-                if (payload["method"], payload["key"]) in store.done():
-                    continue  # re-sent after a restart: already stored, never counted twice
-                store.append(payload)
-                new += 1
-                if on_record is not None:
-                    on_record(payload)
-                if frames is not None and on_video is not None:
-                    on_video(payload, frames)
-                if stop_after is not None and new >= stop_after:
-                    return seconds
+                yield payload, frames  # one re-sent after a restart is skipped: never counted twice
+
+        with contextlib.closing(self._stream(submit, workers, died)) as stream:
+            append_records(store, records(stream), on_record=on_record, on_video=on_video, stop_after=stop_after)
         return seconds
 
-    def diagnose(self, episodes: Sequence[Any], *, on_stage: Callable[[str], None] | None = None,
-                 on_submit: Callable[[int], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-        """:func:`~t3vf_rl.eval.diagnose.diagnose_episodes` over the workers (``config`` a ``DiagnoseConfig``).
+    def run_shards(self, fn: Callable[[Any, Any, Any, Sequence[Any]], Iterator[Any]], episodes: Sequence[Any], *,
+                   on_stage: Callable[[str], None] | None = None, on_submit: Callable[[int], None] | None = None,
+                   died: str = "the run has no resume: rerun the command") -> list[Any]:
+        """The worker function ``fn`` over the workers, episode ``j`` on worker ``j % W``: each shard's result.
 
-        Episode ``j`` goes to worker ``j % W``; each worker returns its shard's rows
-        and quality sums whole. Returns the rows in the order of ``episodes`` and the
-        merged sums. ``on_stage`` gets ``"worker w: <stage>"`` as the workers report
-        them; ``on_submit(w)`` is called each time worker ``w``'s shard is (re)submitted.
+        ``fn(config, suite, backbone, shard)`` yields ``("stage", message)`` items
+        (``on_stage`` gets ``"worker w: <message>"``) and one ``("result", payload)``;
+        returns the payloads in worker order (``[]`` for no episodes). A shard is
+        returned whole or not at all: a worker that dies is restarted and its whole
+        shard rerun (``on_submit(w)`` is called each time worker ``w``'s shard is
+        (re)submitted); ``died`` is what the error says once restarts are spent.
         """
-        from t3vf_rl.eval.diagnose._run import merge_quality_sums
-
         stage = on_stage or (lambda msg: logger.info("%s", msg))
         episodes = list(episodes)
         workers = min(self.workers, len(episodes))
         if workers == 0:
-            return [], merge_quality_sums([])
+            return []
         shards = shard_episodes(episodes, workers)
         self.start(workers)
-        results: dict[int, tuple[list[dict[str, Any]], dict[str, Any]]] = {}
+        results: dict[int, Any] = {}
 
         def submit(w: int):
             results.pop(w, None)  # a restarted shard is rerun whole
-            gen = self.actors[w].diagnose.options(num_returns="streaming").remote(shards[w])
+            gen = self.actors[w].stream.options(num_returns="streaming").remote(fn, shards[w])
             if on_submit is not None:
                 on_submit(w)
             return gen
 
-        with contextlib.closing(self._stream(submit, workers, lambda: "the diagnosis has no resume: rerun the "
-                                             "command")) as stream:
+        with contextlib.closing(self._stream(submit, workers, lambda: died)) as stream:
             for w, item in stream:
                 if item is None:
                     if w not in results:
@@ -423,11 +424,7 @@ class RayEvaluator:
                     stage(f"worker {w}: {payload}")
                 else:
                     results[w] = payload
-        order = {e.key: i for i, e in enumerate(episodes)}
-        rows = sorted((r for w in range(workers) for r in results[w][0]), key=lambda r: order[r["key"]])
-        if [r["key"] for r in rows] != [e.key for e in episodes]:  # each episode exactly once
-            raise RuntimeError("Ray diagnosis: the workers' rows do not match the episodes (one missing or doubled)")
-        return rows, merge_quality_sums([results[w][1] for w in range(workers)])
+        return [results[w] for w in range(workers)]
 
     def shutdown(self) -> None:
         """Kill the workers, and the local Ray instance if this evaluator started it."""
@@ -450,10 +447,3 @@ def evaluate_ray(config: EvalConfig, episodes: Sequence[Any], *, store: Any, bac
     """Run :class:`RayEvaluator` once (start, evaluate, shut down); ``kwargs`` as :func:`~t3vf_rl.eval.runner.evaluate`."""
     with RayEvaluator(config, backbone=backbone) as ev:
         return ev.evaluate(episodes, store=store, **kwargs)
-
-
-def diagnose_ray(config: Any, episodes: Sequence[Any], *, backbone: Any = None,
-                 on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """:meth:`RayEvaluator.diagnose` once (start, diagnose, shut down) for a ``DiagnoseConfig``: ``(rows, sums)``."""
-    with RayEvaluator(config, backbone=backbone) as ev:
-        return ev.diagnose(episodes, on_stage=on_stage)

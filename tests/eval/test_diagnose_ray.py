@@ -17,7 +17,13 @@ import torch
 from eval.test_diagnose import ActionLossTiny
 from t3vf_rl import keys as K
 from t3vf_rl.cli import diagnose as cli_diagnose
-from t3vf_rl.eval.diagnose import DiagnoseConfig, diagnose_episodes, merge_quality_sums, run_method
+from t3vf_rl.eval.diagnose import (
+    DiagnoseConfig,
+    diagnose_episodes,
+    diagnose_on,
+    merge_quality_sums,
+    run_method,
+)
 from t3vf_rl.eval.ray_backend import shard_episodes
 from t3vf_rl.eval.runner import load_backbone, load_suite, method_for, select_episodes
 from t3vf_rl.ttt.trainer import TTTConfig
@@ -211,7 +217,7 @@ def test_ray_rows_match_and_a_killed_worker_reruns_its_shard(ray_cluster, local_
                 os.kill(pids[1], signal.SIGKILL)
                 killed.append(message)
 
-        rows, sums = ev.diagnose(eps, on_stage=kill_worker_1, on_submit=submitted.append)
+        rows, sums = diagnose_on(ev, eps, on_stage=kill_worker_1, on_submit=submitted.append)
         assert killed and ev.restarts >= 1 and submitted.count(1) >= 2 and submitted.count(0) == 1
         new_pids = ev.pids()
         assert new_pids[0] == pids[0] and new_pids[1] != pids[1]  # Ray restarted the dead actor

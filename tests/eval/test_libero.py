@@ -1,6 +1,6 @@
 """LIBERO through TorchRL and the eval CLI (slow; skipped unless the ``libero`` extra is installed).
 
-Run with ``python -m pytest -m slow tests/envs/test_libero.py`` in a venv with
+Run with ``python -m pytest -m slow tests/eval/test_libero.py`` in a venv with
 ``pip install torch==2.13.0 -e ".[dev,libero]"`` (see docs/libero.md).
 """
 
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from t3vf_rl import keys as K
-from t3vf_rl.envs.libero import (
+from t3vf_rl.eval.suites.libero import (
     LIBERO_SUITES,
     LiberoEpisode,
     LiberoSuite,
@@ -43,7 +43,7 @@ def test_libero_env_specs_serial_and_perturbations():
     from torchrl.envs import SerialEnv
     from torchrl.envs.utils import check_env_specs
 
-    from t3vf_rl.envs.libero import LiberoEnv
+    from t3vf_rl.eval.suites.libero import LiberoEnv
 
     torch.set_num_threads(1)
     eps = [LiberoEpisode("libero_spatial", 0, 0), LiberoEpisode("libero_spatial", 0, 0, "camera", 3, 0),
@@ -91,7 +91,7 @@ def test_libero_suite_through_the_eval_cli(tmp_path):
     eps = suite.episodes("eval")
     assert len(eps) == 10 * 50 * (1 + 4 * 5) and eps[0].spec == LiberoEpisode("libero_spatial", 0, 0)
     out = tmp_path / "run"
-    rc = cli_eval.main(["--suite", "libero_spatial", "--checkpoint", "t3vf_rl.envs.libero:reference_backbone",
+    rc = cli_eval.main(["--suite", "libero_spatial", "--checkpoint", "t3vf_rl.eval.suites.libero:reference_backbone",
                         "--episodes", "1", "--dimensions", "clean", "--num-envs", "1", "--methods", "base",
                         "--videos", "0", "--no-plots", "--output-dir", str(out)])
     assert rc == 0

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from t3vf_rl import keys as K
 from t3vf_rl.cli import eval as cli_eval
-from t3vf_rl.eval.runner import _image_size, _set_num_samples
+from t3vf_rl.eval.method_run import _image_size, _set_num_samples
 from t3vf_rl.eval.seeding import noise_dim
 from t3vf_rl.modules import ReferenceVF, ReferenceVFConfig, VFBackbone
 from t3vf_rl.modules.contract import pairing_keys

@@ -35,7 +35,7 @@ _EXPORTS = {
     "expert_action_loss": "_record", "run_method": "_record",
     "SlotBank": "_replay", "action_shifts": "_replay", "heldout_gains": "_replay", "replay_versions": "_replay",
     "aggregate_cell": "_report", "auc_within": "_report", "mean_ci": "_report",
-    "DiagnoseResult": "_run", "base_foresight_quality": "_run", "diagnose_episodes": "_run",
+    "DiagnoseResult": "_run", "base_foresight_quality": "_run", "diagnose_episodes": "_run", "diagnose_on": "_run", "diagnose_ray": "_run",
     "iter_diagnose": "_run", "merge_quality_sums": "_run", "summarize_quality_sums": "_run", "run_diagnose": "_run",
 }
 

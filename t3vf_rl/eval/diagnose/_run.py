@@ -33,6 +33,7 @@ from t3vf_rl.ttt.trainer import TTTConfig
 from t3vf_rl.validation import check_output_dir
 
 __all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "iter_diagnose", "base_foresight_quality",
+           "diagnose_on", "diagnose_ray",
            "merge_quality_sums", "summarize_quality_sums", "default_output_dir"]
 
 logger = logging.getLogger(__name__)
@@ -228,6 +229,34 @@ def diagnose_episodes(config: DiagnoseConfig, suite: Any, backbone: nn.Module, e
     raise RuntimeError("iter_diagnose ended without a result")
 
 
+def diagnose_on(evaluator: Any, episodes: Sequence[EvalEpisode], *, on_stage: Callable[[str], None] | None = None,
+                on_submit: Callable[[int], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """:func:`diagnose_episodes` over the workers of a :class:`~t3vf_rl.eval.ray_backend.RayEvaluator`.
+
+    Episode ``j`` goes to worker ``j % W``, which runs :func:`iter_diagnose` on
+    its shard (:meth:`~t3vf_rl.eval.ray_backend.RayEvaluator.run_shards`) and
+    returns the shard's rows and quality sums whole. Returns the rows in the order
+    of ``episodes`` and the merged sums.
+    """
+    episodes = list(episodes)
+    results = evaluator.run_shards(iter_diagnose, episodes, on_stage=on_stage, on_submit=on_submit,
+                                   died="the diagnosis has no resume: rerun the command")
+    order = {e.key: i for i, e in enumerate(episodes)}
+    rows = sorted((r for part_rows, _ in results for r in part_rows), key=lambda r: order[r["key"]])
+    if [r["key"] for r in rows] != [e.key for e in episodes]:  # each episode exactly once
+        raise RuntimeError("Ray diagnosis: the workers' rows do not match the episodes (one missing or doubled)")
+    return rows, merge_quality_sums([sums for _, sums in results])
+
+
+def diagnose_ray(config: DiagnoseConfig, episodes: Sequence[EvalEpisode], *, backbone: nn.Module | None = None,
+                 on_stage: Callable[[str], None] | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """:func:`diagnose_on` once (start the Ray workers, diagnose, shut down): ``(rows, sums)``."""
+    from t3vf_rl.eval.ray_backend import RayEvaluator
+
+    with RayEvaluator(config, backbone=backbone) as ev:
+        return diagnose_on(ev, episodes, on_stage=on_stage)
+
+
 def _cells(rows: Sequence[dict[str, Any]], ks: Sequence[int], quality: dict[str, Any]) -> dict[str, Any]:
     dims = list(dict.fromkeys(r["dimension"] for r in rows))
     per_dim, per_level = {}, {}
@@ -273,8 +302,6 @@ def run_diagnose(config: DiagnoseConfig, on_stage: Callable[[str], None] | None 
     out_dir.mkdir(parents=True, exist_ok=True)
     ks = list(config.updates)
     if config.backend == "ray":
-        from t3vf_rl.eval.ray_backend import diagnose_ray
-
         # the workers load the suite and the checkpoint themselves; this process checked them (_setup)
         rows, sums = diagnose_ray(config, episodes, on_stage=on_stage)
     else:

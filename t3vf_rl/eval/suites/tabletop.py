@@ -1,0 +1,79 @@
+"""The MuJoCo tabletop suite of :mod:`t3vf_rl.envs` as an evaluation :class:`~t3vf_rl.eval.suites.Suite`."""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Sequence
+
+import torch
+
+from t3vf_rl.eval.suites._base import EvalEpisode
+from t3vf_rl.validation import ConfigError, did_you_mean
+
+__all__ = ["TabletopSuite"]
+
+
+class TabletopSuite:
+    """The MuJoCo tabletop suite of :mod:`t3vf_rl.envs` (imported lazily).
+
+    Examples:
+        >>> suite = TabletopSuite()
+        >>> len(suite.episodes("eval"))
+        1120
+    """
+
+    name = "tabletop"
+    calibration_split = "validation-perturbed"
+    shares_episodes = True
+    #: metres of hand travel per unit action (``envs.experts.MAX_DELTA``; literal: no env import here),
+    #: for the videos' command-vs-motion panel
+    action_scale = 0.025
+
+    def episodes(self, split: str) -> list[EvalEpisode]:
+        from t3vf_rl.envs import EPISODE_SET_NAMES, get_episode_set
+
+        if split not in EPISODE_SET_NAMES:
+            raise ConfigError(
+                f"--split: invalid value {split!r}{did_you_mean(split, EPISODE_SET_NAMES)} "
+                f"(expected one of {list(EPISODE_SET_NAMES)})"
+            )
+        return [EvalEpisode(e.task, e.dimension, int(e.level), int(e.seed), i, e)
+                for i, e in enumerate(get_episode_set(split))]
+
+    def make_env(self, episodes: Sequence[EvalEpisode], *, image_size: int):
+        from t3vf_rl.envs import QueueView, TabletopEnv
+
+        if isinstance(episodes, QueueView):
+            return TabletopEnv(image_size=image_size, episodes=episodes.map(operator.attrgetter("spec")))
+        return TabletopEnv(image_size=image_size, episodes=[e.spec for e in episodes])
+
+    @property
+    def dimensions(self) -> tuple[str, ...]:
+        from t3vf_rl.envs import DIMENSIONS
+
+        return tuple(DIMENSIONS)
+
+    def split_for(self, split: str, dimensions: Sequence[str]) -> str:
+        """``split``, or its dynamics counterpart when ``--dimensions`` asks for dynamics dims only.
+
+        Optional part of a :class:`Suite` (see :func:`resolve_split`).
+
+        Examples:
+            >>> TabletopSuite().split_for("eval", ["gain"])
+            'eval-dynamics'
+        """
+        from t3vf_rl.envs.dynamics_sets import dynamics_split_for
+
+        try:
+            return dynamics_split_for(split, dimensions)
+        except ValueError as err:
+            raise ConfigError(f"--dimensions: {err}") from None
+
+    def expert_actions(self, env) -> torch.Tensor:
+        """The scripted experts' actions ``[N, A]`` for the current state of every sub-env of ``env``.
+
+        Optional part of a :class:`Suite` (the oracle ceiling of ``t3vf-rl diagnose`` needs it).
+        """
+        from t3vf_rl.envs import expert_actions
+
+        return expert_actions(env)
