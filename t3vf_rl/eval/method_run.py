@@ -30,21 +30,25 @@ logger = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------------------------------ methods
 def method_for(name: str, config: EvalConfig, fixed_threshold: float | None = None):
-    """The :class:`~t3vf_rl.ttt.recipe.Method` of ``name`` under ``config`` (gate and adaptation)."""
-    from t3vf_rl.ttt.recipe import GateConfig, Method
+    """The :class:`~t3vf_rl.ttt.recipe.Method` of ``name`` under ``config`` (gate and adaptation).
 
+    :func:`~t3vf_rl.ttt.recipe.method_preset` with the gate of ``config``
+    (used by ``base``, which only reports it, and ``t3vf``), restricted to
+    :data:`~t3vf_rl.eval.config.EVAL_METHODS`, its errors naming the option.
+
+    Examples:
+        >>> method_for("ttt", EvalConfig()).gate.mode
+        'off'
+    """
+    from t3vf_rl.eval.config import EVAL_METHODS
+    from t3vf_rl.ttt.recipe import GateConfig, method_preset
+
+    if name not in EVAL_METHODS:
+        raise ConfigError(f"--methods: invalid value {name!r}")
+    if name == "ttt-fixed" and fixed_threshold is None:
+        raise ConfigError("--fixed-threshold: method 'ttt-fixed' needs a threshold (none was calibrated)")
     gate = GateConfig(mode=config.gate_mode, window=config.window, rho=config.rho, warmup=config.warmup)
-    if name == "base":
-        return Method("base", adapt=False, gate=gate)  # gate only reported: base never updates
-    if name == "ttt":
-        return Method("ttt", adapt=True, gate=GateConfig(mode="off"))
-    if name == "ttt-fixed":
-        if fixed_threshold is None:
-            raise ConfigError("--fixed-threshold: method 'ttt-fixed' needs a threshold (none was calibrated)")
-        return Method("ttt-fixed", adapt=True, gate=GateConfig(mode="fixed", threshold=fixed_threshold))
-    if name == "t3vf":
-        return Method("t3vf", adapt=True, gate=gate)
-    raise ConfigError(f"--methods: invalid value {name!r}")
+    return method_preset(name, gate=gate, fixed_threshold=fixed_threshold)
 
 
 def _set_num_samples(backbone: nn.Module, k: int) -> None:
