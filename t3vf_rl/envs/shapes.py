@@ -1,7 +1,7 @@
 """What a suite's envs emit and take, declared without building one (checked against the checkpoint).
 
 A suite (:class:`~t3vf_rl.eval.runner.TabletopSuite`,
-:class:`~t3vf_rl.envs.libero.LiberoSuite`, or a user's ``module:object``)
+:class:`~t3vf_rl.eval.suites.libero.LiberoSuite`, or a user's ``module:object``)
 may carry a ``shapes`` attribute: the state and action sizes of its envs, the
 image sides they can render and, for a suite that executes whole chunks, the
 chunk length it needs. The evaluator compares them with the backbone's

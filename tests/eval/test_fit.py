@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_libero_declares_its_shapes_without_libero():
     """The declaration is a class attribute: no LIBERO, robosuite or env is imported or built for it."""
-    code = ("import sys; from t3vf_rl.envs.libero import LiberoSuite; s = LiberoSuite('libero_spatial').shapes; "
+    code = ("import sys; from t3vf_rl.eval.suites.libero import LiberoSuite; s = LiberoSuite('libero_spatial').shapes; "
             "print(s.state_dim, s.action_dim, s.image_sizes, s.chunk_size, "
             "sorted(m for m in sys.modules if m.split('.')[0] in ('libero', 'robosuite')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
@@ -37,7 +37,7 @@ def test_libero_declares_its_shapes_without_libero():
 
 
 def test_tabletop_checkpoint_on_libero_is_refused_naming_both_shapes_and_the_fix():
-    from t3vf_rl.envs.libero import LiberoSuite, reference_backbone
+    from t3vf_rl.eval.suites.libero import LiberoSuite, reference_backbone
 
     suite = LiberoSuite("libero_spatial")
     with pytest.raises(ConfigError) as info:
@@ -46,7 +46,7 @@ def test_tabletop_checkpoint_on_libero_is_refused_naming_both_shapes_and_the_fix
     assert "\n" not in line
     assert line.startswith("--checkpoint: 'tabletop-perturbed' does not fit suite 'libero_spatial': ")
     assert "state 4-D, the suite's is 8-D" in line and "action 4-D, the suite's is 7-D" in line
-    assert "--checkpoint t3vf_rl.envs.libero:reference_backbone" in line
+    assert "--checkpoint t3vf_rl.eval.suites.libero:reference_backbone" in line
     check_backbone_fits(suite, reference_backbone(), checkpoint="libero")  # the backbone it names fits
 
 
