@@ -178,5 +178,6 @@ raise SystemExit(main(["--checkpoint", "eval.fakes_fit:nan_action_backbone", "--
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600)
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
     assert proc.returncode == 2, proc.stderr[-3000:]
-    assert len(lines) == 1 and "action action is non-finite" in lines[0], proc.stderr[-3000:]
+    # the backbone refuses its own non-finite samples before the env-side FiniteCheck sees the action
+    assert len(lines) == 1 and "non-finite" in lines[0] and "nothing was written" in lines[0], proc.stderr[-3000:]
     assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr
