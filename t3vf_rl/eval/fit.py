@@ -18,14 +18,14 @@ Examples:
     >>> check_backbone_fits(Suite(), TinyBackbone(action_dim=2), checkpoint="tiny")
     Traceback (most recent call last):
     ...
-    t3vf_rl.cli._args.ConfigError: --checkpoint: 'tiny' does not fit suite 'wide': action 2-D, the suite's is 7-D; pass a backbone sized for it: --checkpoint wide-model
+    t3vf_rl.validation.ConfigError: --checkpoint: 'tiny' does not fit suite 'wide': action 2-D, the suite's is 7-D; pass a backbone sized for it: --checkpoint wide-model
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from t3vf_rl.cli._args import ConfigError
+from t3vf_rl.validation import ConfigError
 
 __all__ = ["check_backbone_fits", "mismatches", "DEFAULT_IMAGE_SIZE"]
 
