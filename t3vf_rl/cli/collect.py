@@ -131,7 +131,12 @@ def _main(argv: list[str]) -> int:
     cfg = CollectConfig(**values)
     cfg.progress = cfg.progress and sys.stderr.isatty()
     try:
-        meta = collect(cfg)
+        if cfg.policy:  # the policy's own rollouts, labelled by the experts (DAgger)
+            from t3vf_rl.train.onpolicy import collect_onpolicy
+
+            meta = collect_onpolicy(cfg)
+        else:
+            meta = collect(cfg)
     except FileExistsError as err:
         raise ConfigError(f"--output: {err}") from None
     print(json.dumps({k: meta[k] for k in ("num_episodes", "num_dropped", "num_transitions", "wall_time_s")}))

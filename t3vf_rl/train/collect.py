@@ -49,6 +49,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.validation import ConfigError
 
 __all__ = [
     "FORMAT_VERSION",
@@ -460,11 +461,14 @@ def dimension_vocabulary(specs: Sequence) -> list[str]:
 
 
 def collect(cfg: CollectConfig) -> dict[str, Any]:
-    """Collect ``cfg``'s expert episodes (or, with ``cfg.policy``, on-policy ones) into ``cfg.output``; return its meta."""
-    if cfg.policy:
-        from t3vf_rl.train.onpolicy import collect_onpolicy
+    """Collect ``cfg``'s expert episodes into ``cfg.output``; return its meta.
 
-        return collect_onpolicy(cfg)
+    On-policy episodes (``cfg.policy`` set) are :func:`t3vf_rl.train.onpolicy.collect_onpolicy`'s
+    (``t3vf-rl collect --policy`` picks it): that module builds on this one, not the reverse.
+    """
+    if cfg.policy:
+        raise ConfigError(f"--policy: got {cfg.policy!r}; on-policy collection is "
+                          "t3vf_rl.train.onpolicy.collect_onpolicy (collect() runs the experts)")
     from functools import partial
 
     from torchrl.envs import SerialEnv

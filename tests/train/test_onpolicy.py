@@ -21,6 +21,7 @@ from t3vf_rl.train.onpolicy import (
     EXPERT_EXECUTED_KEY,
     POLICY_ACTION_KEY,
     DAggerPolicy,
+    collect_onpolicy,
     record_episodes,
 )
 
@@ -100,9 +101,9 @@ def onpolicy(tmp_path_factory):
     root = tmp_path_factory.mktemp("onpolicy")
     torch.manual_seed(0)
     save_checkpoint(ReferenceVF(ReferenceVFConfig.tiny(image_size=64, max_instruction_length=64)), root / "tiny")
-    meta = collect(CollectConfig(output=str(root / "data"), tasks=["lift_red"], episodes_per_task=2, pool="train",
-                                 clean_fraction=0.5, num_envs=2, policy=str(root / "tiny"), beta=0.25, seed=3,
-                                 progress=False))
+    meta = collect_onpolicy(CollectConfig(output=str(root / "data"), tasks=["lift_red"], episodes_per_task=2,
+                                          pool="train", clean_fraction=0.5, num_envs=2, policy=str(root / "tiny"),
+                                          beta=0.25, seed=3, progress=False))
     demos = collect(CollectConfig(output=str(root / "demos"), tasks=["lift_red"], episodes_per_task=2, num_envs=2,
                                   progress=False))
     assert demos["num_episodes"] == 2
