@@ -1,6 +1,6 @@
 """MuJoCo tabletop manipulation suite with language goals, scripted experts and
 LIBERO-Plus-style perturbations (7 dimensions x 5 levels, train/eval pools), and
-a dynamics family (gain, bias, rotation of the commanded motion) with its own sets.
+a dynamics family (bias, rotation, latency of the commanded motion) with its own sets.
 
 Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
 See ``docs/envs.md``.
