@@ -51,6 +51,8 @@ __all__ = [
     "check_device",
     "check_device_available",
     "check_output_dir",
+    "check_output_file",
+    "check_input_file",
     "check_memory",
 ]
 
@@ -319,6 +321,49 @@ def check_output_dir(arg: str, value: str | os.PathLike, *, must_not_exist: bool
         if blocked is not None:
             raise ConfigError(f"{arg}: cannot write {text!r}: {str(blocked)!r} in it is not writable by this "
                               "user; fix its permissions or use another directory")
+    return path
+
+
+def check_output_file(arg: str, value: str | os.PathLike) -> Path:
+    """A file path that can be written: not a directory, in a directory that is (or can be created) writable.
+
+    Nothing is created.
+
+    Examples:
+        >>> check_output_file("--out", "/proc/table.md")
+        Traceback (most recent call last):
+        ...
+        t3vf_rl.validation.ConfigError: --out: '/proc' is on a virtual filesystem (/proc); expected a writable directory
+    """
+    text = os.fspath(value)
+    if not text.strip():
+        raise ConfigError(f"{arg}: got an empty path; expected a file")
+    path = Path(text).expanduser()
+    if path.is_dir():
+        raise ConfigError(f"{arg}: {text!r} is a directory; expected a file")
+    check_output_dir(arg, path.parent)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{arg}: cannot write {text!r}: it is not writable by this user")
+    return path
+
+
+def check_input_file(arg: str, value: str | os.PathLike, *, what: str = "a file") -> Path:
+    """An existing, readable file (``what`` names it in the message).
+
+    Examples:
+        >>> check_input_file("--from-diagnose", "/nowhere/diagnose.json", what="a diagnose.json")
+        Traceback (most recent call last):
+        ...
+        t3vf_rl.validation.ConfigError: --from-diagnose: '/nowhere/diagnose.json' does not exist; expected a diagnose.json
+    """
+    text = os.fspath(value)
+    path = Path(text).expanduser()
+    if not text.strip() or not path.exists():
+        raise ConfigError(f"{arg}: {text!r} does not exist; expected {what}")
+    if not path.is_file():
+        raise ConfigError(f"{arg}: {text!r} is not a file; expected {what}")
+    if not os.access(path, os.R_OK):
+        raise ConfigError(f"{arg}: cannot read {text!r}")
     return path
 
 

@@ -11,6 +11,7 @@ never a traceback.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import sys
@@ -51,7 +52,26 @@ __all__ = [
     "check_memory",
     "configure_logging",
     "run_command",
+    "Parser",
 ]
+
+
+class Parser(argparse.ArgumentParser):
+    """An argparse parser whose refusals raise :class:`ConfigError` (one line, exit code 2 in :func:`run_command`).
+
+    Examples:
+        >>> Parser(prog="t3vf-rl x").parse_args(["--bogus"])
+        Traceback (most recent call last):
+        ...
+        t3vf_rl.validation.ConfigError: unrecognized arguments: --bogus
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):  # type: ignore[override]
+        raise ConfigError(message)
 
 
 def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:

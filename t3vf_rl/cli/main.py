@@ -1,4 +1,8 @@
-"""``t3vf-rl``: one entry point, one sub-command per job (collect, train, eval, reproduce, diagnose, check-backbone)."""
+"""``t3vf-rl``: one entry point, one sub-command per job (collect, train, eval, reproduce, diagnose, check-backbone, ...).
+
+Every command of the package lives in :mod:`t3vf_rl.cli` and is listed in
+:data:`COMMANDS`; ``t3vf-rl --help`` prints them.
+"""
 
 from __future__ import annotations
 
@@ -12,12 +16,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("t3vf_rl.cli.train", "behaviour-clone the reference VF-VLA on a dataset"),
     "diagnose": ("t3vf_rl.cli.diagnose", "adaptation diagnostics: held-out gain, flips, oracle ceiling"),
     "check-backbone": ("t3vf_rl.cli.check_backbone", "check a backbone against the backbone contract"),
+    "evaluate-checkpoint": ("t3vf_rl.cli.evaluate_checkpoint",
+                            "a checkpoint's model-card numbers: base policy on clean and one level"),
+    "foresight-quality": ("t3vf_rl.cli.foresight_quality",
+                          "foresight MSE on changing pixels vs copy and blur, into a model card"),
+    "model-card": ("t3vf_rl.cli.model_card", "install a training run as a shipped checkpoint with its card"),
+    "evaluate-experts": ("t3vf_rl.cli.evaluate_experts", "scripted-expert success per task and dimension"),
+    "contact-sheet": ("t3vf_rl.cli.contact_sheet", "a PNG of every task x perturbation (needs matplotlib)"),
+    "dynamics-sheet": ("t3vf_rl.cli.dynamics_sheet", "a PNG of what each dynamics shift does to the same commands"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: t3vf-rl <command> [options]   (no command: eval)", "", "commands:"]
-    lines += [f"  {name:<14} {doc}" for name, (_, doc) in COMMANDS.items()]
+    lines += [f"  {name:<20} {doc}" for name, (_, doc) in COMMANDS.items()]
     return "\n".join(lines)
 
 

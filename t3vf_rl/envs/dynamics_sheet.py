@@ -8,12 +8,11 @@ camera: white, where the commands take the hand in the clean episode; red,
 where they take it under the shift. Rows are tasks, columns clean plus every
 dynamics dimension at the chosen levels.
 
-Run ``python -m t3vf_rl.envs.dynamics_sheet --out docs/dynamics_strip.png``.
+``t3vf-rl dynamics-sheet --out docs/dynamics_strip.png`` draws it (:mod:`t3vf_rl.cli.dynamics_sheet`).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Sequence
 
@@ -23,7 +22,7 @@ from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS
 from t3vf_rl.envs.perturbations import EpisodeSpec
 from t3vf_rl.envs.tabletop import TabletopSim
 
-__all__ = ["COMMANDS", "project", "replay_trail", "draw_trail", "dynamics_strip_array", "main"]
+__all__ = ["COMMANDS", "project", "replay_trail", "draw_trail", "dynamics_strip_array"]
 
 #: The replayed commands: 4 full steps to the right (+x), then 4 towards the camera (-y), gripper open.
 COMMANDS: np.ndarray = np.array([[1.0, 0.0, 0.0, -1.0]] * 4 + [[0.0, -1.0, 0.0, -1.0]] * 4)
@@ -109,36 +108,3 @@ def dynamics_strip_array(
     sim.close()
     labels = ["clean"] + [f"{d}\nL{lv}" for d, lv in columns[1:]]
     return np.concatenate(rows, axis=0), list(tasks), labels
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="docs/dynamics_strip.png", help="output PNG path")
-    parser.add_argument("--seed", type=int, default=20000, help="episode seed of every tile")
-    parser.add_argument("--tasks", nargs="*", default=["lift_red", "push_green_to_zone"], help="rows")
-    parser.add_argument("--image-size", type=int, default=96, help="render size of a tile")
-    args = parser.parse_args(argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    scale = 2
-    grid, rows, cols = dynamics_strip_array(args.tasks, seed=args.seed, image_size=args.image_size, scale=scale)
-    s = args.image_size * scale
-    fig, ax = plt.subplots(figsize=(len(cols) * 1.1 + 1.4, len(rows) * 1.1 + 1.0), dpi=120)
-    ax.imshow(grid, interpolation="nearest")
-    ax.set_xticks(np.arange(len(cols)) * s + s / 2, cols, fontsize=6)
-    ax.set_yticks(np.arange(len(rows)) * s + s / 2, rows, fontsize=6)
-    ax.xaxis.tick_top()
-    for i in range(1, len(cols)):
-        ax.axvline(i * s - 0.5, color="white", lw=0.3 if (i - 1) % 3 else 1.2)
-    ax.set_title(f"dynamics shifts: the same 8 commands, clean (white) vs shifted (red) hand trail "
-                 f"(seed {args.seed}, eval pool)", fontsize=7, pad=22)
-    fig.tight_layout()
-    fig.savefig(args.out)
-    print(f"wrote {args.out}")
-
-
-if __name__ == "__main__":
-    main()

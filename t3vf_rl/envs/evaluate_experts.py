@@ -1,23 +1,21 @@
 """Measure scripted-expert success per task: clean and at one level of every dimension.
 
-Run ``python -m t3vf_rl.envs.evaluate_experts --out expert_success.md``.
 Episodes are ``EpisodeSpec(task, dim, level, seed)`` for ``seed`` in
-``range(seed0, seed0 + n)`` (eval pool); the table is printed and written as markdown.
+``range(seed0, seed0 + n)``; :func:`to_markdown` lays the table out.
+``t3vf-rl evaluate-experts --out expert_success.md`` prints and writes it
+(:mod:`t3vf_rl.cli.evaluate_experts`).
 """
 
 from __future__ import annotations
 
-import argparse
-import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from t3vf_rl.envs.perturbations import DIMENSIONS, EpisodeSpec
+from t3vf_rl.envs.perturbations import EpisodeSpec
 from t3vf_rl.envs.tabletop import TabletopSim
-from t3vf_rl.envs.tasks import TASKS
 
-__all__ = ["run_expert", "expert_success", "main"]
+__all__ = ["run_expert", "expert_success", "to_markdown"]
 
 
 def run_expert(sim: TabletopSim, spec: EpisodeSpec) -> tuple[bool, int]:
@@ -77,31 +75,3 @@ def to_markdown(
         lines.append(f"| {t} | " + " | ".join(cells) + f" | {table[t, 'clean'][1]:.1f} |")
     lines.append(f"\nSuccess in %; perturbed columns over {n} episodes per task (eval pool).")
     return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--clean-episodes", type=int, default=100, help="clean episodes per task")
-    p.add_argument("--episodes", type=int, default=25, help="episodes per task and dimension")
-    p.add_argument(
-        "--level", type=int, default=3, help="perturbation level of the dimension columns"
-    )
-    p.add_argument("--seed0", type=int, default=0, help="first episode seed")
-    p.add_argument("--pool", default="eval", choices=("train", "eval"))
-    p.add_argument("--out", default=None, help="write the markdown table here")
-    a = p.parse_args(argv)
-    t0 = time.perf_counter()
-    tasks = list(TASKS)
-    table = expert_success(
-        tasks, DIMENSIONS, a.level, a.episodes, seed0=a.seed0, clean_n=a.clean_episodes, pool=a.pool
-    )
-    md = to_markdown(table, tasks, DIMENSIONS, a.level, a.episodes, a.clean_episodes)
-    print(md)
-    print(f"({time.perf_counter() - t0:.0f} s)")
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(md + "\n")
-
-
-if __name__ == "__main__":
-    main()

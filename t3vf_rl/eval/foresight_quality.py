@@ -16,8 +16,8 @@ channels / their count), so a pair with more motion weighs more. A foresight
 of lower resolution than the frame (e.g. the test mocks' 4x4) is upsampled
 bilinearly before comparing. Library use: :func:`quality_sums` on batches,
 :func:`summarize_quality` per dimension, :func:`quality_table` for a model
-card; ``python -m t3vf_rl.eval.foresight_quality`` runs base episodes and writes
-the table into a model card between markers.
+card; ``t3vf-rl foresight-quality`` (:mod:`t3vf_rl.cli.foresight_quality`) runs
+base episodes and writes the table into a model card between markers.
 
 Examples:
     >>> cur = torch.zeros(1, 3, 8, 8); tgt = cur.clone(); tgt[..., :2, :2] = 1.0
@@ -29,10 +29,8 @@ Examples:
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +43,7 @@ from t3vf_rl import keys as K
 from t3vf_rl.modules.heads import low_res_context
 
 __all__ = ["blurred_context", "quality_sums", "summarize_quality", "predict_foresight", "trajectory_quality",
-           "quality_table", "write_model_card_section", "DEFAULT_THRESHOLD", "main"]
+           "quality_table", "write_model_card_section", "from_diagnose", "DEFAULT_THRESHOLD"]
 
 logger = logging.getLogger(__name__)
 
@@ -205,64 +203,10 @@ def write_model_card_section(card: str | Path, table: str, *, title: str, note: 
     return path
 
 
-def _from_diagnose(path: Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+def from_diagnose(path: Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """``(per_dimension, overall, data)``: the foresight-quality numbers a ``diagnose.json`` holds, and the file."""
     import json
 
     data = json.loads(path.read_text())
     per_dim = {d: v.get("foresight_quality") for d, v in data["per_dimension"].items()}
     return per_dim, data["overall"].get("foresight_quality"), data
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m t3vf_rl.eval.foresight_quality``: write the foresight-quality table into a model card."""
-    parser = argparse.ArgumentParser(
-        prog="python -m t3vf_rl.eval.foresight_quality",
-        description="Foresight MSE on changing pixels vs copying o_t and the blurred o_t, per dimension. "
-                    "Runs the base policy (or reads a diagnose.json) and writes the table into a model card.")
-    parser.add_argument("--checkpoint", default="tabletop-perturbed", help="checkpoint name or directory")
-    parser.add_argument("--split", default="validation-perturbed", help="episode split")
-    parser.add_argument("--episodes", type=int, default=8, help="episodes per dimension")
-    parser.add_argument("--num-envs", type=int, default=8, help="envs stepped together")
-    parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="changing-pixel threshold")
-    parser.add_argument("--from-diagnose", default="", help="read the numbers from this diagnose.json instead")
-    parser.add_argument("--model-card", default="", help="MODEL_CARD.md to update (empty: print only)")
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    from t3vf_rl.eval.config import ConfigError
-
-    threshold = args.threshold
-    try:
-        if args.from_diagnose:
-            per_dim, overall, data = _from_diagnose(Path(args.from_diagnose))
-            checkpoint, split = data["checkpoint"], data["split"]
-            threshold = data.get("config", {}).get("change_threshold", threshold)
-            episodes = data["overall"]["episodes"]
-        else:
-            if args.episodes < 1 or args.num_envs < 1:
-                raise ConfigError(f"--episodes/--num-envs: got {args.episodes}/{args.num_envs}; expected >= 1")
-            if not 0 < args.threshold < 1:
-                raise ConfigError(f"--threshold: got {args.threshold}; expected a value in (0, 1)")
-            from t3vf_rl.eval.diagnose import DiagnoseConfig, base_foresight_quality
-
-            cfg = DiagnoseConfig(checkpoint=args.checkpoint, split=args.split, episodes=args.episodes,
-                                 num_envs=args.num_envs, change_threshold=args.threshold).validate()
-            per_dim, overall, episodes = base_foresight_quality(cfg)
-            checkpoint, split = args.checkpoint, args.split
-    except ConfigError as err:
-        print(f"foresight_quality: error: {err}", file=sys.stderr)
-        return 2
-    table = quality_table(per_dim, overall)
-    print(table)
-    if args.model_card:
-        note = (f"Measured on `{split}` ({episodes} base-policy episodes of `{checkpoint}`): MSE per pixel and "
-                f"channel on the pixels that change between o_t and o_{{t+n}} (channel-mean change > "
-                f"{threshold}), for the foresight, copying o_t, and the blurred o_t the image head starts "
-                "from; ratios > 1 mean the foresight is better. "
-                "`python -m t3vf_rl.eval.foresight_quality --checkpoint <name> --model-card <card>`.")
-        path = write_model_card_section(args.model_card, table, title="Foresight quality on changing pixels",
-                                        note=note)
-        print(f"updated {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

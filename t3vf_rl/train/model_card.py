@@ -1,6 +1,6 @@
 """Render a shipped checkpoint's ``MODEL_CARD.md`` from the run's measured JSON reports.
 
-``python -m t3vf_rl.train.model_card NAME RUN_DIR BENCHMARK_JSON [WALL_TIME_JSON]`` copies
+``t3vf-rl model-card NAME RUN_DIR BENCHMARK_JSON [WALL_TIME_JSON]`` (:func:`install`) copies
 the final model, training config and dataset meta of ``RUN_DIR`` into
 ``t3vf_rl/checkpoints/NAME/`` and writes the card: data, steps, wall time and
 the success table, every number read from the files (nothing typed by hand).
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +105,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         "",
         f"Base policy (no TTT), `{bench['mode']}` mode: mean of K = 5 sampled chunks, first step executed, "
         "re-planned every step. Command: "
-        f"`python -m t3vf_rl.train.evaluate {name}` (sets `clean` and `eval` at level 3 of "
+        f"`t3vf-rl evaluate-checkpoint {name}` (sets `clean` and `eval` at level 3 of "
         "`t3vf_rl.envs.get_episode_set`).",
         "",
         "| set | episodes | success % |",
@@ -160,6 +159,3 @@ def install(name: str, run_dir: str, bench_json: str, wall_json: str | None = No
     (dest / "MODEL_CARD.md").write_text(render_card(name, summary, bench, meta, train_cfg, wall, command))
     return dest
 
-
-if __name__ == "__main__":
-    print(install(*sys.argv[1:]))

@@ -1,4 +1,4 @@
-"""Fast subset of the expert-success measurement (full table: python -m t3vf_rl.envs.evaluate_experts)."""
+"""Fast subset of the expert-success measurement (full table: t3vf-rl evaluate-experts)."""
 
 import pytest
 
