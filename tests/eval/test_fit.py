@@ -37,7 +37,8 @@ def test_libero_declares_its_shapes_without_libero():
 
 
 def test_tabletop_checkpoint_on_libero_is_refused_naming_both_shapes_and_the_fix():
-    from t3vf_rl.eval.suites.libero import LiberoSuite, reference_backbone
+    from t3vf_rl.eval.suites.libero import LiberoSuite
+    from t3vf_rl.modules.libero import reference_backbone
 
     suite = LiberoSuite("libero_spatial")
     with pytest.raises(ConfigError) as info:
@@ -46,7 +47,7 @@ def test_tabletop_checkpoint_on_libero_is_refused_naming_both_shapes_and_the_fix
     assert "\n" not in line
     assert line.startswith("--checkpoint: 'tabletop-perturbed' does not fit suite 'libero_spatial': ")
     assert "state 4-D, the suite's is 8-D" in line and "action 4-D, the suite's is 7-D" in line
-    assert "--checkpoint t3vf_rl.eval.suites.libero:reference_backbone" in line
+    assert "--checkpoint t3vf_rl.modules.libero:reference_backbone" in line
     check_backbone_fits(suite, reference_backbone(), checkpoint="libero")  # the backbone it names fits
 
 

@@ -91,7 +91,7 @@ def test_libero_suite_through_the_eval_cli(tmp_path):
     eps = suite.episodes("eval")
     assert len(eps) == 10 * 50 * (1 + 4 * 5) and eps[0].spec == LiberoEpisode("libero_spatial", 0, 0)
     out = tmp_path / "run"
-    rc = cli_eval.main(["--suite", "libero_spatial", "--checkpoint", "t3vf_rl.eval.suites.libero:reference_backbone",
+    rc = cli_eval.main(["--suite", "libero_spatial", "--checkpoint", "t3vf_rl.modules.libero:reference_backbone",
                         "--episodes", "1", "--dimensions", "clean", "--num-envs", "1", "--methods", "base",
                         "--videos", "0", "--no-plots", "--output-dir", str(out)])
     assert rc == 0

@@ -46,8 +46,6 @@ from __future__ import annotations
 import operator
 from collections.abc import Sequence
 
-import torch
-
 from t3vf_rl.envs.queue import QueueView
 from t3vf_rl.envs.shapes import SuiteShapes
 from t3vf_rl.eval.suites._base import EvalEpisode
@@ -78,7 +76,6 @@ __all__ = [
     "LiberoSuite",
     "libero_available",
     "rewrite_instruction",
-    "reference_backbone",
 ]
 
 
@@ -107,7 +104,7 @@ class LiberoSuite:
     #: The envs' shapes, declared without LIBERO (:mod:`t3vf_rl.envs.shapes`): the evaluator refuses a
     #: checkpoint sized for another suite before building an env.
     shapes = SuiteShapes(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_sizes=(MIN_IMAGE_SIZE, None),
-                         fits="--checkpoint t3vf_rl.eval.suites.libero:reference_backbone (untrained, 8-D state, "
+                         fits="--checkpoint t3vf_rl.modules.libero:reference_backbone (untrained, 8-D state, "
                               "7-D action) or a checkpoint trained on LIBERO")
 
     def __init__(self, suite: str = "libero_spatial", *,
@@ -150,11 +147,3 @@ class LiberoSuite:
         specs = (episodes.map(operator.attrgetter("spec")) if isinstance(episodes, QueueView)
                  else [e.spec for e in episodes])
         return LiberoEnv(self.name, episodes=specs, image_size=image_size, wrist_image=self.wrist_image)
-
-
-def reference_backbone(image_size: int = 128):
-    """An untrained reference model sized for LIBERO (8-D state, 7-D action): ``--checkpoint t3vf_rl.eval.suites.libero:reference_backbone``."""
-    from t3vf_rl.modules import ReferenceVF, ReferenceVFConfig
-
-    torch.manual_seed(0)
-    return ReferenceVF(ReferenceVFConfig(image_size=image_size, state_dim=STATE_DIM, action_dim=ACTION_DIM))
