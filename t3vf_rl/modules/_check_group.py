@@ -27,7 +27,7 @@ import torch
 from tensordict.nn import InteractionType
 from torch import nn
 
-from t3vf_rl.modules._check_runs import _diff
+from t3vf_rl.modules._check_common import _diff
 from t3vf_rl.modules.contract import pairing_keys
 
 __all__ = ["check_group"]

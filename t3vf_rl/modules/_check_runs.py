@@ -19,17 +19,11 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torch import nn
 
 from t3vf_rl import keys as K
-from t3vf_rl.modules.check import NUM_SLOTS, SLOTS, _raised, tolerance
+from t3vf_rl.modules._check_common import NUM_SLOTS, SLOTS, _diff, _raised, tolerance
 
 __all__ = ["Checker"]
 
 _BOGUS_GROUP = "__not_a_group__"
-
-
-def _diff(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Largest difference of ``a`` and ``b``, relative to ``b``'s scale (at least 1)."""
-    a, b = a.detach().double(), b.detach().double()
-    return float((a - b).abs().max()) / max(1.0, float(b.abs().max())) if a.numel() else 0.0
 
 
 class Checker:

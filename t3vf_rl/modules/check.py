@@ -64,6 +64,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from t3vf_rl import keys as K
+from t3vf_rl.modules._check_common import SLOTS, _raised, tolerance
 from t3vf_rl.modules.contract import VFBackbone
 from t3vf_rl.tokenizer import ByteTokenizer
 
@@ -83,9 +84,6 @@ CONTRACT_MEMBERS: dict[str, str] = {
 CORE_MEMBERS: tuple[str, ...] = ("forward", "in_keys", "out_keys", "num_slots", "num_samples", "chunk_size",
                                  "action_dim", "adaptable_groups", "adapted_parameters", "set_num_slots",
                                  "image_loss", "pair_input_keys", "pair_input_specs")
-#: Rows of the checker's batch and their slots (3 slots, each used twice: batched slots meet).
-SLOTS: tuple[int, ...] = (0, 1, 2, 1, 0, 2)
-NUM_SLOTS = 3
 
 
 class BackboneContractError(AssertionError):
@@ -110,16 +108,6 @@ class BackboneReport:
         lines = [f"{self.backbone} passes the backbone contract ({len(self.checks)} checks: "
                  f"{', '.join(self.checks)})"]
         return "\n".join(lines + [f"  note: {n}" for n in self.notes])
-
-
-def tolerance(dtype: torch.dtype) -> float:
-    """Relative tolerance between two kernels' results of one computation: 1e-4 in float32 (~840 ulps), <= 5e-2.
-
-    Examples:
-        >>> tolerance(torch.float32), tolerance(torch.bfloat16)
-        (0.0001, 0.05)
-    """
-    return round(min(5e-2, 840 * torch.finfo(dtype).eps), 6)
 
 
 def example_inputs(backbone: VFBackbone, batch_size: int = len(SLOTS), *, state_dim: int = 4,
@@ -286,8 +274,3 @@ def check_members(checker: Any) -> bool:
     if skipped:
         checker.notes.append(f"the runs (forward, slots, image loss) were skipped: they need {skipped}")
     return not skipped
-
-
-def _raised(err: BaseException) -> str:
-    text = " ".join(str(err).split("\n")[0].split())[:300]
-    return f"raised {type(err).__name__}" + (f": {text}" if text else "")
