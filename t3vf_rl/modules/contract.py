@@ -11,7 +11,9 @@ the members below; nothing reads a private attribute or duck-types a config.
    state, instruction tokens and the adaptation slot) and writing K action
    samples ``[*B, K, chunk_size, action_dim]`` at ``ACTION_SAMPLES_KEY`` from
    *one* backbone pass. Samples are random under ``ExplorationType.RANDOM``
-   and collapse to the mode under ``DETERMINISTIC``; ``interaction_type()``
+   and collapse to the mode under ``DETERMINISTIC`` (K copies of one sample,
+   equal bit for bit: some CPUs' batched kernels round K identical rows
+   differently); ``interaction_type()``
    may also be ``None`` (e.g. the Collector's first probing call, or a plain
    ``module(td)``): treat it as random. It may also write a detached prefix
    cache (``PREFIX_CACHE_KEY``) and the foresight (``FORESIGHT_KEY``).

@@ -161,7 +161,9 @@ class FlowMatchingActionHead(nn.Module):
     (``sample``): Euler integration from ``x_0`` to ``t = 1`` in ``num_steps``
     steps. K samples share one conditioning vector and are integrated in one
     batched call; ``noise=None`` with ``deterministic=True`` starts every sample
-    at ``x_0 = 0`` so all K collapse to the same action.
+    at ``x_0 = 0`` and returns the first one K times, so all K are the same action
+    bit for bit (K identical rows of one batched matmul may differ in the last
+    bit on some CPUs, e.g. under MKL's AVX2 kernels).
 
     Args:
         cond_tokens: number of conditioning tokens (the action queries).
@@ -321,10 +323,11 @@ class FlowMatchingActionHead(nn.Module):
             )
         dt = 1.0 / self.num_steps
         if cache_time and not torch.is_grad_enabled():
-            return self._fast_euler(x, c[:, 0], dt).clamp(-1, 1).reshape(
-                b, num_samples, self.chunk_size, self.action_dim
-            )
-        for i in range(self.num_steps):
-            t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast
-            x = x + dt * self.velocity(x, t, c)
+            x = self._fast_euler(x, c[:, 0], dt).reshape(b, num_samples, flat)
+        else:
+            for i in range(self.num_steps):
+                t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast
+                x = x + dt * self.velocity(x, t, c)
+        if noise is None and deterministic:  # the mode, K times: sample 0 of the same batched pass
+            x = x[:, :1].expand(-1, num_samples, -1)
         return x.clamp(-1, 1).reshape(b, num_samples, self.chunk_size, self.action_dim)

@@ -79,7 +79,7 @@ def test_episode_noise_shared_seeds_equal_per_env_rows():
     batch = TensorDict({("t3vf", "episode_id"): td["ids"], "step_count": td["t"]}, [3])
     shared = EpisodeNoise(seeds, num_samples=2, flat_dim=3)(batch.clone())["t3vf", "action_noise"]
     rows = EpisodeNoise(seeds.expand(3, -1), num_samples=2, flat_dim=3)(batch.clone())["t3vf", "action_noise"]
-    torch.testing.assert_close(shared, rows, rtol=0, atol=0)
+    torch.testing.assert_close(shared, rows, rtol=0, atol=0)  # element-wise hash_normal: bitwise in any layout
     with pytest.raises(ValueError, match="seeds must be"):
         EpisodeNoise(torch.zeros(2, 2, 2, dtype=torch.long), num_samples=2, flat_dim=3)
 

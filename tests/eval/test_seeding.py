@@ -18,6 +18,8 @@ def test_hash_normal_is_row_independent_and_standard():
     z = hash_normal(seeds, torch.full_like(seeds, 3), 16)
     assert abs(float(z.mean())) < 0.02 and abs(float(z.std()) - 1) < 0.02
     alone = hash_normal(seeds[5:6], torch.tensor([3]), 16)
+    # bitwise across batch sizes by construction: integer hashing, then element-wise float ops only (no
+    # matmul or reduction), each element computed by the same function in any layout on every CPU
     assert torch.equal(alone[0], z[5])
     assert not torch.equal(hash_normal(seeds[5:6], torch.tensor([4]), 16), alone)
 
@@ -32,7 +34,7 @@ def test_episode_noise_depends_only_on_episode_and_step():
     noise = EpisodeNoise(torch.tensor([[7, 8], [9, 7]]), num_samples=3, flat_dim=4)
     out = noise(_td([0, 1], [2, 2])).get(ACTION_NOISE_KEY)
     assert out.shape == (2, 3, 4)
-    assert torch.equal(out[0], out[1])
+    assert torch.equal(out[0], out[1])  # element-wise (hash_normal): bitwise across rows, see above
     single = EpisodeNoise(torch.tensor([[7]]), num_samples=3, flat_dim=4)(_td([0], [2])).get(ACTION_NOISE_KEY)
     assert torch.equal(single[0], out[0])
     # past the list's end (id -1) it still produces noise
@@ -61,7 +63,9 @@ def test_seeded_policy_feeds_the_reference_action_head():
     a = policy(obs.clone()).get(K.ACTION_SAMPLES_KEY)
     torch.manual_seed(123)  # the global RNG no longer matters
     b = policy(obs.clone()).get(K.ACTION_SAMPLES_KEY)
-    assert torch.equal(a, b)
-    assert torch.equal(a[0], a[1])  # same episode seed, same inputs -> same samples
+    assert torch.equal(a, b)  # the same call on the same data twice: bitwise
+    # same episode seed, same inputs -> same samples; but rows 0 and 1 of one batched matmul may round
+    # differently on some CPUs (MKL's AVX2 kernels): torch's float32 tolerance (rtol 1.3e-6, atol 1e-5)
+    torch.testing.assert_close(a[0], a[1])
     assert a[0].std(0).sum() > 0  # still K distinct samples
     assert not torch.equal(a, policy.policy(obs.clone()).get(K.ACTION_SAMPLES_KEY))  # noise is read from the key

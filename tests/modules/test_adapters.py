@@ -39,11 +39,27 @@ def test_contract_and_injected_noise():
     assert a.std(1).mean() > 0  # K distinct samples from one pass
     with set_interaction_type(InteractionType.DETERMINISTIC):
         d = backbone(td.clone())[K.ACTION_SAMPLES_KEY]
-    assert torch.equal(d[:, 0], d[:, 1])
+    assert torch.equal(d, d[:, :1].expand_as(d))  # one sample K times (next test), so bitwise on any CPU
     # untouched query copies == the model's own table: the adapter changes nothing until TTT
     inputs = model.prepare_inputs(td)
     own = model.sample_actions(model.embed_tokens(inputs["input_ids"]), inputs, noise.reshape(3, 4, 2, 2))
     assert torch.allclose(a, own)
+
+
+def test_deterministic_samples_are_one_sample_k_times(monkeypatch):
+    """K zero-noise rows of one batched pass may differ in the last bit (MKL's AVX2 kernels do, e.g. on an
+    AMD EPYC): emulated by a model whose rows differ by 1e-7; the collapsed samples are still equal."""
+    model = TinyMantis()
+    backbone = MantisAdapter(model, model.meta_query_ids, num_samples=4, num_slots=3)
+    own = model.sample_actions
+    monkeypatch.setattr(model, "sample_actions",
+                        lambda e, i, noise: own(e, i, noise) + 1e-7 * torch.arange(4.0).view(1, 4, 1, 1))
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        d = backbone(_batch())[K.ACTION_SAMPLES_KEY]
+    assert torch.equal(d, d[:, :1].expand_as(d))
+    with set_interaction_type(InteractionType.RANDOM):  # random samples are left as the model drew them
+        r = backbone(_batch().set(K.ACTION_NOISE_KEY, torch.zeros(3, 4, 4)))[K.ACTION_SAMPLES_KEY]
+    assert not torch.equal(r, r[:, :1].expand_as(r))
 
 
 def test_ttt_updates_only_the_slots_copies():

@@ -18,8 +18,8 @@ from t3vf_rl.modules.tokenizer import ByteTokenizer
 BACKBONES = ["reference", "hf-qwen2", "hf-llama"]
 
 
-def make(name: str, **overrides):
-    torch.manual_seed(0)
+def make(name: str, seed: int = 0, **overrides):
+    torch.manual_seed(seed)
     if name == "reference":
         return ReferenceVF(ReferenceVFConfig.tiny(**overrides))
     pytest.importorskip("transformers")
@@ -65,6 +65,24 @@ def actions(model, td, mode=InteractionType.DETERMINISTIC) -> torch.Tensor:
         return model(td.clone())[K.ACTION_SAMPLES_KEY]
 
 
+def fitted_loss_ratio(name: str, seed: int) -> float:
+    """Training loss after 40 AdamW steps on one fixed batch, over the loss before them."""
+    model = make(name, seed)
+    c = model.config
+    batch = inputs(model, 8, seed=seed)
+    batch[K.ACTION_CHUNK_KEY] = torch.full((8, c.chunk_size, c.action_dim), 0.5)
+    batch[FUTURE_IMAGE_KEY] = targets(model, 8, seed=seed + 1)
+    opt = torch.optim.AdamW(model.parameter_groups(), lr=3e-3)
+    torch.manual_seed(seed)
+    first = model.training_loss(batch)[0].item()
+    for _ in range(40):
+        loss, _ = model.training_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.training_loss(batch)[0].item() / first
+
+
 @pytest.fixture(params=BACKBONES)
 def name(request) -> str:
     return request.param
@@ -99,7 +117,7 @@ class TestForward:
         # per env, some coordinate differs across the K samples (an untrained head may saturate others)
         assert rand.std(1).flatten(1).max(1).values.min() > 1e-4
         det = actions(model, td, InteractionType.DETERMINISTIC)
-        assert det.std(1).max() == 0
+        assert det.std(1).max() == 0  # one sample K times (test_deterministic_samples_are_one_sample_k_times)
         # no interaction type set -> the config's default ("random")
         with torch.no_grad():
             spread = model(td.clone())[K.ACTION_SAMPLES_KEY].std(1).flatten(1).max(1).values
@@ -278,20 +296,13 @@ class TestTraining:
         assert any(p is model.image_queries.weight for p in groups[1]["params"])
 
     def test_a_few_steps_reduce_the_loss(self, name):
-        model = make(name)
-        c = model.config
-        batch = inputs(model, 8)
-        batch[K.ACTION_CHUNK_KEY] = torch.full((8, c.chunk_size, c.action_dim), 0.5)
-        batch[FUTURE_IMAGE_KEY] = targets(model, 8)
-        opt = torch.optim.AdamW(model.parameter_groups(), lr=3e-3)
-        torch.manual_seed(0)
-        first = model.training_loss(batch)[0].item()
-        for _ in range(40):
-            loss, _ = model.training_loss(batch)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        assert model.training_loss(batch)[0].item() < 0.8 * first
+        assert fitted_loss_ratio(name, seed=0) < 0.8
+
+    @pytest.mark.slow
+    @pytest.mark.parametrize("seed", range(10))
+    def test_a_few_steps_reduce_the_loss_for_every_seed(self, name, seed):
+        """Not a lucky seed: the same claim for 10 initialisations and batches."""
+        assert fitted_loss_ratio(name, seed) < 0.8
 
 
 class TestErrors:
@@ -390,6 +401,24 @@ class TestCheckpoint:
             load_checkpoint(tmp_path)
         with pytest.raises(CheckpointError, match="neither a directory nor a packaged"):
             load_checkpoint(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_deterministic_samples_are_one_sample_k_times(monkeypatch, fast):
+    """K zero-noise rows of one batched Euler pass may differ in the last bit (MKL's AVX2 kernels do, e.g. on
+    an AMD EPYC): emulated by offsets of 1e-7 per row, on the no-grad (fast) and the autograd Euler loop."""
+    model = make("reference")
+    head, k = model.action_head, model.config.num_samples
+    if fast:
+        own = head._fast_euler  # returns [B * K, flat]
+        monkeypatch.setattr(head, "_fast_euler",
+                            lambda x, c, dt: own(x, c, dt) + 1e-7 * (torch.arange(x.shape[0] * k) % k)[:, None])
+    else:
+        own = head.velocity  # [B, K, flat]
+        monkeypatch.setattr(head, "velocity", lambda x, t, c: own(x, t, c) + 1e-7 * torch.arange(float(k))[:, None])
+    with torch.set_grad_enabled(not fast), set_interaction_type(InteractionType.DETERMINISTIC):
+        det = model(inputs(model, 3))[K.ACTION_SAMPLES_KEY]
+    assert torch.equal(det, det[:, :1].expand_as(det))
 
 
 def test_unknown_config_field_rejected():

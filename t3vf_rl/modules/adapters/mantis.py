@@ -175,6 +175,10 @@ class MantisAdapter(VFBackbone):
         if samples.shape != (b, k, c, a):
             raise ValueError(f"{type(self.model).__name__}.sample_actions returned {tuple(samples.shape)}; "
                              f"expected [B, K, chunk, action_dim] = {[b, k, c, a]}")
+        if it not in (None, InteractionType.RANDOM):
+            # sample 0 K times, so the collapsed samples are equal bit for bit: K identical rows of one
+            # batched matmul may differ in the last bit on some CPUs (e.g. under MKL's AVX2 kernels)
+            samples = samples[:, :1].expand(-1, k, -1, -1).contiguous()
         tensordict.set(K.ACTION_SAMPLES_KEY, samples.reshape(*lead, k, c, a))
         return tensordict
 
