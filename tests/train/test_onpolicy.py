@@ -85,7 +85,7 @@ def test_collect_dimensions_choose_the_perturbed_episodes():
     assert [(s.dimension, s.level) for s in episode_specs(cfg)] == [
         ("camera", 1), ("light+noise", 2), ("camera", 3), ("light+noise", 4), ("camera", 5), ("light+noise", 1)]
     # few episodes per task, any number of dimensions: every (dimension, level) pair is covered across tasks
-    for dims in (["gain", "bias", "rotation"], ["camera"] * 5, ["camera", "light"] * 5):
+    for dims in (["bias", "rotation", "latency"], ["camera"] * 5, ["camera", "light"] * 5):
         cfg = CollectConfig(tasks=["all"], episodes_per_task=5, pool="train", clean_fraction=0.2, dimensions=dims)
         pairs = {(s.dimension, s.level) for s in episode_specs(cfg) if s.dimension != "clean"}
         assert pairs == {(d, lv) for d in dims for lv in range(1, 6)}, dims

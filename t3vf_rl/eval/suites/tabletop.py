@@ -68,7 +68,7 @@ class TabletopSuite:
         Optional part of a :class:`Suite` (see :func:`resolve_split`).
 
         Examples:
-            >>> TabletopSuite().split_for("eval", ["gain"])
+            >>> TabletopSuite().split_for("eval", ["bias"])
             'eval-dynamics'
         """
         from t3vf_rl.envs.dynamics_sets import dynamics_split_for
