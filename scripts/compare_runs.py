@@ -28,7 +28,7 @@ def _leaves(obj: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(obj, dict):
         out: dict[str, Any] = {}
         for k, v in obj.items():
-            if k in IGNORED or k.endswith("_time") or k.endswith("_seconds"):
+            if k in IGNORED or "time" in k or k.endswith("_seconds") or k.endswith("_s"):
                 continue
             out.update(_leaves(v, f"{prefix}.{k}" if prefix else str(k)))
         return out
