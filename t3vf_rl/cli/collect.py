@@ -34,9 +34,16 @@ MAX_MEMORY = FieldSpec("max_memory_gb", "float", DEFAULT_MAX_MEMORY_GB,
                        "Refuse to start when the estimated memory of the envs and the episode list exceeds this (GB).")
 #: Image sides the tabletop renderer accepts (``t3vf_rl.envs.tabletop.MAX_IMAGE_SIZE``).
 IMAGE_SIZES: tuple[int, int] = (8, 1024)
-#: Measured: one tabletop env ~20 MB at 64x64 plus ~16 bytes per pixel of its render size (~+16 MB at
-#: 1024x1024); one planned episode (spec, env list, noise flag) well under 1 KB.
-ENV_MB, PIXEL_BYTES, EPISODE_KB = 20.0, 16.0, 1.0
+#: Measured (peak anonymous memory of ``collect``, sampled every ms, 1-6 envs at 64x64 and 256x256;
+#: ``tests/train/test_memory.py``): each tabletop env ~14 MB plus ~16 bytes per pixel of its render
+#: size, ~8 MB once (TorchRL's SerialEnv closes the env it builds for the specs before the others);
+#: one planned episode (spec, env list, noise flag) well under 1 KB. Shared libraries (MuJoCo, EGL)
+#: are file-backed pages, not counted.
+ENV_MB, PIXEL_BYTES, ENV_BASE_MB, EPISODE_KB = 14.0, 16.0, 8.0, 1.0
+#: Copies of an episode's frames held at once while it finishes (the per-step rows, then the stacked episode).
+EPISODE_COPIES = 2
+#: Bytes of one frame besides its image: state, action, instruction tokens, flags.
+ROW_BYTES = 640
 
 
 def check(values: dict[str, Any]) -> None:
@@ -63,12 +70,7 @@ def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
         if t not in tasks:
             raise ConfigError(f"--tasks: invalid value {t!r}{did_you_mean(t, list(tasks))} "
                               f"(expected 'all' or some of {list(tasks)})")
-    episodes = len(names) * values["episodes_per_task"]
-    envs = min(values["num_envs"], episodes)
-    env_mb = ENV_MB + PIXEL_BYTES * values["image_size"] ** 2 / 1024**2
-    check_memory("--max-memory-gb", {f"{envs} envs x {env_mb:.0f} MB": envs * env_mb / 1024,
-                                     f"{episodes} planned episodes x {EPISODE_KB:g} KB": episodes * EPISODE_KB / 1024**2},
-                 values["max_memory_gb"])
+    check_memory("--max-memory-gb", memory_gb(values, tasks, names), values["max_memory_gb"])
     side = values["image_size"]
     rows = sum(tasks[t].horizon + 1 for t in names) * values["episodes_per_task"]
     need = rows * (3 * side * side + 256) / 1024**3  # image + state/action/tokens/indices per row
@@ -80,6 +82,33 @@ def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
     if need > free:
         raise ConfigError(f"--episodes-per-task: the dataset can take up to {need:.1f} GB ({rows} frames of "
                           f"{side}x{side}), but {root} has {free:.1f} GB free")
+
+
+def memory_gb(values: dict[str, Any], tasks: dict[str, Any], names: list[str]) -> dict[str, float]:
+    """``{description: GB}`` the collection will hold: the envs, the episodes in flight, the episode list.
+
+    The dataset itself is written to memory-mapped files as it grows (page
+    cache, not counted; its disk space is checked separately).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> parts = memory_gb({"episodes_per_task": 10, "num_envs": 4, "image_size": 64},
+        ...                   {"lift": SimpleNamespace(horizon=40)}, ["lift"])
+        >>> round(sum(parts.values()) * 1024)  # MB
+        68
+    """
+    episodes = len(names) * values["episodes_per_task"]
+    envs = min(values["num_envs"], episodes)
+    side = values["image_size"]
+    env_mb = ENV_MB + PIXEL_BYTES * side**2 / 1024**2
+    frames = max(tasks[t].horizon for t in names) + 1
+    flight_mb = EPISODE_COPIES * frames * (3 * side * side + ROW_BYTES) / 1024**2
+    return {
+        f"{envs} envs x {env_mb:.0f} MB": envs * env_mb / 1024,
+        f"renderer and simulator, once: {ENV_BASE_MB:g} MB": ENV_BASE_MB / 1024,
+        f"{envs} episodes in flight x {frames} frames of {side}x{side}": envs * flight_mb / 1024,
+        f"{episodes} planned episodes x {EPISODE_KB:g} KB": episodes * EPISODE_KB / 1024**2,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

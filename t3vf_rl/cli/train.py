@@ -55,6 +55,7 @@ def check(values: dict[str, Any]) -> None:
         raise ConfigError(f"--gap: got {gap}; expected an integer >= 1, or -1 for the model's foresight_gap")
     check_float("--lr", values["lr"], min=0.0, min_open=True, max=1.0, what=" (the peak learning rate)")
     check_float("--min-lr-ratio", values["min_lr_ratio"], min=0.0, max=1.0)
+    check_float("--max-memory-gb", values["max_memory_gb"], min=0.0, min_open=True)
     for name in ("weight_decay", "grad_clip", "action_weight", "image_weight", "max_minutes"):
         check_float(f"--{name.replace('_', '-')}", values[name], min=0.0)
     if values["action_weight"] == 0 and values["image_weight"] == 0:

@@ -115,6 +115,9 @@ class TrainConfig:
     """Seed of the first evaluation episode (disjoint from collection seeds)."""
     num_threads: int = 1
     """torch intra-op threads (1 avoids stalls on shared CPUs)."""
+    max_memory_gb: float = 8.0
+    """Refuse to start when the estimated memory (dataset in RAM, model and AdamW state, one step's
+    activations, the final evaluation's envs; ``t3vf_rl.train.memory``) exceeds this (GB)."""
     tensorboard: bool = True
     """Also write TensorBoard logs (if tensorboard is installed)."""
     progress: bool = True
@@ -369,6 +372,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         >>> summary = train(TrainConfig(dataset="runs/demos/clean", output="runs/x", steps=10))  # doctest: +SKIP
     """
     torch.set_num_threads(cfg.num_threads)
+    from t3vf_rl.train.memory import check_train_memory
+
+    estimate = check_train_memory(cfg)  # before anything big is allocated or any file written
+    logger.info("memory estimate: %.2f GB (limit %g GB)", estimate, cfg.max_memory_gb)
     run_dir = Path(cfg.output)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
