@@ -17,6 +17,7 @@ Run (2 shared cores: nice, one torch thread)::
 
     nice -n 10 python benchmarks/dynamics_room.py --checkpoints tabletop-perturbed \\
         tabletop-clean tabletop-meta --seeds 2 --out runs/dynamics_room.json
+    python benchmarks/dynamics_room.py --merge runs/a.json runs/b.json   # tables of several runs
 """
 
 from __future__ import annotations
@@ -70,8 +71,7 @@ def measure(checkpoints: Sequence[str], dims: Sequence[str], levels: Sequence[in
     shifted = {d: _episodes(d, levels, seeds, split) for d in dims}
     pairs = sorted({(e.task, e.seed) for eps in shifted.values() for e in eps})
     clean = [EpisodeSpec(t, "clean", 0, s) for t, s in pairs]
-    out: dict = {"split": split, "seeds_per_level": seeds, "episodes_per_cell": 8 * seeds,
-                 "expert": {}, "base": {}}
+    out: dict = {"split": split, "seeds_per_level": seeds, "expert": {}, "base": {}}
     sim = TabletopSim()
     for d, eps in shifted.items():
         out["expert"][d] = {}
@@ -100,24 +100,48 @@ def measure(checkpoints: Sequence[str], dims: Sequence[str], levels: Sequence[in
     return out
 
 
+def merge(datas: Sequence[dict]) -> dict:
+    """Several :func:`measure` results (other dims, levels or checkpoints) as one; later cells win."""
+    out: dict = {"split": datas[0]["split"], "seeds_per_level": sorted({d["seeds_per_level"] for d in datas}),
+                 "expert": {}, "base": {}}
+    for d in datas:
+        for dim, cells in d["expert"].items():
+            out["expert"].setdefault(dim, {}).update({int(k): v for k, v in cells.items()})
+        for ckpt, res in d["base"].items():
+            tgt = out["base"].setdefault(ckpt, {})
+            for dim, cells in res.items():
+                if isinstance(cells, dict):
+                    tgt.setdefault(dim, {}).update({int(k): v for k, v in cells.items()})
+    return out
+
+
 def to_markdown(data: dict) -> str:
-    """One table per checkpoint (base, paired clean, drop) and the expert table."""
-    lines = [f"Split `{data['split']}-<dim>` (train pool), {data['episodes_per_cell']} episodes per cell "
-             f"(8 tasks x {data['seeds_per_level']} seeds); success %."]
+    """The expert table and one table per checkpoint: base success (drop vs the paired clean, points)."""
+    seeds = data["seeds_per_level"]
+    seeds = seeds if isinstance(seeds, list) else [seeds]
+    lines = [f"Split `{data['split']}-<dim>` (train pool), 8 tasks x {' or '.join(map(str, seeds))} seeds per "
+             "cell; success %."]
     dims = list(data["expert"])
-    levels = list(next(iter(data["expert"].values())))
+    levels = sorted({int(lv) for cells in data["expert"].values() for lv in cells})
     head = "| | " + " | ".join(f"L{lv}" for lv in levels) + " |"
     sep = "|---|" + "---:|" * len(levels)
-    lines += ["", "Shift-aware expert (compensated / uncompensated):", "", head, sep]
+
+    def cell(cells: dict, lv: int, fmt) -> str:
+        c = cells.get(lv, cells.get(str(lv)))
+        return "-" if c is None else fmt(c)
+
+    lines += ["", "Shift-aware expert, compensated / uncompensated:", "", head, sep]
     for d in dims:
-        cells = [f"{data['expert'][d][lv]['compensated']:.0f} / {data['expert'][d][lv]['uncompensated']:.0f}"
+        cells = [cell(data["expert"][d], lv, lambda c: f"{c['compensated']:.0f} / {c['uncompensated']:.0f}")
                  for lv in levels]
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
     for ckpt, res in data["base"].items():
-        lines += ["", f"`{ckpt}` base (drop vs the paired clean episodes, points); clean overall "
-                  f"{res['clean']:.1f} % of {res['episodes_clean']}:", "", head, sep]
+        lines += ["", f"`{ckpt}` base (base - paired clean, points):", "", head, sep]
         for d in dims:
-            cells = [f"{res[d][lv]['base']:.0f} ({-res[d][lv]['drop']:+.0f})" for lv in levels]
+            if d not in res:
+                continue
+            cells = [cell(res[d], lv, lambda c: f"{c['base']:.0f} ({-c['drop']:+.0f}, n={c['episodes']})")
+                     for lv in levels]
             lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -131,8 +155,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--split", default="validation", choices=("validation",),
                    help="only validation: magnitudes are never tuned on eval")
     p.add_argument("--out", default="", help="write the JSON here (and the table next to it as .md)")
+    p.add_argument("--merge", nargs="*", default=[], help="only print the tables of these JSON results, merged")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    if args.merge:
+        print(to_markdown(merge([json.loads(Path(f).read_text()) for f in args.merge])))
+        return 0
     data = measure(args.checkpoints, args.dims, args.levels, args.seeds, args.split)
     md = to_markdown(data)
     print(md)
