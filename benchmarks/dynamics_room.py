@@ -36,6 +36,7 @@ from t3vf_rl.envs import (
     EpisodeSpec,
     TabletopSim,
     expert_action,
+    expert_command,
     get_episode_set,
 )
 
@@ -51,7 +52,7 @@ def _episodes(dim: str, levels: Sequence[int], seeds: int, split: str) -> list[E
 def _expert(sim: TabletopSim, spec: EpisodeSpec, compensate: bool) -> bool:
     sim.reset(spec)
     while True:
-        a = sim.expert_action() if compensate else expert_action(sim.task, sim.scene_state())
+        a = expert_command(sim) if compensate else expert_action(sim.task, sim.scene_state())
         _, _, terminated, truncated = sim.step(a)
         if terminated or truncated:
             return bool(terminated)

@@ -1,11 +1,7 @@
 """t3vf_rl: test-time training for Visual-Foresight VLA models (T3VF) on TorchRL."""
 
-import os
-
-# mujoco fixes its GL backend at import (torchrl imports it); headless machines need EGL.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from t3vf_rl._version import __version__  # noqa: E402  (one source with pyproject.toml)
+# MUJOCO_GL (EGL by default) is set once, where the GL context is made: t3vf_rl.envs.scene.
+from t3vf_rl._version import __version__  # one source with pyproject.toml
 
 __all__ = ["keys", "__version__"]
 

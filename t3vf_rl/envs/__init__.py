@@ -6,16 +6,19 @@ Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
 See ``docs/envs.md``.
 """
 
-import os
+# MUJOCO_GL (EGL by default) is set once, in t3vf_rl.envs.scene, where the GL context is made.
 
-# mujoco picks its GL backend at import; headless machines need EGL (see scene.ensure_gl_backend).
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
-from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift  # noqa: E402
-from t3vf_rl.envs.experts import ScriptedExpert, expert_action, expert_actions, find_sims  # noqa: E402
-from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs  # noqa: E402
-from t3vf_rl.envs.perturbations import (  # noqa: E402
+from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes
+from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift
+from t3vf_rl.envs.experts import (
+    ScriptedExpert,
+    expert_action,
+    expert_actions,
+    expert_command,
+    find_sims,
+)
+from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs
+from t3vf_rl.envs.perturbations import (
     ALL_DIMENSIONS,
     DIMENSIONS,
     LEVELS,
@@ -24,10 +27,10 @@ from t3vf_rl.envs.perturbations import (  # noqa: E402
     EpisodeSpec,
     sample_episode,
 )
-from t3vf_rl.envs.queue import EpisodeQueue, QueueView  # noqa: E402
-from t3vf_rl.envs.tabletop import TabletopSim  # noqa: E402
-from t3vf_rl.envs.tasks import TASKS, SceneState, TaskDef, get_task  # noqa: E402
-from t3vf_rl.envs.torchrl_env import TabletopEnv  # noqa: E402
+from t3vf_rl.envs.queue import EpisodeQueue, QueueView
+from t3vf_rl.envs.tabletop import TabletopSim
+from t3vf_rl.envs.tasks import TASKS, SceneState, TaskDef, get_task
+from t3vf_rl.envs.torchrl_env import TabletopEnv
 
 register_envs()
 
@@ -52,6 +55,7 @@ __all__ = [
     "TaskDef",
     "expert_action",
     "expert_actions",
+    "expert_command",
     "find_sims",
     "get_episode_set",
     "get_task",

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from t3vf_rl.envs.experts import expert_command
 from t3vf_rl.envs.perturbations import EpisodeSpec
 from t3vf_rl.envs.tabletop import TabletopSim
 
@@ -27,7 +28,7 @@ def run_expert(sim: TabletopSim, spec: EpisodeSpec) -> tuple[bool, int]:
     """
     sim.reset(spec)
     while True:
-        _, _, terminated, truncated = sim.step(sim.expert_action())
+        _, _, terminated, truncated = sim.step(expert_command(sim))
         if terminated or truncated:
             return terminated, sim.steps
 

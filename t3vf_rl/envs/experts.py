@@ -13,8 +13,6 @@ other processes (``ParallelEnv``) are out of reach and raise a clear error.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -22,15 +20,11 @@ from tensordict.nn import TensorDictModuleBase
 
 from t3vf_rl import keys
 from t3vf_rl.envs.scene import BLOCK_HALF, PLATE_TOP
+from t3vf_rl.envs.tabletop import MAX_DELTA, TabletopSim
 from t3vf_rl.envs.tasks import SceneState, TaskDef
 
-if TYPE_CHECKING:
-    from t3vf_rl.envs.tabletop import TabletopSim
+__all__ = ["expert_action", "expert_command", "expert_actions", "find_sims", "ScriptedExpert", "MAX_DELTA"]
 
-__all__ = ["expert_action", "expert_actions", "find_sims", "ScriptedExpert"]
-
-#: Metres of mocap travel per unit action (also the controller's gain scale).
-MAX_DELTA: float = 0.025
 HOVER_Z: float = 0.12
 GRASP_Z: float = 0.031  # hand height that centres the fingers on a resting block
 PUSH_Z: float = 0.031
@@ -128,6 +122,29 @@ def expert_action(task: TaskDef, state: SceneState) -> np.ndarray:
     raise ValueError(f"No expert for task kind {task.kind!r}.")
 
 
+def expert_command(sim: TabletopSim) -> np.ndarray:
+    """The command the scripted expert sends in ``sim``'s current state.
+
+    :func:`expert_action` on the sim's task and true state; under a dynamics
+    shift, the *compensated* command (what the robot must send so that, after
+    the shift, it moves as the expert intends): demonstrations record it and
+    the oracle labels of ``diagnose`` use it. (It was ``TabletopSim.expert_action()``:
+    the sim knows no controller, the controller reads the sim.)
+
+    Examples:
+        >>> from t3vf_rl.envs import EpisodeSpec, TabletopSim
+        >>> sim = TabletopSim()
+        >>> _ = sim.reset(EpisodeSpec("lift_red", "gain", 5, seed=0))
+        >>> intended = expert_action(sim.task, sim.scene_state())
+        >>> bool((expert_command(sim) == sim.config.dynamics.compensate(intended)).all())
+        True
+    """
+    a = expert_action(sim.task, sim.scene_state())
+    if sim.config is not None and sim.config.dynamics is not None:
+        a = sim.config.dynamics.compensate(a)
+    return a
+
+
 def find_sims(env) -> list[TabletopSim]:
     """The :class:`~t3vf_rl.envs.TabletopSim` of every sub-env of ``env``, in batch order.
 
@@ -159,7 +176,7 @@ def find_sims(env) -> list[TabletopSim]:
 def expert_actions(env) -> torch.Tensor:
     """Expert actions of every sub-env of ``env`` as a float32 ``[N, 4]`` tensor."""
     sims = find_sims(env)
-    return torch.from_numpy(np.stack([s.expert_action() for s in sims]))
+    return torch.from_numpy(np.stack([expert_command(s) for s in sims]))
 
 
 class ScriptedExpert(TensorDictModuleBase):
@@ -198,7 +215,7 @@ class ScriptedExpert(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sims = find_sims(self.env[0])
-        action = np.stack([s.expert_action() for s in sims])
+        action = np.stack([expert_command(s) for s in sims])
         if self.noise_std > 0:
             action = np.clip(action + self._rng.normal(0, self.noise_std, action.shape), -1, 1)
         action = torch.as_tensor(action, dtype=torch.float32).reshape(*tensordict.batch_size, 4)

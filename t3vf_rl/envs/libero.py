@@ -113,7 +113,8 @@ def libero_available() -> bool:
 
 
 def _benchmark(suite: str):
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    import t3vf_rl.envs.scene  # noqa: F401 - sets MUJOCO_GL (once, there), which robosuite reads when imported
+
     try:
         from libero.libero import benchmark
     except ImportError as err:

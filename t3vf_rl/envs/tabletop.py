@@ -24,24 +24,20 @@ xyz command through its :class:`~t3vf_rl.envs.dynamics.DynamicsShift` first.
 from __future__ import annotations
 
 import logging
-import os
 from collections import OrderedDict
 from collections.abc import Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # its GL backend is chosen where the GL context is made (envs.scene), not at import
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from t3vf_rl.envs.experts import MAX_DELTA, expert_action  # noqa: E402
-from t3vf_rl.envs.perturbations import (  # noqa: E402
+from t3vf_rl.envs.perturbations import (
     DISTRACTOR_SHAPES,
     EpisodeConfig,
     EpisodeSpec,
     apply_noise,
     sample_episode,
 )
-from t3vf_rl.envs.scene import (  # noqa: E402
+from t3vf_rl.envs.scene import (
     BLOCK_HALF,
     BLOCK_NAMES,
     FINGER_MAX,
@@ -52,14 +48,16 @@ from t3vf_rl.envs.scene import (  # noqa: E402
     build_scene,
     ensure_gl_backend,
 )
-from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task  # noqa: E402
+from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task
 
-__all__ = ["TabletopSim", "STATE_DIM", "ACTION_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH"]
+__all__ = ["TabletopSim", "STATE_DIM", "ACTION_DIM", "MAX_DELTA", "WORKSPACE_LOW", "WORKSPACE_HIGH"]
 
 logger = logging.getLogger(__name__)
 
 STATE_DIM: int = 4
 ACTION_DIM: int = 4
+#: Metres of mocap travel per unit action (``a[:3] * MAX_DELTA``; also the experts' gain scale).
+MAX_DELTA: float = 0.025
 #: Bounds of the mocap target (hand position), metres. z >= 0.03 keeps the fingertips off the table.
 WORKSPACE_LOW = np.array([-0.26, -0.2, 0.03])
 WORKSPACE_HIGH = np.array([0.26, 0.22, 0.26])
@@ -118,7 +116,8 @@ class TabletopSim:
         >>> obs = sim.reset(EpisodeSpec("lift_red", "light", 3, seed=0))
         >>> obs["image"].shape, obs["state"].shape
         ((64, 64, 3), (4,))
-        >>> obs, reward, terminated, truncated = sim.step(sim.expert_action())
+        >>> from t3vf_rl.envs.experts import expert_command
+        >>> obs, reward, terminated, truncated = sim.step(expert_command(sim))
     """
 
     renders: int = 0
@@ -309,18 +308,6 @@ class TabletopSim:
             grip=d.xpos[h.hand_body].copy(),
             finger=float(0.5 * (d.qpos[h.finger_qpos[0]] + d.qpos[h.finger_qpos[1]])),
         )
-
-    def expert_action(self) -> np.ndarray:
-        """The scripted expert's action for the current state.
-
-        Under a dynamics shift it is the *compensated* command (what the robot
-        must send so that, after the shift, it moves as the expert intends):
-        demonstrations record it and the oracle labels of ``diagnose`` use it.
-        """
-        a = expert_action(self.task, self.scene_state())
-        if self.config is not None and self.config.dynamics is not None:
-            a = self.config.dynamics.compensate(a)
-        return a
 
     def render_clean(self) -> np.ndarray:
         """The ``[H, W, 3]`` uint8 frame of the main camera, before sensor noise."""

@@ -5,7 +5,7 @@ import json
 import subprocess
 import sys
 
-from t3vf_rl.envs import EpisodeSpec, TabletopSim
+from t3vf_rl.envs import EpisodeSpec, TabletopSim, expert_command
 
 SPECS = [
     ("push_green_to_zone", "noise", 4, 3),
@@ -24,7 +24,7 @@ def fingerprint(sim: TabletopSim) -> list[str]:
         for _ in range(6):
             h.update(obs["image"].tobytes())
             h.update(obs["state"].tobytes())
-            obs, *_ = sim.step(sim.expert_action())
+            obs, *_ = sim.step(expert_command(sim))
         out.append(h.hexdigest())
     return out
 

@@ -24,7 +24,7 @@ from t3vf_rl.envs.dynamics import (
     sample_dynamics,
 )
 from t3vf_rl.envs.evaluate_experts import run_expert
-from t3vf_rl.envs.experts import MAX_DELTA, expert_action
+from t3vf_rl.envs.experts import MAX_DELTA, expert_action, expert_command
 
 TASK = "put_red_on_plate"
 
@@ -149,7 +149,7 @@ def test_expert_compensates(sim):
     for d in DYNAMICS_DIMENSIONS:
         sim.reset(EpisodeSpec(TASK, d, 5, 2))
         intended = expert_action(sim.task, sim.scene_state())
-        sent = sim.expert_action()
+        sent = expert_command(sim)
         assert np.abs(sent - intended).max() > 1e-3, d  # the label is the compensated command
         shift = sim.config.dynamics
         got, want = shift.apply(sent)[:3], intended[:3].astype(np.float64)

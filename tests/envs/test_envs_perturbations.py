@@ -5,7 +5,7 @@ import difflib
 import numpy as np
 import pytest
 
-from t3vf_rl.envs import DIMENSIONS, EpisodeSpec, sample_episode
+from t3vf_rl.envs import DIMENSIONS, EpisodeSpec, expert_command, sample_episode
 from t3vf_rl.envs.perturbations import _NOISE_KINDS, _VOCAB, _magnitude
 from t3vf_rl.envs.scene import BACKGROUND_TEXTURES, DISTRACTOR_SHAPES
 
@@ -17,7 +17,7 @@ def _snap(sim, spec, steps=0):
     obs = sim.reset(spec)
     imgs = [obs["image"].astype(np.float32)]
     for _ in range(steps):
-        obs, *_ = sim.step(sim.expert_action())
+        obs, *_ = sim.step(expert_command(sim))
         imgs.append(obs["image"].astype(np.float32))
     s = sim.scene_state()
     return {

@@ -7,7 +7,7 @@ import threading
 import mujoco
 import numpy as np
 
-from t3vf_rl.envs import EpisodeSpec, TabletopSim
+from t3vf_rl.envs import EpisodeSpec, TabletopSim, expert_command
 from t3vf_rl.envs.scene import SharedContextRenderer, release_gl_context
 
 
@@ -31,7 +31,7 @@ def test_shared_context_renders_are_bit_identical_to_mujoco_renderer():
             sim.reset(spec)
         for _ in range(3):  # interleaved: every renderer draws into its own buffer of the one context
             for sim in sims:
-                sim.step(sim.expert_action())
+                sim.step(expert_command(sim))
                 got = sim.render_clean()
                 want = _stock(sim)
                 np.testing.assert_array_equal(got, want)
