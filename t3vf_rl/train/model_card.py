@@ -47,7 +47,6 @@ def _pct(x: float) -> str:
 def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta: dict[str, Any],
                 train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str) -> str:
     """The markdown of the model card."""
-    lvl_key = next((k for k in bench if k.startswith("level") and not k.endswith("_s")), None)
     lines = [
         f"# `{name}`",
         "",
@@ -101,6 +100,14 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         ),
         f"- Reproduce: `{command}` (config in `train_config.json`, dataset meta in `dataset_meta.json`).",
         "",
+    ]
+    return "\n".join([*lines, *_results_lines(name, summary, bench)])
+
+
+def _results_lines(name: str, summary: dict[str, Any], bench: dict[str, Any]) -> list[str]:
+    """The card's results (success tables, held-out foresight) and limitations."""
+    lvl_key = next((k for k in bench if k.startswith("level") and not k.endswith("_s")), None)
+    lines = [
         "## Results",
         "",
         f"Base policy (no TTT), `{bench['mode']}` mode: mean of K = 5 sampled chunks, first step executed, "
@@ -137,7 +144,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         "at level 3: a 95% interval is about +-15 points per dimension, +-6 points on the average).",
         "",
     ]
-    return "\n".join(lines)
+    return lines
 
 
 def install(name: str, run_dir: str, bench_json: str, wall_json: str | None = None) -> Path:
