@@ -33,7 +33,7 @@ Why these three: each is invisible in any one frame, each is revealed by
 one or two steps of motion (the attained displacement beside the command),
 they are three different ways an actuation can go wrong (offset, direction,
 timing), and each has an exact remedy the scripted expert can apply
-(:func:`shift_aware_expert_action`: invert the affine map, plan from the
+(:func:`t3vf_rl.envs.experts.shift_aware_expert_action`: invert the affine map, plan from the
 hand's position once the commands in flight have acted), so every task stays
 solvable. Left out: a **gain** on the commanded displacement (``(1 + 0.12
 m)^{+-1}``, then ``(1 + 0.3 m)^{+-1}``, up to 2.4x / 0.42x at L5) was tried
@@ -66,7 +66,6 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import zlib
 from collections.abc import Sequence
@@ -83,7 +82,6 @@ __all__ = [
     "LATENCY_STEPS_PER_LEVEL",
     "DelayLine",
     "delay_line",
-    "shift_aware_expert_action",
 ]
 
 #: The dynamics dimensions (a second family beside the seven visual ones).
@@ -216,43 +214,6 @@ class DelayLine:
 def delay_line(shift: DynamicsShift | None) -> DelayLine | None:
     """A fresh :class:`DelayLine` for an episode with a delay, else ``None`` (the env's reset calls it)."""
     return DelayLine(shift.delay) if shift is not None and shift.delay > 0 else None
-
-
-def shift_aware_expert_action(task, state, shift: DynamicsShift, line: DelayLine | None) -> np.ndarray:
-    """The scripted expert's command under ``shift``: what to send so the arm moves as the expert intends.
-
-    The motion part is planned from where the hand *will* be once the
-    commands still in ``line`` have acted (a Smith predictor: the stateless
-    waypoint expert on the looked-ahead state), then inverted through the
-    affine map (:meth:`DynamicsShift.compensate`); the gripper part is the
-    expert's on the true state (the gripper is never delayed).
-
-    Args:
-        task: the :class:`~t3vf_rl.envs.tasks.TaskDef`.
-        state: the true :class:`~t3vf_rl.envs.tasks.SceneState`.
-        shift: the episode's shift.
-        line: the env's delay line (``None`` without latency).
-    """
-    # experts import torch: not at module level
-    from t3vf_rl.envs.experts import MAX_DELTA, expert_action
-
-    a = expert_action(task, state)
-    if line is not None:
-        a[:3] = expert_action(task, _looked_ahead(task, state, line.pending() * MAX_DELTA))[:3]
-    return shift.compensate(a)
-
-
-def _looked_ahead(task, state, offset: np.ndarray):
-    """``state`` once the hand has moved by ``offset``, carrying the block it holds or pushes."""
-    from t3vf_rl.envs.experts import _held, _in_push_contact
-
-    blocks = dict(state.blocks)
-    obj = task.obj
-    if _held(state, obj):
-        blocks[obj] = blocks[obj] + offset
-    elif task.kind == "push" and _in_push_contact(state, obj, state.zone):
-        blocks[obj] = blocks[obj] + np.array([offset[0], offset[1], 0.0])
-    return dataclasses.replace(state, grip=state.grip + offset, blocks=blocks)
 
 
 # ----------------------------------------------------------------------------- sampling

@@ -13,7 +13,7 @@ other processes (``ParallelEnv``) are out of reach and raise a clear error.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import dataclasses
 
 import numpy as np
 import torch
@@ -21,16 +21,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from t3vf_rl import keys
+from t3vf_rl.envs.dynamics import DelayLine, DynamicsShift
 from t3vf_rl.envs.scene import BLOCK_HALF, PLATE_TOP
+from t3vf_rl.envs.tabletop import MAX_DELTA, TabletopSim
 from t3vf_rl.envs.tasks import SceneState, TaskDef
 
-if TYPE_CHECKING:
-    from t3vf_rl.envs.tabletop import TabletopSim
+__all__ = ["expert_action", "expert_command", "shift_aware_expert_action", "expert_actions", "find_sims", "ScriptedExpert", "MAX_DELTA"]
 
-__all__ = ["expert_action", "expert_actions", "find_sims", "ScriptedExpert"]
-
-#: Metres of mocap travel per unit action (also the controller's gain scale).
-MAX_DELTA: float = 0.025
 HOVER_Z: float = 0.12
 GRASP_Z: float = 0.031  # hand height that centres the fingers on a resting block
 PUSH_Z: float = 0.031
@@ -141,6 +138,60 @@ def expert_action(task: TaskDef, state: SceneState) -> np.ndarray:
     raise ValueError(f"No expert for task kind {task.kind!r}.")
 
 
+def expert_command(sim: TabletopSim) -> np.ndarray:
+    """The command the scripted expert sends in ``sim``'s current state.
+
+    :func:`expert_action` on the sim's task and true state; under a dynamics
+    shift, the *compensated* command (what the robot must send so that, after
+    the shift, it moves as the expert intends): demonstrations record it and
+    the oracle labels of ``diagnose`` use it. (It was ``TabletopSim.expert_action()``:
+    the sim knows no controller, the controller reads the sim.)
+
+    Examples:
+        >>> from t3vf_rl.envs import EpisodeSpec, TabletopSim
+        >>> sim = TabletopSim()
+        >>> _ = sim.reset(EpisodeSpec("lift_red", "bias", 5, seed=0))
+        >>> intended = expert_action(sim.task, sim.scene_state())
+        >>> bool((expert_command(sim) == sim.config.dynamics.compensate(intended)).all())  # no delay line
+        True
+    """
+    if sim.config is None or sim.config.dynamics is None:
+        return expert_action(sim.task, sim.scene_state())
+    return shift_aware_expert_action(sim.task, sim.scene_state(), sim.config.dynamics, sim._delay)
+
+
+def shift_aware_expert_action(task, state, shift: DynamicsShift, line: DelayLine | None) -> np.ndarray:
+    """The scripted expert's command under ``shift``: what to send so the arm moves as the expert intends.
+
+    The motion part is planned from where the hand *will* be once the
+    commands still in ``line`` have acted (a Smith predictor: the stateless
+    waypoint expert on the looked-ahead state), then inverted through the
+    affine map (:meth:`DynamicsShift.compensate`); the gripper part is the
+    expert's on the true state (the gripper is never delayed).
+
+    Args:
+        task: the :class:`~t3vf_rl.envs.tasks.TaskDef`.
+        state: the true :class:`~t3vf_rl.envs.tasks.SceneState`.
+        shift: the episode's shift.
+        line: the env's delay line (``None`` without latency).
+    """
+    a = expert_action(task, state)
+    if line is not None:
+        a[:3] = expert_action(task, _looked_ahead(task, state, line.pending() * MAX_DELTA))[:3]
+    return shift.compensate(a)
+
+
+def _looked_ahead(task, state, offset: np.ndarray):
+    """``state`` once the hand has moved by ``offset``, carrying the block it holds or pushes."""
+    blocks = dict(state.blocks)
+    obj = task.obj
+    if _held(state, obj):
+        blocks[obj] = blocks[obj] + offset
+    elif task.kind == "push" and _in_push_contact(state, obj, state.zone):
+        blocks[obj] = blocks[obj] + np.array([offset[0], offset[1], 0.0])
+    return dataclasses.replace(state, grip=state.grip + offset, blocks=blocks)
+
+
 def find_sims(env) -> list[TabletopSim]:
     """The :class:`~t3vf_rl.envs.TabletopSim` of every sub-env of ``env``, in batch order.
 
@@ -172,7 +223,7 @@ def find_sims(env) -> list[TabletopSim]:
 def expert_actions(env) -> torch.Tensor:
     """Expert actions of every sub-env of ``env`` as a float32 ``[N, 4]`` tensor."""
     sims = find_sims(env)
-    return torch.from_numpy(np.stack([s.expert_action() for s in sims]))
+    return torch.from_numpy(np.stack([expert_command(s) for s in sims]))
 
 
 class ScriptedExpert(TensorDictModuleBase):
@@ -211,7 +262,7 @@ class ScriptedExpert(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sims = find_sims(self.env[0])
-        action = np.stack([s.expert_action() for s in sims])
+        action = np.stack([expert_command(s) for s in sims])
         if self.noise_std > 0:
             action = np.clip(action + self._rng.normal(0, self.noise_std, action.shape), -1, 1)
         action = torch.as_tensor(action, dtype=torch.float32).reshape(*tensordict.batch_size, 4)

@@ -25,7 +25,7 @@ from t3vf_rl.envs.dynamics import (
     sample_dynamics,
 )
 from t3vf_rl.envs.evaluate_experts import run_expert
-from t3vf_rl.envs.experts import MAX_DELTA, expert_action
+from t3vf_rl.envs.experts import MAX_DELTA, expert_action, expert_command
 
 TASK = "put_red_on_plate"
 
@@ -178,7 +178,7 @@ def test_expert_compensates(sim):
     for d in ("bias", "rotation"):
         sim.reset(EpisodeSpec(TASK, d, 5, 2))
         intended = expert_action(sim.task, sim.scene_state())
-        sent = sim.expert_action()
+        sent = expert_command(sim)
         assert np.abs(sent - intended).max() > 1e-3, d  # the label is the compensated command
         shift = sim.config.dynamics
         got, want = shift.apply(sent)[:3], intended[:3].astype(np.float64)
@@ -198,10 +198,10 @@ def test_expert_looks_ahead_under_latency(sim):
     # the expert's command plans from where the hand will be once the commands in flight acted
     sim.reset(EpisodeSpec(TASK, "latency", 5, 2))
     for _ in range(3):
-        sim.step(sim.expert_action())
+        sim.step(expert_command(sim))
     naive = expert_action(sim.task, sim.scene_state())
     assert np.abs(sim._delay.pending()).max() > 0.1
-    assert np.abs(sim.expert_action()[:3] - naive[:3]).max() > 0.1
+    assert np.abs(expert_command(sim)[:3] - naive[:3]).max() > 0.1
     ok = [run_expert(sim, EpisodeSpec(t, "latency", 5, 20017))[0] for t in TASKS]
     assert all(ok), ok
 
