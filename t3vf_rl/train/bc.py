@@ -40,8 +40,9 @@ import torch
 from torch import nn
 
 from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
-from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY, ReferenceVF, ReferenceVFConfig
+from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY, ReferenceVF
 from t3vf_rl.train.dataset import DemoDataset, EpisodeSampler, split_episodes
+from t3vf_rl.train.model import build_model
 
 __all__ = [
     "TrainConfig",
@@ -169,28 +170,6 @@ def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) 
         return (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
-def build_model(cfg: TrainConfig) -> ReferenceVF:
-    """The model the run trains (seeded by ``cfg.seed``; or ``cfg.init_checkpoint``'s weights)."""
-    if cfg.init_checkpoint:
-        init = load_checkpoint(cfg.init_checkpoint)
-        overrides = json.loads(cfg.model_overrides) if cfg.model_overrides else {}
-        overrides.update(action_loss_weight=cfg.action_weight, image_loss_weight=cfg.image_weight)
-        model = type(init)(type(init.config)(**{**init.config.to_dict(), **overrides}))
-        model.load_state_dict(init.state_dict())  # an override that changes a shape fails here
-        return model.train()
-    if cfg.preset == "default":
-        mcfg = ReferenceVFConfig()
-    elif cfg.preset == "tiny":
-        mcfg = ReferenceVFConfig.tiny(image_size=64, max_instruction_length=64)
-    else:
-        raise ValueError(f"preset={cfg.preset!r} is unknown; expected 'default' or 'tiny'")
-    overrides = json.loads(cfg.model_overrides) if cfg.model_overrides else {}
-    overrides.update(action_loss_weight=cfg.action_weight, image_loss_weight=cfg.image_weight)
-    mcfg = ReferenceVFConfig(**{**mcfg.to_dict(), **overrides})
-    torch.manual_seed(cfg.seed)
-    return ReferenceVF(mcfg)
 
 
 # ---------------------------------------------------------------------- checkpoints

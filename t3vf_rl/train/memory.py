@@ -58,7 +58,7 @@ INDEX_BYTES_PER_ROW: int = 4 * 8
 
 def _parameter_count(cfg: Any) -> int:
     """Parameters of the model ``cfg`` trains, without allocating them."""
-    from t3vf_rl.train.bc import build_model
+    from t3vf_rl.train.model import build_model
 
     if cfg.init_checkpoint:
         from safetensors import safe_open
@@ -129,7 +129,7 @@ def _saved_bytes(model: torch.nn.Module, loss_fn) -> int:
 
 def step_memory_gb(cfg: Any) -> dict[str, float]:
     """``{description: GB}`` of one optimisation step at ``cfg``'s batch (measured per sample, see above)."""
-    from t3vf_rl.train.bc import build_model
+    from t3vf_rl.train.model import build_model
 
     with torch.random.fork_rng():  # the probe never moves the run's random streams
         model = build_model(cfg).train()
@@ -181,7 +181,7 @@ def check_train_memory(cfg: Any) -> float:
     The dataset and the model are checked first (nothing allocated), then the
     step is probed. Returns the total estimate in GB.
     """
-    from t3vf_rl.cli._args import check_memory
+    from t3vf_rl.validation import check_memory
 
     parts = {**dataset_memory_gb(cfg.dataset), **model_memory_gb(cfg)}
     check_memory("--max-memory-gb", parts, cfg.max_memory_gb)
