@@ -36,7 +36,6 @@ import numpy as np  # noqa: E402
 from t3vf_rl.envs.dynamics import DelayLine, delay_line, shift_aware_expert_action  # noqa: E402
 from t3vf_rl.envs.experts import MAX_DELTA, expert_action  # noqa: E402
 from t3vf_rl.envs.perturbations import (  # noqa: E402
-    DISTRACTOR_SHAPES,
     EpisodeConfig,
     EpisodeSpec,
     apply_noise,
@@ -45,6 +44,7 @@ from t3vf_rl.envs.perturbations import (  # noqa: E402
 from t3vf_rl.envs.scene import (  # noqa: E402
     BLOCK_HALF,
     BLOCK_NAMES,
+    DISTRACTOR_SHAPES,
     FINGER_MAX,
     PLATE_HALF_HEIGHT,
     SURFACES,

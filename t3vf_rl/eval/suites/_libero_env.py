@@ -17,6 +17,7 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
+from t3vf_rl.envs.perturbations import apply_noise, axis_quat, quat_mul, random_sign
 from t3vf_rl.envs.queue import QueueView
 from t3vf_rl.eval.suites._libero_episode import (
     _NOISE_KINDS,
@@ -37,18 +38,6 @@ logger = logging.getLogger(__name__)
 
 
 # ------------------------------------------------------------------------------------------ geometry
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # wxyz (MuJoCo)
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
-
-
-def _axis_quat(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
-
-
 def _quat2axisangle(quat_xyzw: np.ndarray) -> np.ndarray:
     """robosuite's ``quat2axisangle`` (the state the LIBERO datasets carry)."""
     w = float(np.clip(quat_xyzw[3], -1.0, 1.0))
@@ -245,15 +234,15 @@ class LiberoEnv(EnvBase):
         z = float(np.median(sim.data.xpos[objects, 2])) if objects else 0.9
         t = (z - xpos[2]) / forward[2] if abs(forward[2]) > 1e-6 else 1.0
         pivot = xpos + max(t, 0.1) * forward  # the point of the scene the camera looks at
-        yaw = math.radians(12.0 * m) * (1.0 if rng.random() < 0.5 else -1.0)
-        roll = math.radians(2.0 * m) * (1.0 if rng.random() < 0.5 else -1.0)
-        rz = _axis_quat(np.array([0.0, 0.0, 1.0]), yaw)
+        yaw = math.radians(12.0 * m) * random_sign(rng)
+        roll = math.radians(2.0 * m) * random_sign(rng)
+        rz = axis_quat(np.array([0.0, 0.0, 1.0]), yaw)
         c, s = math.cos(yaw), math.sin(yaw)
         offset = (np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ (xpos - pivot)) * (1.0 + 0.07 * m)
         # the camera is a child of the world body in LIBERO's arenas: model pose == world pose
         sim.model.cam_pos[self._cam_id] = pivot + offset
-        quat = _quat_mul(rz, quat0)
-        sim.model.cam_quat[self._cam_id] = _quat_mul(quat, _axis_quat(np.array([0.0, 0.0, 1.0]), roll))
+        quat = quat_mul(rz, quat0)
+        sim.model.cam_quat[self._cam_id] = quat_mul(quat, axis_quat(np.array([0.0, 0.0, 1.0]), roll))
 
     def _perturb_robot(self, ep: LiberoEpisode) -> None:
         if ep.dimension != "robot":
@@ -271,8 +260,6 @@ class LiberoEnv(EnvBase):
     def _image(self, obs: dict, name: str, noisy: bool) -> torch.Tensor:
         img = np.ascontiguousarray(obs[name][::-1, ::-1])  # LIBERO renders upside down
         if noisy and self._noise_rng is not None:
-            from t3vf_rl.envs.perturbations import apply_noise
-
             img = apply_noise(img, self._noise_kind, self._noise_severity, self._noise_rng)
         return torch.from_numpy(img).permute(2, 0, 1).contiguous()
 
