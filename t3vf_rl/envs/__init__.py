@@ -6,10 +6,8 @@ Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
 See ``docs/envs.md``.
 """
 
-import os
-
-# mujoco picks its GL backend at import; headless machines need EGL (see scene.ensure_gl_backend).
-os.environ.setdefault("MUJOCO_GL", "egl")
+# First: render sets MUJOCO_GL (EGL by default) before anything imports mujoco or dm_control.
+import t3vf_rl.envs.render  # noqa: F401, I001
 
 from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
 from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift  # noqa: E402

@@ -2,7 +2,7 @@
 
 :class:`TabletopSim` owns one compiled model per *structure* (number/shape of
 layout distractors), each with its ``MjData`` and one reused
-:class:`~t3vf_rl.envs.scene.SharedContextRenderer`. Resetting into an episode edits model fields in place
+:class:`~t3vf_rl.envs.render.SharedContextRenderer`. Resetting into an episode edits model fields in place
 (camera pose, lights, materials, plate/zone poses) and restores them from a
 saved copy at the next reset, so switching camera/light/background/noise/
 language/robot-init between episodes never rebuilds the model or renderer;
@@ -24,11 +24,8 @@ xyz command through its :class:`~t3vf_rl.envs.dynamics.DynamicsShift` first.
 from __future__ import annotations
 
 import logging
-import os
 from collections import OrderedDict
 from collections.abc import Sequence
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -41,6 +38,7 @@ from t3vf_rl.envs.perturbations import (  # noqa: E402
     apply_noise,
     sample_episode,
 )
+from t3vf_rl.envs.render import SharedContextRenderer, ensure_gl_backend  # noqa: E402
 from t3vf_rl.envs.scene import (  # noqa: E402
     BLOCK_HALF,
     BLOCK_NAMES,
@@ -49,9 +47,7 @@ from t3vf_rl.envs.scene import (  # noqa: E402
     PLATE_HALF_HEIGHT,
     SURFACES,
     SceneHandles,
-    SharedContextRenderer,
     build_scene,
-    ensure_gl_backend,
 )
 from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task  # noqa: E402
 

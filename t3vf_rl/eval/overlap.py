@@ -22,7 +22,7 @@ process, not in TorchRL ``ParallelEnv`` worker processes. On the 2-core
 machine this was built on, a forked ``ParallelEnv`` of tabletop envs hangs
 (an EGL display inherited across ``fork``) and a spawned one took minutes to
 start under load; threads need neither, and the EGL context release of
-:func:`t3vf_rl.envs.scene.release_gl_context` lets an env built in the main
+:func:`t3vf_rl.envs.render.release_gl_context` lets an env built in the main
 thread render in a group thread.
 
 Examples:

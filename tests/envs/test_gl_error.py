@@ -9,7 +9,7 @@ import mujoco
 import pytest
 
 from t3vf_rl.cli._args import run_command
-from t3vf_rl.envs import scene
+from t3vf_rl.envs import render
 from t3vf_rl.envs._gl import SYSTEM_PACKAGES, GLContextError, gl_context_error
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -35,12 +35,12 @@ def test_renderer_context_failure_names_the_packages(monkeypatch):
         def GLContext(self, *size):  # noqa: N802 - mujoco's name
             raise ImportError("libEGL.so.1: cannot open shared object file: No such file or directory")
 
-    monkeypatch.setattr(scene.SharedContextRenderer, "_context", None)  # as in a fresh process
-    monkeypatch.setattr(scene, "_gl_context_module", NoEGL)
+    monkeypatch.setattr(render.SharedContextRenderer, "_context", None)  # as in a fresh process
+    monkeypatch.setattr(render, "_gl_context_module", NoEGL)
     monkeypatch.setenv("MUJOCO_GL", "egl")
     model = mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
     with pytest.raises(GLContextError, match=r"\(ImportError: libEGL\.so\.1: cannot open.*" + PACKAGES):
-        scene.SharedContextRenderer(model, 32, 32)
+        render.SharedContextRenderer(model, 32, 32)
 
 
 def test_cli_reports_it_as_a_user_error(capsys):

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from t3vf_rl.envs import EpisodeSpec, TabletopSim
-from t3vf_rl.envs.scene import SharedContextRenderer, release_gl_context
+from t3vf_rl.envs.render import SharedContextRenderer, release_gl_context
 
 
 def _stock(sim: TabletopSim) -> np.ndarray:
