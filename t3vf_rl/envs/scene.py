@@ -149,28 +149,8 @@ def _add_block(root: mjcf.RootElement, name: str, rgba: Sequence[float]) -> None
     )
 
 
-def build_scene(
-    distractors: Sequence[tuple[str, tuple[float, ...], tuple[float, ...]]] = (),
-    *,
-    image_size: int = 64,
-) -> tuple[mujoco.MjModel, SceneHandles]:
-    """Compose the scene with PyMJCF and compile it.
-
-    Args:
-        distractors: ``(geom type, size, euler)`` of each distractor body to add
-            (see :data:`DISTRACTOR_SHAPES`); parked off-table until a layout
-            episode places them.
-        image_size: the offscreen buffer is sized to fit this render size.
-
-    Returns:
-        The compiled ``mujoco.MjModel`` and the resolved :class:`SceneHandles`.
-
-    Examples:
-        >>> model, handles = build_scene()
-        >>> model.nmocap, len(handles.block_body)
-        (1, 3)
-    """
-    root = mjcf.RootElement(model="t3vf_tabletop")
+def _add_settings_and_assets(root: mjcf.RootElement, image_size: int) -> None:
+    """Physics and render options, the skybox, and every surface material and pool texture."""
     root.option.timestep = 0.005
     root.option.integrator = "implicitfast"
     root.option.noslip_iterations = 0
@@ -221,6 +201,9 @@ def build_scene(
                 reflectance=0.0,
             )
 
+
+def _add_room(root: mjcf.RootElement) -> None:
+    """Floor, table, wall, the three lights and the main camera."""
     world = root.worldbody
     world.add(
         "geom",
@@ -286,6 +269,10 @@ def build_scene(
     )
     world.add("camera", name="main", pos=(0, -0.5, 0.6), fovy=45.0)
 
+
+def _add_objects(root: mjcf.RootElement) -> None:
+    """The three blocks, the plate and the target zone."""
+    world = root.worldbody
     for name in BLOCK_NAMES:
         _add_block(root, name, BLOCK_RGBA[name])
     plate = world.add("body", name="plate", pos=(0, 0.1, PLATE_HALF_HEIGHT))
@@ -308,6 +295,10 @@ def build_scene(
         conaffinity=0,
     )
 
+
+def _add_gripper(root: mjcf.RootElement) -> None:
+    """The mocap-welded parallel-jaw gripper, its finger actuators and contact exclusions."""
+    world = root.worldbody
     # Gripper: a mocap target welded to a free, gravity-compensated hand (the
     # weld gives the contact solver real hand velocities, unlike a teleported
     # mocap geom); two fingers on slide joints closing along world x.
@@ -370,6 +361,12 @@ def build_scene(
     root.contact.add("exclude", body1="hand", body2="finger_right")
     root.contact.add("exclude", body1="finger_left", body2="finger_right")
 
+
+def _add_distractors(
+    root: mjcf.RootElement, distractors: Sequence[tuple[str, tuple[float, ...], tuple[float, ...]]]
+) -> None:
+    """The layout dimension's distractor bodies, parked off-table."""
+    world = root.worldbody
     for i, (gtype, gsize, euler) in enumerate(distractors):
         body = world.add("body", name=f"distractor{i}", pos=(0.0, 2.0 + 0.2 * i, 0.05))
         body.add("freejoint", name=f"distractor{i}_joint")
@@ -384,6 +381,34 @@ def build_scene(
             friction=(1.0, 0.01, 0.001),
         )
 
+
+def build_scene(
+    distractors: Sequence[tuple[str, tuple[float, ...], tuple[float, ...]]] = (),
+    *,
+    image_size: int = 64,
+) -> tuple[mujoco.MjModel, SceneHandles]:
+    """Compose the scene with PyMJCF and compile it.
+
+    Args:
+        distractors: ``(geom type, size, euler)`` of each distractor body to add
+            (see :data:`DISTRACTOR_SHAPES`); parked off-table until a layout
+            episode places them.
+        image_size: the offscreen buffer is sized to fit this render size.
+
+    Returns:
+        The compiled ``mujoco.MjModel`` and the resolved :class:`SceneHandles`.
+
+    Examples:
+        >>> model, handles = build_scene()
+        >>> model.nmocap, len(handles.block_body)
+        (1, 3)
+    """
+    root = mjcf.RootElement(model="t3vf_tabletop")
+    _add_settings_and_assets(root, image_size)
+    _add_room(root)
+    _add_objects(root)
+    _add_gripper(root)
+    _add_distractors(root, distractors)
     model = mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
     return model, _resolve(model, len(distractors))
 
