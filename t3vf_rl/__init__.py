@@ -1,6 +1,6 @@
 """t3vf_rl: test-time training for Visual-Foresight VLA models (T3VF) on TorchRL."""
 
-# MUJOCO_GL (EGL by default) is set once, where the GL context is made: t3vf_rl.envs.scene.
+# MUJOCO_GL (EGL by default) is set once, where the GL context is made: t3vf_rl.envs.render.
 from t3vf_rl._version import __version__  # one source with pyproject.toml
 
 __all__ = ["keys", "__version__"]

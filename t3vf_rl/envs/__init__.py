@@ -6,19 +6,20 @@ Importing this package registers the gymnasium ids ``t3vf_rl/<GymName>-v0``.
 See ``docs/envs.md``.
 """
 
-# MUJOCO_GL (EGL by default) is set once, in t3vf_rl.envs.scene, where the GL context is made.
+# First: render sets MUJOCO_GL (EGL by default) before anything imports mujoco or dm_control.
+import t3vf_rl.envs.render  # noqa: F401, I001
 
-from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes
-from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift
-from t3vf_rl.envs.experts import (
+from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
+from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift  # noqa: E402
+from t3vf_rl.envs.experts import (  # noqa: E402
     ScriptedExpert,
     expert_action,
     expert_actions,
     expert_command,
     find_sims,
 )
-from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs
-from t3vf_rl.envs.perturbations import (
+from t3vf_rl.envs.gym_env import TabletopGymEnv, register_envs  # noqa: E402
+from t3vf_rl.envs.perturbations import (  # noqa: E402
     ALL_DIMENSIONS,
     DIMENSIONS,
     LEVELS,

@@ -2,7 +2,7 @@
 
 :class:`TabletopSim` owns one compiled model per *structure* (number/shape of
 layout distractors), each with its ``MjData`` and one reused
-:class:`~t3vf_rl.envs.scene.SharedContextRenderer`. Resetting into an episode edits model fields in place
+:class:`~t3vf_rl.envs.render.SharedContextRenderer`. Resetting into an episode edits model fields in place
 (camera pose, lights, materials, plate/zone poses) and restores them from a
 saved copy at the next reset, so switching camera/light/background/noise/
 language/robot-init between episodes never rebuilds the model or renderer;
@@ -27,27 +27,26 @@ import logging
 from collections import OrderedDict
 from collections.abc import Sequence
 
-import mujoco  # its GL backend is chosen where the GL context is made (envs.scene), not at import
+import mujoco  # its GL backend is chosen where the GL context is made (envs.render), not at import
 import numpy as np
 
 from t3vf_rl.envs.dynamics import DelayLine, delay_line
 from t3vf_rl.envs.perturbations import (
-    DISTRACTOR_SHAPES,
     EpisodeConfig,
     EpisodeSpec,
     apply_noise,
     sample_episode,
 )
+from t3vf_rl.envs.render import SharedContextRenderer, ensure_gl_backend
 from t3vf_rl.envs.scene import (
     BLOCK_HALF,
     BLOCK_NAMES,
+    DISTRACTOR_SHAPES,
     FINGER_MAX,
     PLATE_HALF_HEIGHT,
     SURFACES,
     SceneHandles,
-    SharedContextRenderer,
     build_scene,
-    ensure_gl_backend,
 )
 from t3vf_rl.envs.tasks import SceneState, TaskDef, get_task
 
