@@ -54,6 +54,7 @@ import dataclasses
 import logging
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -61,12 +62,14 @@ from t3vf_rl.eval.config import ConfigError, EvalConfig
 from t3vf_rl.validation import is_user_error
 
 __all__ = ["RayEvaluator", "evaluate_ray", "shard_episodes", "require_ray", "DEFAULT_MAX_RESTARTS",
+           "DEFAULT_RESTART_TIMEOUT_S",
            "portable_user_error", "user_error_of"]
 
 logger = logging.getLogger(__name__)
 
 #: Restarts Ray grants each worker before the run gives up (the records so far stay stored: rerun to resume).
 DEFAULT_MAX_RESTARTS: int = 3
+DEFAULT_RESTART_TIMEOUT_S: float = 300.0  # a restart on a loaded 2-core machine takes tens of seconds
 
 
 def require_ray():
@@ -195,6 +198,8 @@ class RayEvaluator:
         config: the run's config (``workers``, ``address``, ``gpus_per_worker``, ``device``, ...).
         backbone: ship this model to the workers (``None``: each loads ``config.checkpoint`` itself).
         max_restarts: restarts of a dead worker before the run fails.
+        restart_timeout_s: how long a restarting worker may take to answer again (a new
+            process importing torch and loading the checkpoint) before the run fails.
 
     Workers are created on first use (:meth:`start`), at most one per shard
     that has episodes. With GPUs in the cluster each worker reserves
@@ -218,11 +223,13 @@ class RayEvaluator:
     """
 
     def __init__(self, config: EvalConfig, *, backbone: Any = None,
-                 max_restarts: int = DEFAULT_MAX_RESTARTS) -> None:
+                 max_restarts: int = DEFAULT_MAX_RESTARTS,
+                 restart_timeout_s: float = DEFAULT_RESTART_TIMEOUT_S) -> None:
         ray = require_ray()
         self.ray = ray
         self.config = config
         self.max_restarts = int(max_restarts)
+        self.restart_timeout_s = float(restart_timeout_s)
         self.started_ray = False
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
@@ -278,6 +285,37 @@ class RayEvaluator:
         """The process id of every worker (blocks until each has loaded its checkpoint)."""
         return self.ray.get([a.pid.remote() for a in self.actors])
 
+    def _await_restart(self, w: int, died: Callable[[], str]) -> None:
+        """Block until Ray has restarted worker ``w`` (its checkpoint reloaded), or fail after ``restart_timeout_s``.
+
+        Why: while Ray restarts an actor, every call to it answers
+        ``ActorUnavailableError`` ("the actor is restarting") at once. Resubmitting
+        the shard straight away would count each such answer as one more death and
+        spend ``max_restarts`` in seconds on a loaded machine, where a restart (a
+        new process importing torch and loading the checkpoint) takes longer. So
+        one death is counted once, and the shard is resubmitted when the actor
+        answers again.
+        """
+        ray = self.ray
+        unavailable = getattr(ray.exceptions, "ActorUnavailableError", ())
+        deadline = time.monotonic() + self.restart_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"Ray worker {w} did not come back within {self.restart_timeout_s:.0f} s "
+                                   f"of its restart; {died()}")
+            try:
+                ray.get(self.actors[w].pid.remote(), timeout=left)
+                return
+            except unavailable:
+                time.sleep(min(1.0, max(0.0, left)))  # still restarting: ask again
+            except ray.exceptions.GetTimeoutError as err:
+                raise RuntimeError(f"Ray worker {w} did not come back within {self.restart_timeout_s:.0f} s "
+                                   f"of its restart; {died()}") from err
+            except ray.exceptions.RayActorError as err:  # dead for good (restarts spent by Ray itself)
+                raise RuntimeError(f"Ray worker {w} could not be restarted ({type(err).__name__}); "
+                                   f"{died()}") from err
+
     def _stream(self, submit: Callable[[int], Any], workers: int,
                 died: Callable[[], str]) -> Iterator[tuple[int, Any]]:
         """``(w, item)`` from every worker's streaming generator as items arrive; ``(w, None)`` when one ends.
@@ -315,6 +353,7 @@ class RayEvaluator:
                                                f"{died()}") from err
                         logger.warning("Ray worker %d died (%s); rerunning its unfinished shard",
                                        w, type(err).__name__)
+                        self._await_restart(w, died)
                         g = submit(w)
                         if g is None:
                             del gens[w]
