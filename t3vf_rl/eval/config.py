@@ -61,11 +61,14 @@ MAX_OVERLAP: int = 64
 #: optimizer, lr, batch_size, group and grad_steps are unset (None) in :class:`EvalConfig`: a run takes them
 #: from the checkpoint's ``ttt`` metadata, else these (:mod:`t3vf_rl.eval.ttt_settings`).
 _TTT_DEFAULTS: dict[str, Any] = {"batch_size": 4, "lr": 5e-2, "optimizer": "adam", "weight_decay": 0.0,
-                                 "grad_steps": 1, "group": "image_queries", "reset_policy": "episode"}
+                                 "grad_steps": 1, "group": "image_queries", "reset_policy": "episode",
+                                 "anchor_carry": 0.5}
 _GATE_DEFAULTS: dict[str, Any] = {"window": 10, "warmup": 10}
 #: Choices of ``--optimizer`` / ``--reset-policy`` (``ttt.query_optimizer.OPTIMIZERS``, ``ttt.trainer.RESET_POLICIES``).
 OPTIMIZER_CHOICES: tuple[str, ...] = ("adam", "adamw", "sgd", "nsgd")
-RESET_CHOICES: tuple[str, ...] = ("episode", "never")
+RESET_CHOICES: tuple[str, ...] = ("episode", "never", "anchor")
+#: Reset policies that carry q from one episode into the next (continual adaptation).
+CONTINUAL_POLICIES: tuple[str, ...] = ("never", "anchor")
 #: Largest accepted learning rate / weight decay: beyond, one Adam step moves q by more than any
 #: activation scale of the backbones and the next forward overflows.
 MAX_LR: float = 10.0
@@ -151,7 +154,10 @@ class EvalConfig:
     group: str | None = None
     """Adapted parameter group of the backbone (unset: the checkpoint's ttt setting, else image_queries)."""
     reset_policy: str = _TTT_DEFAULTS["reset_policy"]
-    """episode: restore q at every episode start (the paper); never: continual adaptation."""
+    """episode: restore q at every episode start (the paper); never: continual adaptation; anchor: continual,
+    q pulled back to q0 + anchor_carry (q - q0) at every episode end (ours: its drift stays bounded)."""
+    anchor_carry: float = _TTT_DEFAULTS["anchor_carry"]
+    """--reset-policy anchor: fraction of q's offset from the checkpoint carried into the next episode, in [0, 1)."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2
@@ -191,13 +197,17 @@ class EvalConfig:
         if self.optimizer is not None:  # None: resolved from the checkpoint (eval.ttt_settings)
             check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
         check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
+        check_float("--anchor-carry", self.anchor_carry, min=0.0)
+        if self.anchor_carry >= 1.0:
+            raise ConfigError(f"--anchor-carry: got {self.anchor_carry}; expected a fraction in [0, 1) "
+                              "(1 is --reset-policy never)")
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
         if self.env_processes and self.assignment == "shared":
             raise ConfigError("--assignment: got 'shared' with --env-processes; the episode queue is shared "
                               "by the envs of one process only: use auto or static")
-        if self.assignment == "shared" and self.reset_policy == "never":
-            raise ConfigError("--assignment: got 'shared' with --reset-policy never; q carried from episode "
+        if self.assignment == "shared" and self.reset_policy in CONTINUAL_POLICIES:
+            raise ConfigError(f"--assignment: got 'shared' with --reset-policy {self.reset_policy}; q carried from episode "
                               "to episode makes results depend on which env ran what before: use static or auto")
         check_int("--workers", self.workers, min=0, max=MAX_WORKERS)
         check_int("--overlap", self.overlap, min=0, max=MAX_OVERLAP)
@@ -208,8 +218,8 @@ class EvalConfig:
                               "expected at most one group per env")
         if self.gpus_per_worker is not None:
             check_float("--gpus-per-worker", self.gpus_per_worker, min=0.0)
-        if self.backend == "ray" and self.reset_policy == "never":
-            raise ConfigError("--backend ray: --reset-policy never carries q across episodes, so results "
+        if self.backend == "ray" and self.reset_policy in CONTINUAL_POLICIES:
+            raise ConfigError(f"--backend ray: --reset-policy {self.reset_policy} carries q across episodes, so results "
                               "depend on which worker ran which episode; use --reset-policy episode "
                               "or --backend local")
         if self.backend != "ray":

@@ -219,7 +219,7 @@ class MethodRun:
             self.trainer = TTTTrainer(self.backbone, TTTConfig(
                 batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
                 weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
-                reset_policy=config.reset_policy))
+                reset_policy=config.reset_policy, anchor_carry=config.anchor_carry))
         self.tracker = EpisodeTracker(n)
         self.tracker.pause()
         # envs past their episodes (id -1) hold still and adapt nothing: no update is spent on them

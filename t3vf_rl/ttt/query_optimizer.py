@@ -178,6 +178,32 @@ class SlotQueryOptimizer:
         self.steps[slots] = 0
 
     @torch.no_grad()
+    def shrink(self, slots: torch.Tensor | None, carry: float) -> None:
+        """Pull ``slots`` toward the checkpoint's values, ``q <- q0 + carry (q - q0)``, and clear their state.
+
+        ``carry = 0`` is :meth:`reset`; ``carry = 1`` keeps q (only the moments are cleared).
+
+        Examples:
+            >>> q = nn.Parameter(torch.zeros(2, 1))
+            >>> opt = SlotQueryOptimizer({"q": q}, optimizer="sgd", lr=1.0)
+            >>> q.grad = -torch.ones(2, 1); opt.step()
+            >>> opt.shrink(torch.tensor([0]), 0.25)
+            >>> q.data.reshape(-1).tolist(), opt.steps.tolist()
+            ([0.25, 1.0], [0, 1])
+        """
+        slots = self._slots(slots)
+        if slots.numel() == 0:
+            return
+        for name, p in self.params.items():
+            idx = slots.to(p.device)
+            q0 = self.initial[name][idx]
+            p.data[idx] = q0 + carry * (p.data[idx] - q0)
+            self.exp_avg[name][idx] = 0
+            if name in self.exp_avg_sq:
+                self.exp_avg_sq[name][idx] = 0
+        self.steps[slots] = 0
+
+    @torch.no_grad()
     def snapshot(self, slots: torch.Tensor | None = None) -> dict:
         """Copies of the rows of ``slots`` (all when ``None``): parameters, moments and step counts.
 

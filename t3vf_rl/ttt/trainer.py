@@ -22,7 +22,8 @@ __all__ = ["TTTConfig", "TTTTrainer", "UpdateResult", "RESET_POLICIES"]
 
 logger = logging.getLogger(__name__)
 
-RESET_POLICIES: tuple[str, ...] = ("episode", "never")
+#: ``episode``: the paper; ``never``: continual; ``anchor``: continual, pulled back toward q0 at every episode end.
+RESET_POLICIES: tuple[str, ...] = ("episode", "never", "anchor")
 
 
 @dataclass
@@ -41,8 +42,11 @@ class TTTConfig:
     """Gradient steps per update on the same B pairs (the paper: 1)."""
     group: str = DEFAULT_GROUP
     """Adapted parameter group (the paper: the image queries)."""
-    reset_policy: Literal["episode", "never"] = "episode"
-    """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual."""
+    reset_policy: Literal["episode", "never", "anchor"] = "episode"
+    """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual;
+    ``anchor``: continual but safe: at every episode end ``q <- q0 + anchor_carry (q - q0)`` (our addition)."""
+    anchor_carry: float = 0.5
+    """``anchor``: fraction of q's offset from the checkpoint's q0 carried into the next episode, in [0, 1)."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 
@@ -54,6 +58,9 @@ class TTTConfig:
             raise ValueError(
                 f"reset_policy={self.reset_policy!r} is not supported; expected one of {list(RESET_POLICIES)}"
             )
+        if not 0.0 <= self.anchor_carry < 1.0:
+            raise ValueError(f"anchor_carry={self.anchor_carry!r}: expected a fraction in [0, 1) "
+                             "(1 would be reset_policy='never')")
 
 
 @dataclass
@@ -272,7 +279,14 @@ class TTTTrainer:
         slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).unique()
         if slots.numel() == 0 or self.config.reset_policy == "never":
             return
-        self.optimizer.reset(slots)
+        if self.config.reset_policy == "anchor":
+            # Why this is safe by construction: after episodes with drifts d_1..d_k the carried offset is
+            # sum_j carry^(k-j) d_j, bounded by max|d| / (1 - carry): q never wanders further from q0 than a
+            # few single episodes' adaptation (which the paper's per-episode reset already runs), while a
+            # shift that persists across episodes keeps being re-learned from a head start.
+            self.optimizer.shrink(slots, self.config.anchor_carry)
+        else:
+            self.optimizer.reset(slots)
         self.buffer.clear(slots)
 
     def reset(self) -> None:

@@ -67,6 +67,8 @@ def test_smoke_writes_plots_and_videos(tmp_path, capsys):
         (["--rho", "1.5"], "--rho: got 1.5"),
         (["--rho", "1.0"], "--rho: got 1.0"),
         (["--optimizer", "adamm"], "did you mean 'adam'?"),
+        (["--reset-policy", "anchor", "--anchor-carry", "1.0"], "--anchor-carry: got 1.0; expected a fraction"),
+        (["--anchor-carry", "-0.5"], "--anchor-carry: got -0.5"),
         (["--levels", "7"], "--levels: got 7"),
         ([*FAKE, "--dimensions", "robto"], "--dimensions: invalid value 'robto'; did you mean 'robot'?"),
         (["--suite", "tabletop", "--split", "evl"], "--split: invalid value 'evl'; did you mean 'eval'"),

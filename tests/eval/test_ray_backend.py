@@ -45,6 +45,7 @@ def test_shard_assignment_is_deterministic_round_robin():
 
 @pytest.mark.parametrize("argv, message", [
     (["--backend", "ray", "--reset-policy", "never"], "--reset-policy never carries q across episodes"),
+    (["--backend", "ray", "--reset-policy", "anchor"], "--reset-policy anchor carries q across episodes"),
     (["--workers", "2"], "--workers: got 2 with --backend local"),
     (["--address", "auto"], "--address: got 'auto' with --backend local"),
     (["--backend", "rey"], "did you mean 'ray'"),

@@ -69,6 +69,36 @@ def test_never_reset_policy_keeps_q():
     assert torch.equal(q_of(backbone), q)
 
 
+def test_anchor_reset_policy_carries_a_bounded_fraction_of_the_drift():
+    backbone = TinyBackbone(num_slots=2)
+    q0 = q_of(backbone)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.1, reset_policy="anchor", anchor_carry=0.25))
+    trainer.observe(TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1]))
+    trainer.update()
+    q = q_of(backbone)
+    assert not torch.equal(q[0], q0[0])
+    trainer.end_episodes(torch.tensor([0]))
+    after = q_of(backbone)
+    torch.testing.assert_close(after[0], q0[0] + 0.25 * (q[0] - q0[0]))  # a quarter of the offset is carried
+    assert torch.equal(after[1], q[1])  # the other slot's episode goes on
+    assert trainer.optimizer.steps[0] == 0 and trainer.buffer.counts[0] == 0
+    # the carried offset is bounded however many episodes pass: sum_k carry^k d <= max|d| / (1 - carry)
+    drifts = []
+    for seed in range(12):
+        before = q_of(backbone)[0]
+        trainer.observe(TinyBackbone.random_pairs(2, slots=[0, 0], seed=seed))
+        trainer.update()
+        drifts.append(float((q_of(backbone)[0] - before).norm()))
+        trainer.end_episodes(torch.tensor([0]))
+    assert float((q_of(backbone)[0] - q0[0]).norm()) <= max(drifts) / (1 - 0.25) + 1e-6
+
+
+@pytest.mark.parametrize("carry", [1.0, -0.1, float("nan")])
+def test_anchor_carry_is_a_fraction(carry):
+    with pytest.raises(ValueError, match="anchor_carry"):
+        TTTConfig(reset_policy="anchor", anchor_carry=carry)
+
+
 def test_nan_loss_leaves_q_untouched(monkeypatch):
     backbone = TinyBackbone(num_slots=2)
     trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.1))

@@ -61,7 +61,7 @@ def default_output_dir(config: DiagnoseConfig) -> Path:
 def _ttt_config(config: DiagnoseConfig) -> TTTConfig:
     return TTTConfig(batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
                      weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
-                     reset_policy=config.reset_policy)
+                     reset_policy=config.reset_policy, anchor_carry=config.anchor_carry)
 
 
 def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
