@@ -1,4 +1,4 @@
-"""Attribute docstrings of dataclass configs: the text every CLI shows as ``--help``."""
+"""Attribute docstrings and choices of dataclass configs: the text every CLI shows as ``--help``."""
 
 from __future__ import annotations
 
@@ -6,8 +6,10 @@ import ast
 import dataclasses
 import inspect
 import textwrap
+from collections.abc import Sequence
+from typing import Any
 
-__all__ = ["field_docs"]
+__all__ = ["field_docs", "choice_field", "field_choices"]
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -37,3 +39,26 @@ def field_docs(cls: type) -> dict[str, str]:
             ):
                 docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
+
+
+def choice_field(choices: Sequence[str], default: Any) -> Any:
+    """A dataclass field whose value (or each item, for a tuple) is one of ``choices``.
+
+    The choices live in the field's metadata, so the command-line builder
+    (``t3vf_rl.cli._builder``) writes them into ``--help`` from the same
+    constant the config's ``validate()`` checks against: the help cannot drift.
+
+    Examples:
+        >>> from dataclasses import dataclass, fields
+        >>> @dataclass
+        ... class C:
+        ...     rule: str = choice_field(("sgd", "nsgd"), "sgd")
+        >>> C().rule, field_choices(fields(C)[0])
+        ('sgd', ('sgd', 'nsgd'))
+    """
+    return dataclasses.field(default=default, metadata={"choices": tuple(choices)})
+
+
+def field_choices(f: dataclasses.Field) -> tuple[str, ...] | None:
+    """The choices of a :func:`choice_field` (None for any other field)."""
+    return f.metadata.get("choices")

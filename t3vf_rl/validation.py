@@ -25,14 +25,13 @@ Examples:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import difflib
 import math
 import os
 import re
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +42,6 @@ __all__ = [
     "DEFAULT_MAX_MEMORY_GB",
     "did_you_mean",
     "check_choice",
-    "scalar_type",
     "check_int",
     "check_float",
     "unwrap_optional",
@@ -111,26 +109,6 @@ def check_choice(arg: str, value: Any, choices: Sequence[str]) -> Any:
             f"{arg}: invalid value {value!r}{did_you_mean(value, choices)} (expected one of {list(choices)})"
         )
     return value
-
-
-def scalar_type(tp: type, optional: bool = False) -> Callable[[str], Any]:
-    """An argparse ``type=`` converting to ``tp`` (``optional``: "none"/"" gives None), named for its errors.
-
-    Examples:
-        >>> scalar_type(float, optional=True)("none") is None, scalar_type(int)("3")
-        (True, 3)
-    """
-
-    def convert(text: str) -> Any:
-        if optional and text.lower() in ("none", ""):
-            return None
-        try:
-            return tp(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
-
-    convert.__name__ = tp.__name__
-    return convert
 
 
 def check_int(arg: str, value: Any, *, min: int | None = None, max: int | None = None, what: str = "") -> int:

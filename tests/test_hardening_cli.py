@@ -156,7 +156,7 @@ def test_reproduce_bad_hparams(content, message, tmp_path, capsys):
     (["--noise-fraction", "-1"], "--noise-fraction: got -1.0"),
 ])
 def test_collect_bad_values(argv, message, tmp_path, capsys):
-    rc = cli_collect.main([*argv, "--output", str(tmp_path / "demos"), "--progress", "false"])
+    rc = cli_collect.main([*argv, "--output", str(tmp_path / "demos"), "--no-progress"])
     _one_line_error(capsys, rc, message)
     assert not (tmp_path / "demos").exists()
 
@@ -164,7 +164,7 @@ def test_collect_bad_values(argv, message, tmp_path, capsys):
 def test_collect_existing_output(tmp_path, capsys):
     (tmp_path / "demos").mkdir()
     rc = cli_collect.main(["--output", str(tmp_path / "demos"), "--episodes-per-task", "1"])
-    _one_line_error(capsys, rc, "already exists (pass --overwrite true to replace it)")
+    _one_line_error(capsys, rc, "already exists (pass --overwrite to replace it)")
 
 
 # ------------------------------------------------------------------------------------ t3vf-rl train
@@ -195,7 +195,7 @@ def dataset(tmp_path):
     (["--objective", "ttt-meta", "--meta-group", "banana"], "--meta-group: invalid value 'banana'"),
     (["--objective", "ttt-meta", "--meta-episodes", "0"], "--meta-episodes: got 0"),
     (["--objective", "ttt-meta", "--meta-align-weight", "nan"], "--meta-align-weight: got nan"),
-    (["--objective", "ttt-meta", "--meta-align-weight", "1", "--meta-first-order", "true"],
+    (["--objective", "ttt-meta", "--meta-align-weight", "1", "--meta-first-order"],
      "--meta-align-weight: needs the second-order graph"),
 ])
 def test_train_bad_values(argv, message, dataset, tmp_path, capsys):

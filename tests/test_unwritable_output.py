@@ -164,7 +164,7 @@ def test_collect_overwrite_of_a_dataset_with_another_users_part_keeps_it_whole(d
     _mkdir(old / "steps", theirs=True)  # deleting the old dataset in place would stop half way
     before = _snapshot(parent)
     proc = _run(base, "collect", "--tasks", "lift_red", "--episodes-per-task", "1", "--num-envs", "1",
-                "--overwrite", "true", "--output", str(old))
+                "--overwrite", "--output", str(old))
     _refused(proc, "--output:", str(old / "steps"), "not writable")
     assert _snapshot(parent) == before  # the old dataset is intact, no temporary directory is left
 

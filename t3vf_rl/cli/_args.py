@@ -16,6 +16,7 @@ import logging
 import os
 import sys
 from collections.abc import Callable
+from typing import Any
 
 # Re-exported for old imports (``from t3vf_rl.cli._args import ConfigError``); new code imports t3vf_rl.validation.
 from t3vf_rl.validation import (  # noqa: F401
@@ -32,7 +33,6 @@ from t3vf_rl.validation import (  # noqa: F401
     check_types,
     did_you_mean,
     is_user_error,
-    scalar_type,
     unwrap_optional,
 )
 
@@ -54,6 +54,26 @@ __all__ = [
     "run_command",
     "Parser",
 ]
+
+
+def scalar_type(tp: type, optional: bool = False) -> Callable[[str], Any]:
+    """An argparse ``type=`` converting to ``tp`` (``optional``: "none"/"" gives None), named for its errors.
+
+    Examples:
+        >>> scalar_type(float, optional=True)("none") is None, scalar_type(int)("3")
+        (True, 3)
+    """
+
+    def convert(text: str) -> Any:
+        if optional and text.lower() in ("none", ""):
+            return None
+        try:
+            return tp(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
+
+    convert.__name__ = tp.__name__
+    return convert
 
 
 class Parser(argparse.ArgumentParser):

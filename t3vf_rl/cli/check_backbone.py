@@ -15,12 +15,11 @@ import argparse
 import os
 import sys
 
-from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.cli._args import configure_logging, run_command, scalar_type
 from t3vf_rl.validation import (
     ConfigError,
     check_device,
     check_int,
-    scalar_type,
 )
 
 PROG = "t3vf-rl check-backbone"

@@ -7,32 +7,28 @@ estimated before anything is built (``--max-memory-gb``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.train._cli import VERBOSE, FieldSpec, parse_values
+from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.train.config import IMAGE_SIZES, PACKAGED_DIR, CollectConfig  # noqa: F401 - re-exported
 from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
     ConfigError,
-    check_choice,
     check_float,
-    check_int,
     check_memory,
-    check_output_dir,
     did_you_mean,
 )
 
 PROG = "t3vf-rl collect"
 DESCRIPTION = ("Run the scripted experts in batched tabletop envs and write a demonstration dataset "
                "(only successful episodes are kept; the dataset appears atomically when complete).")
-MAX_MEMORY = FieldSpec("max_memory_gb", "float", DEFAULT_MAX_MEMORY_GB,
-                       "Refuse to start when the estimated memory of the envs and the episode list exceeds this (GB).")
-#: Image sides the tabletop renderer accepts (``t3vf_rl.envs.tabletop.MAX_IMAGE_SIZE``).
-IMAGE_SIZES: tuple[int, int] = (8, 1024)
 #: Measured (peak anonymous memory of ``collect``, sampled every ms, 1-6 envs at 64x64 and 256x256;
 #: ``tests/train/test_memory.py``): each tabletop env ~14 MB plus ~16 bytes per pixel of its render
 #: size, ~8 MB once (TorchRL's SerialEnv closes the env it builds for the specs before the others);
@@ -43,46 +39,23 @@ ENV_MB, PIXEL_BYTES, ENV_BASE_MB, EPISODE_KB = 14.0, 16.0, 8.0, 1.0
 EPISODE_COPIES = 2
 #: Bytes of one frame besides its image: state, action, instruction tokens, flags.
 ROW_BYTES = 640
-#: Where packaged checkpoints live (``t3vf_rl.modules.checkpoint.PACKAGED_DIR``, without importing torch).
-PACKAGED_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
 
-def check(values: dict[str, Any]) -> None:
-    """Every option of ``t3vf-rl collect`` (no torch needed); raises :class:`ConfigError`."""
-    check_int("--episodes-per-task", values["episodes_per_task"], min=1)
-    check_choice("--pool", values["pool"], ("none", "train"))
-    check_float("--clean-fraction", values["clean_fraction"], min=0.0, max=1.0)
-    check_int("--seed", values["seed"], min=0)
-    check_int("--num-envs", values["num_envs"], min=1)
-    check_int("--image-size", values["image_size"], min=IMAGE_SIZES[0], max=IMAGE_SIZES[1])
-    check_float("--noise-std", values["noise_std"], min=0.0, what=" (action units)")
-    check_float("--noise-fraction", values["noise_fraction"], min=0.0, max=1.0)
-    check_float("--max-memory-gb", values["max_memory_gb"], min=0.0, min_open=True)
-    if not values["tasks"]:
-        raise ConfigError("--tasks: needs at least one task name, or 'all'")
-    check_output_dir("--output", values["output"], must_not_exist=not values["overwrite"],
-                     hint=" (pass --overwrite true to replace it)")
-    check_float("--beta", values["beta"], min=0.0, max=1.0, what=" (the probability of executing the expert)")
-    if values["policy"]:
-        _check_policy(values["policy"])
-    elif values["beta"] > 0:
-        raise ConfigError(f"--beta: got {values['beta']} without --policy; beta mixes the expert into a "
-                          "policy's rollouts: give --policy <checkpoint>, or leave --beta at 0")
-    if not values["dimensions"]:
-        raise ConfigError("--dimensions: needs at least one dimension name, or 'all'")
-    if values["pool"] == "none" and values["dimensions"] not in (["all"], "all"):
-        raise ConfigError(f"--dimensions: got {values['dimensions']} with --pool none (clean scenes only); "
-                          "pass --pool train to collect perturbed episodes")
+@dataclass
+class CollectOptions:
+    """The options of ``t3vf-rl collect``: the :class:`CollectConfig` (unprefixed) and the command's own."""
 
+    config: CollectConfig = field(default_factory=CollectConfig, metadata={"prefix": ""})
+    """The collection."""
+    max_memory_gb: float = DEFAULT_MAX_MEMORY_GB
+    """Refuse to start when the estimated memory of the envs and the episode list exceeds this (GB)."""
+    verbose: bool = False
+    """Show library INFO logs and third-party (torchrl) log lines."""
 
-def _check_policy(policy: str) -> None:
-    """``--policy`` names a checkpoint directory or a packaged checkpoint (torch-free)."""
-    path = Path(policy).expanduser()
-    if (path / "config.json").is_file() or (PACKAGED_DIR / policy / "config.json").is_file():
-        return
-    names = sorted(p.name for p in PACKAGED_DIR.iterdir() if (p / "config.json").is_file())
-    raise ConfigError(f"--policy: invalid value {policy!r}{did_you_mean(policy, names)} (expected a "
-                      f"checkpoint directory or one of {names})")
+    def validate(self) -> CollectOptions:
+        check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
+        self.config.validate()
+        return self
 
 
 def check_resources(values: dict[str, Any], tasks: dict[str, Any]) -> None:
@@ -147,17 +120,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
-    values = parse_values("t3vf_rl.train.collect", "CollectConfig", argv, PROG, DESCRIPTION,
-                          extra=[MAX_MEMORY, VERBOSE])
-    check(values)
-    verbose = values.pop("verbose")
-    configure_logging(verbose)
+    options = parse_config(argv, CollectOptions, prog=PROG, description=DESCRIPTION)
+    configure_logging(options.verbose)
     from t3vf_rl.envs import TASKS
-    from t3vf_rl.train.collect import CollectConfig, collect
+    from t3vf_rl.train.collect import collect
 
-    check_resources(values, TASKS)
-    values.pop("max_memory_gb")
-    cfg = CollectConfig(**values)
+    cfg = options.config
+    check_resources({**dataclasses.asdict(cfg), "max_memory_gb": options.max_memory_gb}, TASKS)
     cfg.progress = cfg.progress and sys.stderr.isatty()
     try:
         if cfg.policy:  # the policy's own rollouts, labelled by the experts (DAgger)

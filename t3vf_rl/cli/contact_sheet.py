@@ -11,8 +11,8 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from t3vf_rl.cli._args import Parser, configure_logging, run_command
-from t3vf_rl.validation import ConfigError, check_choice, check_int, check_output_file, scalar_type
+from t3vf_rl.cli._args import Parser, configure_logging, run_command, scalar_type
+from t3vf_rl.validation import ConfigError, check_choice, check_int, check_output_file
 
 PROG = "t3vf-rl contact-sheet"
 POOLS = ("train", "eval")

@@ -13,7 +13,8 @@ import sys
 import time
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.eval.config import ConfigError, config_from_args
+from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.eval.config import ConfigError
 from t3vf_rl.eval.diagnose._config import EXCLUDED_OPTIONS, DiagnoseConfig
 
 PROG = "t3vf-rl diagnose"
@@ -22,7 +23,7 @@ PROG = "t3vf-rl diagnose"
 def parse(argv: list[str]) -> DiagnoseConfig | int:
     """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
     try:
-        return config_from_args(argv, DiagnoseConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+        return parse_config(argv, DiagnoseConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
     except ConfigError as err:
         print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
         return 2

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import sys
 
-from t3vf_rl.cli._args import Parser, configure_logging, run_command
+from t3vf_rl.cli._args import Parser, configure_logging, run_command, scalar_type
 from t3vf_rl.cli.contact_sheet import pyplot
 from t3vf_rl.validation import (
     ConfigError,
     check_choice,
     check_int,
     check_output_file,
-    scalar_type,
 )
 
 PROG = "t3vf-rl dynamics-sheet"

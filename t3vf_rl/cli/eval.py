@@ -10,11 +10,26 @@ before torch is imported; a bad one exits with code 2 and one line naming it.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
+from typing import Any
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.eval.config import ConfigError, EvalConfig, config_from_args
+from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.eval.config import ConfigError, EvalConfig
 
 PROG = "t3vf-rl eval"
+
+
+def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **kwargs: Any) -> Any:
+    """``argv`` parsed into ``cls`` (default :class:`EvalConfig`) and validated, as ``t3vf-rl eval`` does.
+
+    Raises :class:`ConfigError` on a bad argument (``kwargs``: ``prog``, ``exclude``, ...).
+
+    Examples:
+        >>> config_from_args(["--methods", "base,ttt", "--num-envs", "2"]).methods
+        ('base', 'ttt')
+    """
+    return parse_config(argv, cls, **{"prog": PROG, **kwargs})
 
 
 def parse(argv: list[str], prog: str = PROG) -> EvalConfig | int:

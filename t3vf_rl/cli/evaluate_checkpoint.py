@@ -15,13 +15,12 @@ import sys
 import time
 from typing import Any
 
-from t3vf_rl.cli._args import Parser, configure_logging, run_command
+from t3vf_rl.cli._args import Parser, configure_logging, run_command, scalar_type
 from t3vf_rl.validation import (
     check_choice,
     check_input_file,
     check_int,
     check_output_file,
-    scalar_type,
 )
 
 PROG = "t3vf-rl evaluate-checkpoint"

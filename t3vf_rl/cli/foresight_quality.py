@@ -13,13 +13,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from t3vf_rl.cli._args import Parser, configure_logging, run_command
+from t3vf_rl.cli._args import Parser, configure_logging, run_command, scalar_type
 from t3vf_rl.validation import (
     check_float,
     check_input_file,
     check_int,
     check_output_file,
-    scalar_type,
 )
 
 PROG = "t3vf-rl foresight-quality"

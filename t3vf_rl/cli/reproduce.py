@@ -23,8 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from t3vf_rl._fields import choice_field
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice, config_from_args
+from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
 PROG = "t3vf-rl reproduce"
 TABLES: tuple[str, ...] = ("table1", "table2", "efficiency")
@@ -46,7 +48,7 @@ class ReproduceConfig(EvalConfig):
     """Checkpoint of Table 2 and the efficiency comparison."""
     ablation_dimension: str = "robot"
     """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
-    tables: tuple[str, ...] = TABLES
+    tables: tuple[str, ...] = choice_field(TABLES, TABLES)
     """Which outputs to produce: table1, table2, efficiency (a subset runs only what it needs)."""
     hparams: str = ""
     """JSON of chosen TTT hyperparameters (e.g. benchmarks/sweep_ttt.py's best.json); overrides the options."""
@@ -132,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``t3vf-rl reproduce``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        config = config_from_args(argv, ReproduceConfig, prog=PROG, defaults=ReproduceConfig(),
-                                  exclude=("methods", "checkpoint"))
+        config = parse_config(argv, ReproduceConfig, prog=PROG, exclude=("methods", "checkpoint"))
         chosen = _apply_hparams(config)
     except ConfigError as err:
         print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)

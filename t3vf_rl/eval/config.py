@@ -1,22 +1,21 @@
 """The evaluation config: one dataclass whose field docs become ``--help``, and its validation.
 
 Field docstrings (the string literal under each field) are read from the
-source with :mod:`ast`, CleanRL-style, so the documentation lives in one place.
+source with :mod:`ast`, CleanRL-style, so the documentation lives in one place;
+the command line is built from the dataclass by ``t3vf_rl.cli._builder``
+(choices from the same constants :meth:`EvalConfig.validate` checks).
 Every validation error names the argument, the value received and what is
 expected, with a did-you-mean suggestion for names.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import importlib.util
-import typing
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from t3vf_rl._fields import field_docs
+from t3vf_rl._fields import choice_field, field_docs
 from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
     ConfigError,
@@ -27,8 +26,6 @@ from t3vf_rl.validation import (
     check_output_dir,
     check_types,
     did_you_mean,
-    scalar_type,
-    unwrap_optional,
 )
 
 __all__ = [
@@ -36,8 +33,6 @@ __all__ = [
     "EvalConfig",
     "EVAL_METHODS",
     "GATE_MODES",
-    "build_parser",
-    "config_from_args",
     "field_docs",
     "did_you_mean",
 ]
@@ -90,9 +85,9 @@ class EvalConfig:
 
     checkpoint: str = "tabletop-perturbed"
     """Shipped checkpoint name, checkpoint directory, or ``module:function`` returning a backbone."""
-    methods: tuple[str, ...] = ("base", "t3vf")
+    methods: tuple[str, ...] = choice_field(EVAL_METHODS, ("base", "t3vf"))
     """Methods to compare: base, ttt (unfiltered), ttt-fixed (fixed threshold), t3vf (adaptive buffer)."""
-    gate_mode: str = "rolling"
+    gate_mode: str = choice_field(GATE_MODES, "rolling")
     """Gate of t3vf: rolling (the paper's |V|-window quantile) or history (the official code)."""
     split: str = "eval"
     """Episode set: eval (report), validation-perturbed (choose hyperparameters), clean, eval-<dim>, ..."""
@@ -110,9 +105,9 @@ class EvalConfig:
     """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
     env_processes: bool = False
     """Step the --num-envs envs of each run in worker processes (TorchRL ParallelEnv, forkserver start) instead of one SerialEnv in this process; episodes then go to fixed per-env lists."""
-    assignment: str = "auto"
+    assignment: str = choice_field(ASSIGNMENTS, "auto")
     """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
-    backend: str = "local"
+    backend: str = choice_field(BACKENDS, "local")
     """Where episodes run: local (this process) or ray (--workers Ray actors; pip install -e ".[ray]")."""
     workers: int = 0
     """Ray actors, each loading the checkpoint once and running --num-envs envs (0: one per CPU of the cluster, or one per GPU when it has GPUs)."""
@@ -142,15 +137,15 @@ class EvalConfig:
     """tau of ttt-fixed (default: the rho-quantile of base variances on validation episodes)."""
     lr: float | None = None
     """Learning rate of the query optimizer (unset: the checkpoint's ttt setting, else 5e-2, the paper's)."""
-    optimizer: str | None = None
-    """Query optimizer: adam, adamw, sgd or nsgd (unset: the checkpoint's ttt setting, else adam, the paper's)."""
+    optimizer: str | None = choice_field(OPTIMIZER_CHOICES, None)
+    """Query optimizer (unset: the checkpoint's ttt setting, else adam, the paper's)."""
     weight_decay: float = _TTT_DEFAULTS["weight_decay"]
     """Weight decay of the query optimizer."""
     grad_steps: int | None = None
     """Gradient steps per update on the same B pairs (unset: the checkpoint's ttt setting, else 1)."""
     group: str | None = None
     """Adapted parameter group of the backbone (unset: the checkpoint's ttt setting, else image_queries)."""
-    reset_policy: str = _TTT_DEFAULTS["reset_policy"]
+    reset_policy: str = choice_field(RESET_CHOICES, _TTT_DEFAULTS["reset_policy"])
     """episode: restore q at every episode start (the paper); never: continual adaptation."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
@@ -260,84 +255,3 @@ NON_RESULT_FIELDS: frozenset[str] = frozenset(
      "backend", "workers", "address", "gpus_per_worker", "overlap", "assignment",
      "env_processes"}
 )
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that raises :class:`ConfigError` (with a did-you-mean for unknown options)."""
-
-    def error(self, message: str) -> typing.NoReturn:  # type: ignore[override]
-        if message.startswith("unrecognized arguments:"):
-            opts = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
-            bad = message.split(":", 1)[1].split()
-            hints = [f"{b!r}{did_you_mean(b.split('=')[0], opts)}" for b in bad if b.startswith("-")]
-            if hints:
-                message = "unrecognized arguments: " + ", ".join(hints)
-        raise ConfigError(message)
-
-
-def build_parser(cls: type = EvalConfig, *, prog: str = "t3vf-rl eval", description: str | None = None,
-                 defaults: Any = None, exclude: Sequence[str] = ()) -> argparse.ArgumentParser:
-    """An argument parser with one ``--kebab-case`` option per dataclass field, help from the field docs.
-
-    Fields in ``exclude`` get no option (they keep their defaults).
-    """
-    docs = field_docs(cls)
-    parser = _Parser(
-        prog=prog,
-        description=description or (cls.__doc__ or "").strip(),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    hints = typing.get_type_hints(cls)
-    base = defaults if defaults is not None else cls()
-    for f in dataclasses.fields(cls):
-        if f.name in exclude:
-            continue
-        tp, optional = unwrap_optional(hints[f.name])
-        opt = "--" + f.name.replace("_", "-")
-        default = getattr(base, f.name)
-        helptext = docs.get(f.name, "")
-        if tp is bool:
-            parser.add_argument(opt, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
-                                help=helptext)
-        elif typing.get_origin(tp) is tuple:
-            item = typing.get_args(tp)[0]
-            parser.add_argument(opt, dest=f.name, nargs="*", default=default, metavar=item.__name__.upper(),
-                                type=_list_item(opt, item), help=helptext + " Space- or comma-separated.")
-        else:
-            parser.add_argument(opt, dest=f.name, default=default, type=scalar_type(tp, optional),
-                                metavar=tp.__name__.upper(), help=helptext)
-    return parser
-
-
-def _list_item(opt: str, tp: type):
-    def convert(text: str):
-        try:
-            return [tp(t) for t in text.split(",") if t]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {tp.__name__} value {text!r}") from None
-
-    convert.__name__ = tp.__name__
-    return convert
-
-
-def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **parser_kwargs) -> Any:
-    """Parse ``argv`` into ``cls`` and validate it; raises :class:`ConfigError` on bad arguments.
-
-    Examples:
-        >>> config_from_args(["--methods", "base,ttt", "--num-envs", "2"]).methods
-        ('base', 'ttt')
-    """
-    parser = build_parser(cls, **parser_kwargs)
-    ns = parser.parse_args(list(argv))
-    values = {}
-    for f in dataclasses.fields(cls):
-        if not hasattr(ns, f.name):  # excluded
-            continue
-        v = getattr(ns, f.name)
-        if isinstance(v, list):  # nargs="*" of comma lists -> flat tuple
-            v = tuple(x for part in v for x in (part if isinstance(part, list) else [part]))
-        values[f.name] = v
-    config = cls(**values)
-    if hasattr(config, "validate"):
-        config.validate()
-    return config

@@ -23,7 +23,6 @@ uninterrupted one (tested bit for bit).
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import logging
 import math
@@ -31,7 +30,6 @@ import os
 import random
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +39,7 @@ from torch import nn
 
 from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
 from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY, ReferenceVF
+from t3vf_rl.train.config import TrainConfig  # re-exported: the torch-free config lives there
 from t3vf_rl.train.dataset import DemoDataset, EpisodeSampler, split_episodes
 from t3vf_rl.train.model import build_model
 
@@ -56,107 +55,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class TrainConfig:
-    """Behaviour-cloning run configuration (every field is a ``t3vf-rl train`` option)."""
-
-    dataset: str = "runs/demos/clean"
-    """Dataset directory written by ``t3vf-rl collect``."""
-    base_dataset: str = ""
-    """Dataset of the plain-loss batches (empty: ``dataset``); e.g. expert demonstrations beside an
-    on-policy ``dataset`` (``collect --policy``) whose episodes feed the ttt-meta batches."""
-    output: str = "runs/bc"
-    """Run directory (metrics, checkpoints, final model)."""
-    preset: str = "default"
-    """Model size: ``default`` (ReferenceVF, ~1.9 M params) or ``tiny`` (tests)."""
-    model_overrides: str = ""
-    """JSON object of ReferenceVFConfig fields to override, e.g. '{"depth": 3}'."""
-    steps: int = 5000
-    """Optimizer steps."""
-    batch_size: int = 32
-    """Transitions per step."""
-    lr: float = 5e-4
-    """Peak learning rate."""
-    min_lr_ratio: float = 0.05
-    """Final LR as a fraction of the peak (cosine floor)."""
-    warmup_steps: int = 300
-    """Linear warmup steps."""
-    weight_decay: float = 0.01
-    """AdamW weight decay (matrices only; see ``parameter_groups``)."""
-    grad_clip: float = 1.0
-    """Global gradient-norm clip (0 disables)."""
-    action_weight: float = 1.0
-    """lambda, the weight of L_act."""
-    image_weight: float = 1.0
-    """Weight of L_img."""
-    gap: int = -1
-    """Foresight gap n (-1: the model's ``foresight_gap``)."""
-    seed: int = 0
-    """Seed of the model init, the data order and the loss noise."""
-    held_out: float = 0.05
-    """Fraction of episodes (per task) held out for the image-loss report."""
-    log_every: int = 50
-    """Steps between CSV/TensorBoard rows."""
-    checkpoint_every: int = 1000
-    """Steps between training checkpoints."""
-    keep_checkpoints: int = 2
-    """Training checkpoints kept (older ones are deleted)."""
-    resume: bool = True
-    """Resume from the latest checkpoint in ``output`` if there is one."""
-    stop_after: int = 0
-    """Stop (as if killed) after this many steps of this invocation (0: run to the end; tests)."""
-    max_minutes: float = 0.0
-    """Stop the loop after this wall time, checkpointing first (0: no limit)."""
-    eval_episodes: int = 10
-    """Clean in-distribution episodes per task at the end (0 skips the evaluation)."""
-    eval_mode: str = "random"
-    """Action selection of the final evaluation: ``random`` (mean of K samples) or ``deterministic``."""
-    eval_envs: int = 8
-    """Envs stepped together in the evaluation (a SerialEnv)."""
-    eval_seed: int = 100_000
-    """Seed of the first evaluation episode (disjoint from collection seeds)."""
-    num_threads: int = 1
-    """torch intra-op threads (1 avoids stalls on shared CPUs)."""
-    max_memory_gb: float = 8.0
-    """Refuse to start when the estimated memory (dataset in RAM, model and AdamW state, one step's
-    activations, the final evaluation's envs; ``t3vf_rl.train.memory``) exceeds this (GB)."""
-    tensorboard: bool = True
-    """Also write TensorBoard logs (if tensorboard is installed)."""
-    progress: bool = True
-    """Show a progress bar."""
-    objective: str = "bc"
-    """``bc`` (paper Eq. 3, the default) or ``ttt-meta`` (train for test-time training: an inner
-    image-loss step on q from early pairs, then BC + L_img on later steps; ``t3vf_rl.train.meta``)."""
-    init_checkpoint: str = ""
-    """Start from this checkpoint (name or directory) instead of a fresh model (preset is then
-    ignored; model_overrides may change loss fields such as change_weight, not shapes)."""
-    meta_group: str = "image_queries"
-    """ttt-meta: adapted group of the inner step."""
-    meta_inner_rule: str = "nsgd"
-    """ttt-meta: inner step, ``nsgd`` (normalised SGD: alpha per coordinate, like Adam's first
-    step) or ``sgd``; evaluate with ``--optimizer`` set to the same rule."""
-    meta_inner_lr: float = 0.05
-    """ttt-meta: initial step size alpha of the inner step (learned when meta_learn_lr)."""
-    meta_learn_lr: bool = True
-    """ttt-meta: learn alpha with the other parameters."""
-    meta_inner_steps: int = 1
-    """ttt-meta: inner SGD steps."""
-    meta_first_order: bool = False
-    """ttt-meta: first-order (no back-propagation through the inner gradient)."""
-    meta_episodes: int = 8
-    """ttt-meta: episodes (slots) per meta-batch; batch_size is then the plain-loss batch."""
-    meta_inner_pairs: int = 4
-    """ttt-meta: early pairs per episode for the inner step (B at test time)."""
-    meta_outer_steps: int = 4
-    """ttt-meta: later steps per episode in the outer loss."""
-    meta_base_weight: float = 1.0
-    """ttt-meta: weight of the plain Eq.-3 loss at the unadapted q."""
-    meta_oracle_weight: float = 0.0
-    """ttt-meta: weight of the oracle branch (inner step on the expert's action loss, then BC later)."""
-    meta_align_weight: float = 0.0
-    """ttt-meta: weight of 1 - cos(grad_q L_img, grad_q L_act) on the early steps."""
 
 
 def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) -> float:
@@ -370,7 +268,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     logger.info("memory estimate: %.2f GB (limit %g GB)", estimate, cfg.max_memory_gb)
     run_dir = Path(cfg.output)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    (run_dir / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
     t_start = time.time()
 
     full = DemoDataset(cfg.dataset)
@@ -386,19 +284,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     groups = model.parameter_groups(cfg.weight_decay)
     meta = None
     if cfg.objective == "ttt-meta":
-        from t3vf_rl.train.meta import MetaConfig, MetaObjective, MetaSampler, meta_batch
+        from t3vf_rl.train.meta import MetaObjective, MetaSampler, meta_batch
 
-        meta_cfg = MetaConfig(
-            group=cfg.meta_group, inner_rule=cfg.meta_inner_rule, inner_steps=cfg.meta_inner_steps,
-            inner_lr=cfg.meta_inner_lr,
-            learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
-            episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
-            outer_steps=cfg.meta_outer_steps, base_weight=cfg.meta_base_weight,
-            oracle_weight=cfg.meta_oracle_weight, align_weight=cfg.meta_align_weight,
-        )
-        meta = MetaObjective(model, meta_cfg)
-        meta_sampler = MetaSampler(data, meta_cfg, gap=gap, seed=cfg.seed)
-        if cfg.meta_learn_lr:
+        meta = MetaObjective(model, cfg.meta)
+        meta_sampler = MetaSampler(data, cfg.meta, gap=gap, seed=cfg.seed)
+        if cfg.meta.learn_inner_lr:
             groups.append({"params": [meta.log_inner_lr], "weight_decay": 0.0})
     elif cfg.objective != "bc":
         raise ValueError(f"objective={cfg.objective!r} is unknown; expected 'bc' or 'ttt-meta'")
@@ -501,12 +391,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if stopped_early and cfg.stop_after:
         return summary
     model.eval()
-    metadata: dict[str, Any] = {"steps": step, "train_config": dataclasses.asdict(cfg)}
+    metadata: dict[str, Any] = {"steps": step, "train_config": cfg.to_dict()}
     if meta is not None:
         # the test-time rule the objective trained for (choose on validation around it)
         metadata["ttt"] = summary["ttt"] = {
-            "optimizer": cfg.meta_inner_rule, "lr": meta.inner_lr, "batch_size": cfg.meta_inner_pairs,
-            "grad_steps": cfg.meta_inner_steps, "group": cfg.meta_group,
+            "optimizer": cfg.meta.inner_rule, "lr": meta.inner_lr, "batch_size": cfg.meta.inner_pairs,
+            "grad_steps": cfg.meta.inner_steps, "group": cfg.meta.group,
         }
     final_dir = save_checkpoint(model, run_dir / "model", metadata=metadata)
     if held is not None and len(held):

@@ -49,6 +49,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.train.config import CollectConfig  # re-exported: the torch-free config lives there
 from t3vf_rl.validation import ConfigError
 
 __all__ = [
@@ -331,45 +332,6 @@ def _jsonable(obj: Any) -> Any:
 
 
 # ---------------------------------------------------------------------- the tabletop recipe
-@dataclass
-class CollectConfig:
-    """Scripted-demonstration collection on the tabletop suite (every field is a ``t3vf-rl collect`` option)."""
-
-    output: str = "runs/demos/clean"
-    """Dataset directory to create (written atomically)."""
-    tasks: list[str] = field(default_factory=lambda: ["all"])
-    """Task names, or ``all``."""
-    episodes_per_task: int = 200
-    """Expert episodes attempted per task (failed ones are dropped)."""
-    pool: str = "none"
-    """``none`` (clean scenes) or ``train`` (the train pools of all seven perturbation dimensions)."""
-    clean_fraction: float = 0.25
-    """With ``pool=train``: fraction of each task's episodes left clean."""
-    seed: int = 0
-    """Offset of the episode seeds (clean: 100000 + seed + i; perturbed: 200000 + seed + i)."""
-    num_envs: int = 8
-    """Envs stepped together (a SerialEnv in this process: the expert reads the simulators)."""
-    image_size: int = 64
-    """Image side."""
-    noise_std: float = 0.2
-    """Std of Gaussian noise added to the *executed* xyz actions (DART-style); labels stay the clean expert action."""
-    noise_fraction: float = 0.5
-    """Fraction of episodes collected with executed-action noise (the rest noise-free)."""
-    overwrite: bool = False
-    """Replace an existing dataset at ``output``."""
-    progress: bool = True
-    """Show a progress bar."""
-    dimensions: list[str] = field(default_factory=lambda: ["all"])
-    """With ``pool=train``: dimensions of the perturbed episodes (cycled with the levels), ``all`` for the
-    seven visual ones, or names (dynamics ones and ``a+b`` combinations included)."""
-    policy: str = ""
-    """On-policy data (DAgger): roll this checkpoint's base policy instead of the expert, label every
-    state with the shift-aware expert's action, keep failed episodes (``t3vf_rl.train.onpolicy``);
-    the noise options are then unused. Empty: expert demonstrations."""
-    beta: float = 0.0
-    """With ``policy``: probability of executing the expert's action at a step (beta-DAgger; 0: pure on-policy)."""
-
-
 #: ``label`` written by :class:`NoisyExpert` next to the executed action.
 EXPERT_ACTION_KEY = (K.T3VF_KEY, "expert_action")
 

@@ -13,7 +13,7 @@ estimate exceeds ``--max-memory-gb``, like ``t3vf-rl eval``. The parts:
   running the step's loss on zero inputs of batch 1 and 2 with a
   ``saved_tensors_hooks`` probe on a copy of the model (bytes per sample, and
   a constant), times the batch (``ttt-meta``: per episode of the meta-batch,
-  times ``meta_episodes``, plus the plain batch), plus the batch's own
+  times ``meta.episodes``, plus the plain batch), plus the batch's own
   tensors. The backward's transient gradients are not saved tensors: a factor
   :data:`BACKWARD_FACTOR` covers them (measured peak / saved bytes on the
   reference model);
@@ -33,6 +33,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -136,26 +137,22 @@ def step_memory_gb(cfg: Any) -> dict[str, float]:
         mc = model.config
         batch_bytes = sum(v.numel() * v.element_size() for v in _zeros_batch(mc, (1,)).values(True, True))
         if cfg.objective == "ttt-meta":
-            from t3vf_rl.train.meta import MetaConfig, MetaObjective
+            from t3vf_rl.train.meta import MetaObjective
 
-            meta = MetaObjective(model, MetaConfig(
-                group=cfg.meta_group, inner_rule=cfg.meta_inner_rule, inner_steps=cfg.meta_inner_steps,
-                inner_lr=cfg.meta_inner_lr, learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
-                episodes=1, inner_pairs=cfg.meta_inner_pairs, outer_steps=cfg.meta_outer_steps,
-                base_weight=cfg.meta_base_weight, oracle_weight=cfg.meta_oracle_weight,
-                align_weight=cfg.meta_align_weight))
+            m = cfg.meta
+            meta = MetaObjective(model, dataclasses.replace(m, episodes=1))
 
             def at(e: int, b: int) -> int:
-                return _saved_bytes(model, lambda: meta(_zeros_batch(mc, (e, cfg.meta_inner_pairs)),
-                                                        _zeros_batch(mc, (e, cfg.meta_outer_steps)),
+                return _saved_bytes(model, lambda: meta(_zeros_batch(mc, (e, m.inner_pairs)),
+                                                        _zeros_batch(mc, (e, m.outer_steps)),
                                                         _zeros_batch(mc, (b,)))[0])
 
             one = at(1, 1)
             per_episode, per_sample = at(2, 1) - one, at(1, 2) - one
-            saved = one + (cfg.meta_episodes - 1) * per_episode + (cfg.batch_size - 1) * per_sample
-            rows = cfg.batch_size + cfg.meta_episodes * (cfg.meta_inner_pairs + cfg.meta_outer_steps)
-            what = (f"one ttt-meta step ({cfg.meta_episodes} episodes x {cfg.meta_inner_pairs}+"
-                    f"{cfg.meta_outer_steps} rows + batch {cfg.batch_size})")
+            saved = one + (m.episodes - 1) * per_episode + (cfg.batch_size - 1) * per_sample
+            rows = cfg.batch_size + m.episodes * (m.inner_pairs + m.outer_steps)
+            what = (f"one ttt-meta step ({m.episodes} episodes x {m.inner_pairs}+"
+                    f"{m.outer_steps} rows + batch {cfg.batch_size})")
         else:
             one = _saved_bytes(model, lambda: model.training_loss(_zeros_batch(mc, (1,)))[0])
             per_sample = _saved_bytes(model, lambda: model.training_loss(_zeros_batch(mc, (2,)))[0]) - one

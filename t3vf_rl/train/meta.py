@@ -53,7 +53,6 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -63,48 +62,16 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from t3vf_rl import keys as K
 from t3vf_rl.modules.reference import CHUNK_MASK_KEY, FUTURE_IMAGE_KEY
 from t3vf_rl.modules.reference._base import ForesightVLABase
+from t3vf_rl.train.config import (  # MetaConfig re-exported (torch-free there)
+    META_GROUPS,
+    MetaConfig,
+)
 from t3vf_rl.train.dataset import DemoDataset
 
 __all__ = ["MetaConfig", "MetaSampler", "MetaObjective", "per_slot_parameters", "meta_batch", "heldout_adaptation"]
 
-#: Per-slot parameter groups of the reference backbones (leading slot dim).
-_SLOT_MODULES = ("image_queries", "action_queries", "query_norm", "encoder_norm", "query_lora")
-
-
-@dataclass
-class MetaConfig:
-    """Hyperparameters of the test-time-training-aware objective (``t3vf-rl train --objective ttt-meta``)."""
-
-    group: str = "image_queries"
-    """Adapted group of the inner step (what T3VF adapts at test time)."""
-    inner_rule: str = "nsgd"
-    """Inner step: ``nsgd`` (normalised SGD, ``q - alpha g / rms(g)`` per slot: the step's size is
-    alpha per coordinate, as Adam's first step, its direction the gradient's) or ``sgd``."""
-    inner_steps: int = 1
-    """Steps of the inner loop (test time: ``grad_steps``)."""
-    inner_lr: float = 0.05
-    """Initial inner step size alpha (test time: ``--optimizer <inner_rule> --lr alpha``)."""
-    learn_inner_lr: bool = True
-    """Learn alpha (one scalar, Meta-SGD style) with the other parameters."""
-    first_order: bool = False
-    """Treat the inner gradient as a constant (first-order MAML): cheaper, no Hessian terms."""
-    episodes: int = 8
-    """E, episodes (adaptation slots) per meta-batch."""
-    inner_pairs: int = 4
-    """B, early pairs per episode for the inner step (test time: ``batch_size``)."""
-    outer_steps: int = 4
-    """C, later steps per episode for the outer loss."""
-    base_weight: float = 1.0
-    """Weight of the plain Eq.-3 loss at the unadapted q on the caller's base batch (0 disables it)."""
-    outer_image_weight: float = 1.0
-    """Weight of L_img on the later steps with the adapted q (the held-out foresight term)."""
-    oracle_weight: float = 0.0
-    """Weight of the *oracle branch*: the same inner step with the expert's action loss on the early
-    steps in place of L_img, then behaviour cloning on the later steps (makes q a lever: the most
-    any test-time loss could give is what this step gives)."""
-    align_weight: float = 0.0
-    """Weight of ``1 - cos(grad_q L_img, grad_q L_act)`` on the early steps, per episode: trains the
-    image loss to move q the way the action loss would (the condition under which TTT helps)."""
+#: Per-slot parameter groups of the reference backbones (leading slot dim); ``--meta-group``'s choices.
+_SLOT_MODULES = META_GROUPS
 
 
 class MetaSampler:

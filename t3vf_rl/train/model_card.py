@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl.modules.checkpoint import PACKAGED_DIR
+from t3vf_rl.train.config import TrainConfig
 
 __all__ = ["render_card", "install"]
 
@@ -46,7 +47,8 @@ def _pct(x: float) -> str:
 
 def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta: dict[str, Any],
                 train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str) -> str:
-    """The markdown of the model card."""
+    """The markdown of the model card (``train_cfg``: a ``train_config.json``, flat ``meta_*`` or nested)."""
+    meta_cfg = TrainConfig.from_dict(train_cfg).meta
     lines = [
         f"# `{name}`",
         "",
@@ -89,8 +91,8 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
             [
                 f"- Objective `ttt-meta` from `{train_cfg['init_checkpoint']}`: inner rule "
                 f"`{summary['ttt']['optimizer']}`, learned step alpha = {summary['ttt']['lr']:.4f}, "
-                f"{train_cfg['meta_episodes']} episodes x {train_cfg['meta_inner_pairs']} inner pairs / "
-                f"{train_cfg['meta_outer_steps']} outer steps per meta-batch, plain batch "
+                f"{meta_cfg.episodes} episodes x {meta_cfg.inner_pairs} inner pairs / "
+                f"{meta_cfg.outer_steps} outer steps per meta-batch, plain batch "
                 f"{train_cfg['batch_size']}. Test-time rule it was trained for: "
                 f"`--optimizer {summary['ttt']['optimizer']} --lr {summary['ttt']['lr']:.4f} "
                 f"--batch-size {summary['ttt']['batch_size']} --group {summary['ttt']['group']}`.",

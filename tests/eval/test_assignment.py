@@ -4,8 +4,9 @@ import pytest
 import torch
 
 from eval.fakes import FakeListEnv, FakeSuite, tiny_backbone
+from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.envs.queue import EpisodeQueue
-from t3vf_rl.eval.config import ConfigError, EvalConfig, config_from_args
+from t3vf_rl.eval.config import ConfigError, EvalConfig
 from t3vf_rl.eval.runner import RecordStore, evaluate, shares_episodes
 from t3vf_rl.eval.seeding import EpisodeNoise
 

@@ -3,7 +3,7 @@
 import json
 
 from t3vf_rl.cli import eval as cli_eval
-from t3vf_rl.eval.config import config_from_args
+from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.eval.diagnose import DiagnoseConfig
 from t3vf_rl.eval.runner import TabletopSuite, resolve_split, select_episodes
 

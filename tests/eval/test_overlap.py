@@ -3,7 +3,8 @@
 import pytest
 
 from eval.fakes import FakeSuite, tiny_backbone
-from t3vf_rl.eval.config import ConfigError, EvalConfig, config_from_args
+from t3vf_rl.cli.eval import config_from_args
+from t3vf_rl.eval.config import ConfigError, EvalConfig
 from t3vf_rl.eval.runner import RecordStore, evaluate
 
 

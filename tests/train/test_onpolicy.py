@@ -16,6 +16,7 @@ from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
 from t3vf_rl.train.bc import TrainConfig, train
 from t3vf_rl.train.collect import CollectConfig, collect, episode_specs, rollout_episodes
+from t3vf_rl.train.config import MetaConfig
 from t3vf_rl.train.dataset import DemoDataset
 from t3vf_rl.train.onpolicy import (
     EXPERT_EXECUTED_KEY,
@@ -133,7 +134,7 @@ def test_ttt_meta_trains_on_onpolicy_data_with_a_base_dataset(onpolicy, tmp_path
     """a) + b) end to end at tiny size: ttt-meta batches from the rollouts, plain batches from the demos."""
     root, _ = onpolicy
     common = dict(dataset=str(root / "data"), init_checkpoint=str(root / "tiny"), objective="ttt-meta", steps=2,
-                  batch_size=4, warmup_steps=1, meta_episodes=2, meta_inner_pairs=2, meta_outer_steps=2,
+                  batch_size=4, warmup_steps=1, meta=MetaConfig(episodes=2, inner_pairs=2, outer_steps=2),
                   held_out=0.0, eval_episodes=0, tensorboard=False, progress=False)
     with_demos = train(TrainConfig(output=str(tmp_path / "a"), base_dataset=str(root / "demos"), **common))
     alone = train(TrainConfig(output=str(tmp_path / "b"), **common))

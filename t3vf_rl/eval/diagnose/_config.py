@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from t3vf_rl._fields import choice_field
 from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
 __all__ = ["DiagnoseConfig", "DIAGNOSE_METHODS", "EXCLUDED_OPTIONS"]
@@ -23,7 +24,7 @@ class DiagnoseConfig(EvalConfig):
 
     split: str = "validation-perturbed"
     """Episode set (never an eval* split: the diagnosis is used to choose hyperparameters)."""
-    method: str = "ttt"
+    method: str = choice_field(DIAGNOSE_METHODS, "ttt")
     """Adapting method examined: ttt (unfiltered) or t3vf (the gate of --gate-mode)."""
     updates: tuple[int, ...] = (1, 2, 5, 10)
     """k: held-out foresight gain and action shift after the k-th update of an episode."""
