@@ -20,22 +20,18 @@ expected) as a :class:`~t3vf_rl.validation.ConfigError`; an unknown option gets 
 did-you-mean. Nothing here imports torch.
 
 Examples:
-    >>> from dataclasses import dataclass, field
-    >>> @dataclass
-    ... class Inner:
-    ...     lr: float = 0.1
-    >>> @dataclass
-    ... class Outer:
-    ...     steps: int = 3
-    ...     tags: tuple[str, ...] = ()
-    ...     fast: bool = False
-    ...     inner: Inner = field(default_factory=Inner)
-    >>> parse_config(["--tags", "a,b", "c", "--fast", "--inner-lr", "0.5"], Outer, prog="demo")
-    Outer(steps=3, tags=('a', 'b', 'c'), fast=True, inner=Inner(lr=0.5))
-    >>> parse_config(["--inner-lr", "x"], Outer, prog="demo")
+    >>> from t3vf_rl.train.config import TrainConfig
+    >>> argv = ["--steps", "3", "--no-resume", "--meta-inner-lr", "0.5", "--meta-episodes", "2"]
+    >>> cfg = parse_config(argv, TrainConfig, prog="demo", validate=False)
+    >>> cfg.steps, cfg.resume, cfg.meta.inner_lr, cfg.meta.episodes
+    (3, False, 0.5, 2)
+    >>> from t3vf_rl.eval.config import EvalConfig
+    >>> parse_config(["--levels", "1,2", "3"], EvalConfig, prog="demo").levels
+    (1, 2, 3)
+    >>> parse_config(["--meta-inner-lr", "x"], TrainConfig, prog="demo")
     Traceback (most recent call last):
     ...
-    t3vf_rl.validation.ConfigError: argument --inner-lr: invalid float value 'x'
+    t3vf_rl.validation.ConfigError: argument --meta-inner-lr: invalid float value 'x'
 """
 
 from __future__ import annotations
@@ -50,7 +46,7 @@ from t3vf_rl._fields import field_choices, field_docs
 from t3vf_rl.cli._args import Parser, scalar_type
 from t3vf_rl.validation import ConfigError, did_you_mean, unwrap_optional
 
-__all__ = ["ConfigParser", "build_parser", "parse_config", "options"]
+__all__ = ["ConfigParser", "build_parser", "build_config", "parse_config", "options"]
 
 #: Words that were values of a boolean option before booleans became ``--x`` / ``--no-x`` flags.
 _BOOL_WORDS = frozenset({"true", "false", "yes", "no", "on", "off", "0", "1"})
@@ -165,18 +161,22 @@ def _build(cls: type, values: dict[tuple[str, ...], Any], path: tuple[str, ...] 
     return cls(**kwargs)
 
 
+def build_config(cls: type, namespace: argparse.Namespace, *, validate: bool = True) -> Any:
+    """The ``cls`` instance of a namespace parsed by :func:`build_parser` (``validate()``-d unless told not)."""
+    config = _build(cls, {tuple(k.split(".")): v for k, v in vars(namespace).items()})
+    if validate and hasattr(config, "validate"):
+        config.validate()
+    return config
+
+
 def parse_config(argv: Sequence[str], cls: type, *, prog: str, description: str | None = None,
                  exclude: Sequence[str] = (), validate: bool = True) -> Any:
     """Parse ``argv`` into ``cls`` (and ``validate()`` it); raises :class:`ConfigError` on bad arguments.
 
     ``--help`` prints the help and raises ``SystemExit(0)``.
     """
-    ns = build_parser(cls, prog=prog, description=description, exclude=exclude).parse_args(list(argv))
-    values = {tuple(k.split(".")): v for k, v in vars(ns).items()}
-    config = _build(cls, values)
-    if validate and hasattr(config, "validate"):
-        config.validate()
-    return config
+    parser = build_parser(cls, prog=prog, description=description, exclude=exclude)
+    return build_config(cls, parser.parse_args(list(argv)), validate=validate)
 
 
 def options(cls: type, *, exclude: Sequence[str] = ()) -> dict[str, tuple[str, ...]]:

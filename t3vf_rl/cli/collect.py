@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.train.config import IMAGE_SIZES, PACKAGED_DIR, CollectConfig  # noqa: F401 - re-exported
 from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
@@ -114,13 +114,18 @@ def memory_gb(values: dict[str, Any], tasks: dict[str, Any], names: list[str]) -
     }
 
 
+def parser() -> ConfigParser:
+    """The parser of ``t3vf-rl collect`` (one option per field of :class:`CollectOptions`)."""
+    return build_parser(CollectOptions, prog=PROG, description=DESCRIPTION)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     return run_command(PROG, lambda: _main(argv))
 
 
 def _main(argv: list[str]) -> int:
-    options = parse_config(argv, CollectOptions, prog=PROG, description=DESCRIPTION)
+    options = build_config(CollectOptions, parser().parse_args(argv))
     configure_logging(options.verbose)
     from t3vf_rl.envs import TASKS
     from t3vf_rl.train.collect import collect

@@ -13,17 +13,22 @@ import sys
 import time
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.eval.config import ConfigError
 from t3vf_rl.eval.diagnose._config import EXCLUDED_OPTIONS, DiagnoseConfig
 
 PROG = "t3vf-rl diagnose"
 
 
+def parser() -> ConfigParser:
+    """The parser of ``t3vf-rl diagnose`` (the fields of :class:`DiagnoseConfig` but :data:`EXCLUDED_OPTIONS`)."""
+    return build_parser(DiagnoseConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+
+
 def parse(argv: list[str]) -> DiagnoseConfig | int:
     """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
     try:
-        return parse_config(argv, DiagnoseConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+        return build_config(DiagnoseConfig, parser().parse_args(argv))
     except ConfigError as err:
         print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
         return 2

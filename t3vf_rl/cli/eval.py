@@ -14,10 +14,15 @@ from collections.abc import Sequence
 from typing import Any
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser, parse_config
 from t3vf_rl.eval.config import ConfigError, EvalConfig
 
 PROG = "t3vf-rl eval"
+
+
+def parser(prog: str = PROG) -> ConfigParser:
+    """The parser of ``t3vf-rl eval`` (one option per field of :class:`EvalConfig`)."""
+    return build_parser(EvalConfig, prog=prog)
 
 
 def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **kwargs: Any) -> Any:
@@ -35,7 +40,7 @@ def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **kwargs: Any)
 def parse(argv: list[str], prog: str = PROG) -> EvalConfig | int:
     """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
     try:
-        return config_from_args(argv, EvalConfig, prog=prog)
+        return build_config(EvalConfig, parser(prog).parse_args(argv))
     except ConfigError as err:
         print(f"{prog}: error: {err} (see '{prog} --help')", file=sys.stderr)
         return 2

@@ -25,7 +25,7 @@ from typing import Any
 
 from t3vf_rl._fields import choice_field
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
 PROG = "t3vf-rl reproduce"
@@ -130,11 +130,20 @@ def plan(config: ReproduceConfig) -> list[tuple[str, tuple[str, ...], bool]]:
     return out
 
 
+#: ReproduceConfig fields with no option: each table fixes its checkpoints and methods.
+EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "checkpoint")
+
+
+def parser() -> ConfigParser:
+    """The parser of ``t3vf-rl reproduce`` (the fields of :class:`ReproduceConfig` but :data:`EXCLUDED_OPTIONS`)."""
+    return build_parser(ReproduceConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``t3vf-rl reproduce``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        config = parse_config(argv, ReproduceConfig, prog=PROG, exclude=("methods", "checkpoint"))
+        config = build_config(ReproduceConfig, parser().parse_args(argv))
         chosen = _apply_hparams(config)
     except ConfigError as err:
         print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.cli._builder import parse_config
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.train.config import TrainConfig
 from t3vf_rl.validation import ConfigError
 
@@ -36,13 +36,18 @@ class TrainOptions:
         return self
 
 
+def parser() -> ConfigParser:
+    """The parser of ``t3vf-rl train`` (one option per field of :class:`TrainOptions`, nested ones flattened)."""
+    return build_parser(TrainOptions, prog=PROG, description=DESCRIPTION)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     return run_command(PROG, lambda: _main(argv))
 
 
 def _main(argv: list[str]) -> int:
-    options = parse_config(argv, TrainOptions, prog=PROG, description=DESCRIPTION)
+    options = build_config(TrainOptions, parser().parse_args(argv))
     configure_logging(options.verbose)
     from t3vf_rl.train.bc import train
 
