@@ -96,8 +96,8 @@ def _train_cfg(dataset, out, **kw) -> TrainConfig:
 def test_train_estimate_is_within_2x_of_the_measured_peak(dataset, tmp_path, kw):
     cfg = _train_cfg(dataset, tmp_path / "run", **kw)
     estimate_mb = sum(train_memory_gb(cfg).values()) * 1024
-    args = ", ".join(f"{k}={v!r}" for k, v in cfg.__dict__.items())
-    measured_mb = _peak_mb(f"t3vf_rl.train.bc.train(t3vf_rl.train.bc.TrainConfig({args}))")
+    stored = json.dumps(cfg.to_dict())  # the nested MetaConfig too
+    measured_mb = _peak_mb(f"t3vf_rl.train.bc.train(t3vf_rl.train.bc.TrainConfig.from_dict(json.loads({stored!r})))")
     assert 0.5 <= estimate_mb / measured_mb <= 2.0, (estimate_mb, measured_mb)
 
 
