@@ -23,8 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from t3vf_rl._fields import choice_field
 from t3vf_rl.cli._args import configure_logging, run_command
-from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice, config_from_args
+from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
+from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
 PROG = "t3vf-rl reproduce"
 TABLES: tuple[str, ...] = ("table1", "table2", "efficiency")
@@ -46,7 +48,7 @@ class ReproduceConfig(EvalConfig):
     """Checkpoint of Table 2 and the efficiency comparison."""
     ablation_dimension: str = "robot"
     """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
-    tables: tuple[str, ...] = TABLES
+    tables: tuple[str, ...] = choice_field(TABLES, TABLES)
     """Which outputs to produce: table1, table2, efficiency (a subset runs only what it needs)."""
     hparams: str = ""
     """JSON of chosen TTT hyperparameters (e.g. benchmarks/sweep_ttt.py's best.json); overrides the options."""
@@ -128,12 +130,20 @@ def plan(config: ReproduceConfig) -> list[tuple[str, tuple[str, ...], bool]]:
     return out
 
 
+#: ReproduceConfig fields with no option: each table fixes its checkpoints and methods.
+EXCLUDED_OPTIONS: tuple[str, ...] = ("methods", "checkpoint")
+
+
+def parser() -> ConfigParser:
+    """The parser of ``t3vf-rl reproduce`` (the fields of :class:`ReproduceConfig` but :data:`EXCLUDED_OPTIONS`)."""
+    return build_parser(ReproduceConfig, prog=PROG, exclude=EXCLUDED_OPTIONS)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``t3vf-rl reproduce``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        config = config_from_args(argv, ReproduceConfig, prog=PROG, defaults=ReproduceConfig(),
-                                  exclude=("methods", "checkpoint"))
+        config = build_config(ReproduceConfig, parser().parse_args(argv))
         chosen = _apply_hparams(config)
     except ConfigError as err:
         print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
