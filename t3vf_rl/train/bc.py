@@ -18,18 +18,19 @@ checkpoint is always loadable. Resuming restores all of it, and the data order
 is a pure function of ``(seed, step)`` (:class:`~t3vf_rl.train.dataset.EpisodeSampler`),
 so an interrupted and resumed run ends with the same weights as an
 uninterrupted one (tested bit for bit).
+
+The pieces live beside it: :mod:`t3vf_rl.train._state` (write, prune, find and
+restore checkpoints) and :mod:`t3vf_rl.train._log` (``metrics.csv`` and
+TensorBoard); this module keeps the config, the run's parts and the loop.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
 import math
-import os
 import random
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +40,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
+from t3vf_rl.modules.checkpoint import save_checkpoint
 from t3vf_rl.modules.reference import FUTURE_IMAGE_KEY, ReferenceVF
+from t3vf_rl.train._log import MetricsLogger, update_ema
+from t3vf_rl.train._state import (
+    latest_checkpoint,
+    load_train_state,
+    resume_latest,
+    save_train_state,
+    write_checkpoint,
+)
 from t3vf_rl.train.dataset import DemoDataset, EpisodeSampler, split_episodes
 from t3vf_rl.train.model import build_model
 
@@ -172,109 +181,6 @@ def cosine_with_warmup(step: int, *, total: int, warmup: int, min_ratio: float) 
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-# ---------------------------------------------------------------------- checkpoints
-def _rng_state() -> dict[str, Any]:
-    py = random.getstate()
-    return {
-        "torch": torch.get_rng_state().tolist(),
-        "numpy": json.loads(json.dumps(np.random.get_state()[1:], default=lambda a: a.tolist())),
-        "numpy_key": np.random.get_state()[0],
-        "python": [py[0], list(py[1]), py[2]],
-    }
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
-    keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((state["numpy_key"], np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-
-
-def save_train_state(
-    directory: str | os.PathLike,
-    model: nn.Module,
-    optimizer: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
-    step: int,
-    extra: dict[str, Any] | None = None,
-) -> Path:
-    """Write a resumable training checkpoint (safetensors + JSON, no pickle) atomically."""
-    from safetensors.torch import save_file
-
-    directory = Path(directory)
-    tmp = directory.parent / f".{directory.name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    save_checkpoint(model, tmp, metadata={"step": step})
-    opt_state = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, Any] = {}
-    for pid, st in opt_state["state"].items():
-        for name, value in st.items():
-            if isinstance(value, torch.Tensor):
-                tensors[f"{pid}.{name}"] = value.detach().cpu().contiguous().clone()
-            else:
-                scalars[f"{pid}.{name}"] = value
-    save_file(tensors, str(tmp / "optimizer.safetensors"))
-    sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
-    state = {
-        "step": step,
-        "param_groups": opt_state["param_groups"],
-        "optimizer_scalars": scalars,
-        "scheduler": sched,
-        "rng": _rng_state(),
-        "extra": extra or {},
-    }
-    (tmp / "trainer_state.json").write_text(json.dumps(state))
-    if directory.exists():
-        shutil.rmtree(directory)
-    os.replace(tmp, directory)
-    return directory
-
-
-def load_train_state(
-    directory: str | os.PathLike,
-    model: nn.Module,
-    optimizer: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
-) -> int:
-    """Restore model, optimizer, scheduler and RNG from :func:`save_train_state`; return the step."""
-    from safetensors.torch import load_file
-
-    directory = Path(directory)
-    loaded = load_checkpoint(directory)
-    model.load_state_dict(loaded.state_dict())
-    state = json.loads((directory / "trainer_state.json").read_text())
-    tensors = load_file(str(directory / "optimizer.safetensors"))
-    per_param: dict[int, dict[str, Any]] = {}
-    for key, value in tensors.items():
-        pid, name = key.split(".", 1)
-        per_param.setdefault(int(pid), {})[name] = value
-    for key, value in state["optimizer_scalars"].items():
-        pid, name = key.split(".", 1)
-        per_param.setdefault(int(pid), {})[name] = value
-    groups = state["param_groups"]
-    for g in groups:
-        if "betas" in g:
-            g["betas"] = tuple(g["betas"])
-    optimizer.load_state_dict({"state": per_param, "param_groups": groups})
-    sched = dict(state["scheduler"])
-    sched["lr_lambdas"] = [None] * len(optimizer.param_groups)
-    scheduler.load_state_dict(sched)
-    _set_rng_state(state["rng"])
-    return int(state["step"])
-
-
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The complete training checkpoint with the highest step in ``run_dir/checkpoints``, if any."""
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return None
-    done = [p for p in root.glob("step_*") if (p / "trainer_state.json").is_file()]
-    return max(done, key=lambda p: int(p.name.split("_")[1]), default=None)
-
-
 # ---------------------------------------------------------------------- reports
 @torch.no_grad()
 def foresight_loss_report(
@@ -305,45 +211,111 @@ def foresight_loss_report(
     return out
 
 
-class _Logger:
-    """CSV (always) + TensorBoard (optional) scalar logger; resuming truncates rows past the resumed step."""
+# ---------------------------------------------------------------------- the run's parts
+@dataclass
+class _Data:
+    """The datasets of a run: the training episodes (in memory), the held-out ones, the plain-loss batches'."""
 
-    META_FIELDS = ["loss_inner_image", "loss_outer_image", "loss_outer_image_base", "loss_outer_action",
-                   "loss_outer_action_base", "loss_oracle_action", "grad_cosine", "inner_lr"]
+    full: DemoDataset
+    train_eps: list[int]
+    held_eps: list[int]
+    train: DemoDataset
+    held: DemoDataset | None
+    plain: DemoDataset
 
-    def __init__(self, run_dir: Path, start_step: int, tensorboard: bool, meta: bool = False):
-        self.path = run_dir / "metrics.csv"
-        self.fields = ["step", "loss", "loss_image", "loss_action", "lr", "grad_norm", "elapsed_s"]
-        if meta:
-            self.fields[-1:-1] = self.META_FIELDS
-        rows = []
-        if self.path.exists() and start_step > 0:
-            with open(self.path) as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
-        with open(self.path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields)
-            w.writeheader()
-            w.writerows(rows)
-        self.tb = None
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
+    @classmethod
+    def load(cls, cfg: TrainConfig) -> _Data:
+        full = DemoDataset(cfg.dataset)
+        train_eps, held_eps = split_episodes(full, cfg.held_out, seed=cfg.seed)
+        data = DemoDataset(cfg.dataset, episodes=train_eps, in_memory=True)
+        held = DemoDataset(cfg.dataset, episodes=held_eps) if held_eps else None
+        logger.info("training on %s (%d held-out episodes)", data, len(held_eps))
+        plain = DemoDataset(cfg.base_dataset, in_memory=True) if cfg.base_dataset else data
+        return cls(full, train_eps, held_eps, data, held, plain)
 
-                self.tb = SummaryWriter(str(run_dir / "tensorboard"), purge_step=start_step or None)
-            except ImportError:
-                logger.info("tensorboard is not installed (pip install 't3vf-rl[logging]'); CSV only")
 
-    def log(self, row: dict[str, float]) -> None:
-        with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.fields).writerow({k: row.get(k, "") for k in self.fields})
-        if self.tb is not None:
-            for k, v in row.items():
-                if k != "step":
-                    self.tb.add_scalar(f"train/{k}", v, int(row["step"]))
+@dataclass
+class _Run:
+    """What the loop steps: the model, its objective (``meta``: None for ``bc``), AdamW and the LR schedule."""
 
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
+    model: ReferenceVF
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    data: DemoDataset
+    gap: int
+    grad_clip: float
+    meta: Any = None
+    meta_sampler: Any = None
+
+    @property
+    def chunk(self) -> int:
+        return self.model.config.chunk_size
+
+    @classmethod
+    def build(cls, cfg: TrainConfig, data: _Data) -> _Run:
+        model = build_model(cfg)
+        gap = model.config.foresight_gap if cfg.gap < 0 else cfg.gap
+        groups = model.parameter_groups(cfg.weight_decay)
+        meta, meta_sampler = _meta_objective(cfg, model, data.train, gap, groups)
+        optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer,
+            lambda s: cosine_with_warmup(s, total=cfg.steps, warmup=cfg.warmup_steps, min_ratio=cfg.min_lr_ratio),
+        )
+        return cls(model, optimizer, scheduler, data.train, gap, cfg.grad_clip, meta, meta_sampler)
+
+    def step(self, batch: Any, step: int) -> tuple[dict[str, Any], torch.Tensor]:
+        """One optimizer step on ``batch`` (plus step ``step``'s meta-batch): ``(loss terms, grad norm)``."""
+        if self.meta is None:
+            loss, info = self.model.training_loss(batch)
+        else:
+            from t3vf_rl.train.meta import meta_batch
+
+            inner, outer = meta_batch(self.data, self.meta_sampler, step, gap=self.gap, chunk=self.chunk)
+            loss, info = self.meta(inner, outer, batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        clipped = list(self.model.parameters()) + ([] if self.meta is None else [self.meta.log_inner_lr])
+        gnorm = nn.utils.clip_grad_norm_(clipped, self.grad_clip if self.grad_clip > 0 else float("inf"))
+        self.optimizer.step()
+        self.scheduler.step()
+        return info, gnorm
+
+    def checkpoint(self, run_dir: Path, step: int, elapsed_s: float, *, keep: int) -> None:
+        extra = {"elapsed_s": elapsed_s, **({} if self.meta is None else {"log_inner_lr": float(self.meta.log_inner_lr)})}
+        write_checkpoint(run_dir, self.model, self.optimizer, self.scheduler, step, keep=keep, extra=extra)
+
+    def resume(self, run_dir: Path) -> tuple[int, float]:
+        """Restore the latest checkpoint of ``run_dir`` (if any): ``(step, elapsed seconds)``."""
+        start, elapsed_s, extra = resume_latest(run_dir, self.model, self.optimizer, self.scheduler)
+        if self.meta is not None and "log_inner_lr" in extra:
+            with torch.no_grad():
+                self.meta.log_inner_lr.fill_(float(extra["log_inner_lr"]))
+        return start, elapsed_s
+
+
+def _meta_objective(cfg: TrainConfig, model: ReferenceVF, data: DemoDataset, gap: int,
+                    groups: list[dict[str, Any]]) -> tuple[Any, Any]:
+    """``(MetaObjective, MetaSampler)`` of ``ttt-meta`` (its learned step size joins ``groups``), or Nones for ``bc``."""
+    if cfg.objective == "bc":
+        return None, None
+    if cfg.objective != "ttt-meta":
+        raise ValueError(f"objective={cfg.objective!r} is unknown; expected 'bc' or 'ttt-meta'")
+    from t3vf_rl.train.meta import MetaConfig, MetaObjective, MetaSampler
+
+    meta_cfg = MetaConfig(
+        group=cfg.meta_group, inner_rule=cfg.meta_inner_rule, inner_steps=cfg.meta_inner_steps,
+        inner_lr=cfg.meta_inner_lr,
+        learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
+        episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
+        outer_steps=cfg.meta_outer_steps, base_weight=cfg.meta_base_weight,
+        oracle_weight=cfg.meta_oracle_weight, align_weight=cfg.meta_align_weight,
+    )
+    meta = MetaObjective(model, meta_cfg)
+    sampler = MetaSampler(data, meta_cfg, gap=gap, seed=cfg.seed)
+    if cfg.meta_learn_lr:
+        groups.append({"params": [meta.log_inner_lr], "weight_decay": 0.0})
+    return meta, sampler
 
 
 # ---------------------------------------------------------------------- the loop
@@ -372,145 +344,91 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     t_start = time.time()
-
-    full = DemoDataset(cfg.dataset)
-    train_eps, held_eps = split_episodes(full, cfg.held_out, seed=cfg.seed)
-    data = DemoDataset(cfg.dataset, episodes=train_eps, in_memory=True)
-    held = DemoDataset(cfg.dataset, episodes=held_eps) if held_eps else None
-    logger.info("training on %s (%d held-out episodes)", data, len(held_eps))
-    plain = DemoDataset(cfg.base_dataset, in_memory=True) if cfg.base_dataset else data
-
-    model = build_model(cfg)
-    gap = model.config.foresight_gap if cfg.gap < 0 else cfg.gap
-    chunk = model.config.chunk_size
-    groups = model.parameter_groups(cfg.weight_decay)
-    meta = None
-    if cfg.objective == "ttt-meta":
-        from t3vf_rl.train.meta import MetaConfig, MetaObjective, MetaSampler, meta_batch
-
-        meta_cfg = MetaConfig(
-            group=cfg.meta_group, inner_rule=cfg.meta_inner_rule, inner_steps=cfg.meta_inner_steps,
-            inner_lr=cfg.meta_inner_lr,
-            learn_inner_lr=cfg.meta_learn_lr, first_order=cfg.meta_first_order,
-            episodes=cfg.meta_episodes, inner_pairs=cfg.meta_inner_pairs,
-            outer_steps=cfg.meta_outer_steps, base_weight=cfg.meta_base_weight,
-            oracle_weight=cfg.meta_oracle_weight, align_weight=cfg.meta_align_weight,
-        )
-        meta = MetaObjective(model, meta_cfg)
-        meta_sampler = MetaSampler(data, meta_cfg, gap=gap, seed=cfg.seed)
-        if cfg.meta_learn_lr:
-            groups.append({"params": [meta.log_inner_lr], "weight_decay": 0.0})
-    elif cfg.objective != "bc":
-        raise ValueError(f"objective={cfg.objective!r} is unknown; expected 'bc' or 'ttt-meta'")
-    optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer,
-        lambda s: cosine_with_warmup(s, total=cfg.steps, warmup=cfg.warmup_steps, min_ratio=cfg.min_lr_ratio),
-    )
+    data = _Data.load(cfg)
+    run = _Run.build(cfg, data)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    start = 0
-    prior_elapsed = 0.0
-    ckpt = latest_checkpoint(run_dir) if cfg.resume else None
-    if ckpt is not None:
-        start = load_train_state(ckpt, model, optimizer, scheduler)
-        extra = json.loads((ckpt / "trainer_state.json").read_text())["extra"]
-        prior_elapsed = float(extra.get("elapsed_s", 0))
-        if meta is not None and "log_inner_lr" in extra:
-            with torch.no_grad():
-                meta.log_inner_lr.fill_(float(extra["log_inner_lr"]))
-        logger.info("resumed from %s (step %d)", ckpt, start)
-    sampler = EpisodeSampler(plain, cfg.batch_size, seed=cfg.seed)
-    log = _Logger(run_dir, start, cfg.tensorboard, meta=meta is not None)
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, desc="bc", dynamic_ncols=True)
-    model.train()
-    t_loop = time.time()
-    step = start
-    ema: dict[str, float] = {}
-    stopped_early = False
-
-    def elapsed() -> float:
-        return prior_elapsed + time.time() - t_loop
-
-    def checkpoint(at: int) -> None:
-        save_train_state(
-            run_dir / "checkpoints" / f"step_{at:07d}", model, optimizer, scheduler, at,
-            extra={"elapsed_s": elapsed(), **({} if meta is None else {"log_inner_lr": float(meta.log_inner_lr)})},
-        )
-        done = sorted((run_dir / "checkpoints").glob("step_*"), key=lambda p: int(p.name.split("_")[1]))
-        for old in done[: -cfg.keep_checkpoints]:
-            shutil.rmtree(old, ignore_errors=True)
-
-    while step < cfg.steps:
-        batch = plain.batch(sampler.rows(step), gap=gap, chunk=chunk)
-        if meta is None:
-            loss, info = model.training_loss(batch)
-        else:
-            inner, outer = meta_batch(data, meta_sampler, step, gap=gap, chunk=chunk)
-            loss, info = meta(inner, outer, batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        clipped = list(model.parameters()) + ([] if meta is None else [meta.log_inner_lr])
-        gnorm = nn.utils.clip_grad_norm_(clipped, cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
-        optimizer.step()
-        scheduler.step()
-        step += 1
-        for k, v in info.items():
-            ema[k] = float(v) if k not in ema else 0.98 * ema[k] + 0.02 * float(v)
-        bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            row = {
-                "step": step,
-                **{k: float(v) for k, v in info.items()},
-                "lr": optimizer.param_groups[0]["lr"],
-                "grad_norm": float(gnorm),
-                "elapsed_s": round(elapsed(), 1),
-            }
-            log.log(row)
-            bar.set_postfix(img=f"{ema['loss_image']:.4f}", act=f"{ema['loss_action']:.3f}")
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            checkpoint(step)
-        if cfg.stop_after and step - start >= cfg.stop_after and step < cfg.steps:
-            stopped_early = True
-            break
-        if cfg.max_minutes and elapsed() > cfg.max_minutes * 60 and step < cfg.steps:
-            checkpoint(step)
-            stopped_early = True
-            logger.warning("max_minutes=%s reached at step %d", cfg.max_minutes, step)
-            break
-    bar.close()
-    log.close()
-    train_s = elapsed()
+    start, prior_elapsed = run.resume(run_dir) if cfg.resume else (0, 0.0)
+    step, ema, stopped_early, train_s = _loop(cfg, run_dir, data, run, start, prior_elapsed)
     summary: dict[str, Any] = {
         "steps": step,
         "target_steps": cfg.steps,
         "stopped_early": stopped_early,
         "train_wall_s": round(train_s, 1),
-        "dataset": {"path": str(cfg.dataset), **{k: full.meta[k] for k in ("num_episodes", "num_transitions")}},
-        "train_episodes": len(train_eps),
-        "held_out_episodes": len(held_eps),
+        "dataset": {"path": str(cfg.dataset), **{k: data.full.meta[k] for k in ("num_episodes", "num_transitions")}},
+        "train_episodes": len(data.train_eps),
+        "held_out_episodes": len(data.held_eps),
         "final_loss_ema": ema,
     }
     if cfg.base_dataset:
         summary["base_dataset"] = {"path": cfg.base_dataset,
-                                   **{k: plain.meta[k] for k in ("num_episodes", "num_transitions")}}
+                                   **{k: data.plain.meta[k] for k in ("num_episodes", "num_transitions")}}
     if stopped_early and cfg.stop_after:
         return summary
+    final_dir = _finish(cfg, run_dir, data, run, step, summary)
+    summary["total_wall_s"] = round(time.time() - t_start + prior_elapsed, 1)
+    summary["model_dir"] = str(final_dir)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _loop(cfg: TrainConfig, run_dir: Path, data: _Data, run: _Run, start: int,
+          prior_elapsed: float) -> tuple[int, dict[str, float], bool, float]:
+    """Steps ``start..cfg.steps`` with logs and checkpoints: ``(last step, loss EMAs, stopped early, seconds)``."""
+    from tqdm.auto import tqdm
+
+    sampler = EpisodeSampler(data.plain, cfg.batch_size, seed=cfg.seed)
+    log = MetricsLogger(run_dir, start, cfg.tensorboard, meta=run.meta is not None)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, desc="bc", dynamic_ncols=True)
+    run.model.train()
+    t_loop = time.time()
+    step = start
+    ema: dict[str, float] = {}
+    stopped_early = False
+
+    def elapsed() -> float:  # wall time of the whole run, resumed parts included
+        return prior_elapsed + time.time() - t_loop
+
+    while step < cfg.steps:
+        info, gnorm = run.step(data.plain.batch(sampler.rows(step), gap=run.gap, chunk=run.chunk), step)
+        step += 1
+        update_ema(ema, info)
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            log.log({"step": step, **{k: float(v) for k, v in info.items()},
+                     "lr": run.optimizer.param_groups[0]["lr"], "grad_norm": float(gnorm),
+                     "elapsed_s": round(elapsed(), 1)})
+            bar.set_postfix(img=f"{ema['loss_image']:.4f}", act=f"{ema['loss_action']:.3f}")
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            run.checkpoint(run_dir, step, elapsed(), keep=cfg.keep_checkpoints)
+        if cfg.stop_after and step - start >= cfg.stop_after and step < cfg.steps:
+            stopped_early = True
+            break
+        if cfg.max_minutes and elapsed() > cfg.max_minutes * 60 and step < cfg.steps:
+            run.checkpoint(run_dir, step, elapsed(), keep=cfg.keep_checkpoints)
+            stopped_early = True
+            logger.warning("max_minutes=%s reached at step %d", cfg.max_minutes, step)
+            break
+    bar.close()
+    log.close()
+    return step, ema, stopped_early, elapsed()
+
+
+def _finish(cfg: TrainConfig, run_dir: Path, data: _Data, run: _Run, step: int, summary: dict[str, Any]) -> Path:
+    """The final model, the held-out foresight report and the clean evaluation (into ``summary``)."""
+    model = run.model
     model.eval()
     metadata: dict[str, Any] = {"steps": step, "train_config": dataclasses.asdict(cfg)}
-    if meta is not None:
+    if run.meta is not None:
         # the test-time rule the objective trained for (choose on validation around it)
         metadata["ttt"] = summary["ttt"] = {
-            "optimizer": cfg.meta_inner_rule, "lr": meta.inner_lr, "batch_size": cfg.meta_inner_pairs,
+            "optimizer": cfg.meta_inner_rule, "lr": run.meta.inner_lr, "batch_size": cfg.meta_inner_pairs,
             "grad_steps": cfg.meta_inner_steps, "group": cfg.meta_group,
         }
     final_dir = save_checkpoint(model, run_dir / "model", metadata=metadata)
-    if held is not None and len(held):
-        summary["held_out_foresight"] = foresight_loss_report(model, held, gap=gap)
+    if data.held is not None and len(data.held):
+        summary["held_out_foresight"] = foresight_loss_report(model, data.held, gap=run.gap)
         logger.info("held-out foresight: %s", summary["held_out_foresight"])
     if cfg.eval_episodes > 0:
         from t3vf_rl.train.evaluate import evaluate_clean
@@ -521,7 +439,4 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             seed=cfg.eval_seed, progress=cfg.progress,
         )
         summary["eval_wall_s"] = round(time.time() - t_eval, 1)
-    summary["total_wall_s"] = round(time.time() - t_start + prior_elapsed, 1)
-    summary["model_dir"] = str(final_dir)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+    return final_dir
