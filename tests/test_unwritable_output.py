@@ -171,7 +171,7 @@ def test_collect_overwrite_of_a_dataset_with_another_users_part_keeps_it_whole(d
 
 def test_overwrite_moves_the_old_dataset_aside_before_deleting_it(tmp_path, monkeypatch):
     """The old dataset is renamed away, then deleted: a delete that fails never leaves half of it."""
-    import t3vf_rl.train.collect as collect_mod
+    import t3vf_rl.train._writer as writer_mod  # where write_dataset lives
     from t3vf_rl.train.collect import CollectConfig, collect
 
     out = tmp_path / "demos"
@@ -184,7 +184,7 @@ def test_overwrite_moves_the_old_dataset_aside_before_deleting_it(tmp_path, monk
         removed.append(Path(path).name)
         return real(path, *args, **kwargs)
 
-    monkeypatch.setattr(collect_mod.shutil, "rmtree", rmtree)
+    monkeypatch.setattr(writer_mod.shutil, "rmtree", rmtree)
     cfg.overwrite = True
     meta = collect(cfg)
     assert (out / "meta.json").is_file() and meta["num_episodes"] == 1

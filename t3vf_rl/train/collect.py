@@ -6,7 +6,8 @@ rows: rows ``0..T-1`` hold ``o_t`` and the action taken, row ``T`` the final
 observation (``has_action`` False). Keeping the last frame lets the dataset
 pair any step with ``o_{t+n}`` up to the episode's very end.
 
-:func:`write_dataset` streams those episodes into a TensorDict memmap under a
+:func:`write_dataset` (:mod:`t3vf_rl.train._writer`, re-exported here) streams
+those episodes into a TensorDict memmap under a
 temporary directory and renames it into place only when every file is written,
 so a killed run never leaves a half-written dataset at ``output`` (atomic
 finalisation). Only successful episodes are kept: a failed expert episode
@@ -33,13 +34,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import shutil
-import time
-import uuid
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -49,6 +45,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules.tokenizer import ByteTokenizer
+from t3vf_rl.train._writer import FORMAT_VERSION, STEP_FIELDS, EpisodeInfo, write_dataset
 from t3vf_rl.validation import ConfigError
 
 __all__ = [
@@ -60,44 +57,12 @@ __all__ = [
     "CollectConfig",
     "NoisyExpert",
     "episode_specs",
+    "split_over_envs",
+    "episode_info",
     "collect",
 ]
 
 logger = logging.getLogger(__name__)
-
-#: Bumped whenever the on-disk layout changes.
-FORMAT_VERSION: int = 1
-
-#: Per-row fields of ``steps/`` (besides image/state/tokens/action under their VLA keys).
-STEP_FIELDS: tuple[str, ...] = (
-    "episode",  # int64: index of the episode in episodes.jsonl
-    "step",  # int64: t within the episode (0..T)
-    "has_action",  # bool: False on the final frame of an episode
-    "success",  # bool: the env reported success after this row's action
-    "task",  # int64: index into meta["tasks"]
-    "dimension",  # int64: index into meta["dimensions"] (0 = clean)
-    "level",  # int64: perturbation level (0 = clean)
-)
-
-
-@dataclass
-class EpisodeInfo:
-    """Metadata of one episode to collect (what ``episodes.jsonl`` records).
-
-    Attributes:
-        task: task name.
-        dimension: perturbation dimension (``"none"`` for clean).
-        level: perturbation level (0 for clean).
-        seed: episode seed.
-        extra: free-form JSON-able metadata.
-    """
-
-    task: str
-    dimension: str = "none"
-    level: int = 0
-    seed: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
-
 
 def _text_of(td: TensorDictBase, i: int, key=K.INSTRUCTION_KEY) -> str:
     if key not in td.keys(include_nested=True):
@@ -143,24 +108,9 @@ def rollout_episodes(
         raise ValueError(f"num_episodes has {len(num_episodes)} entries for a batch of {n} envs")
     done_count = [0] * n
     rows: list[list[TensorDict]] = [[] for _ in range(n)]
-    texts: list[str] = [""] * n
     td = env.reset()
-
-    def flat(x: TensorDictBase) -> TensorDictBase:
-        return x.reshape(n) if x.batch_dims else x.unsqueeze(0)
-
-    def obs_row(src: TensorDictBase, i: int) -> TensorDict:
-        return TensorDict(
-            {
-                K.IMAGE_KEY: src[K.IMAGE_KEY][i].clone(),
-                K.STATE_KEY: src[K.STATE_KEY][i].float().clone(),
-            },
-            batch_size=[],
-        )
-
-    ft = flat(td)
-    for i in range(n):
-        texts[i] = _text_of(ft, i)
+    ft = _flat(td, n)
+    texts = [_text_of(ft, i) for i in range(n)]
     for _ in range(max_steps):
         if all(done_count[i] >= num_episodes[i] for i in range(n)):
             return
@@ -171,159 +121,56 @@ def rollout_episodes(
         td, next_root = env.step_and_maybe_reset(td)
         if on_step is not None:
             on_step()
-        ft, nxt = flat(td), flat(td.get("next"))
+        ft, nxt = _flat(td, n), _flat(td.get("next"), n)
         done = nxt["done"].reshape(n)
         success = nxt.get(K.SUCCESS_KEY, torch.zeros(n, 1, dtype=torch.bool)).reshape(n)
         action = ft[label_key].reshape(n, -1)
         for i in range(n):
             if done_count[i] >= num_episodes[i]:
                 continue
-            row = obs_row(ft, i)
-            row["action"] = action[i].float().clone()
-            row["success"] = success[i].clone()
-            rows[i].append(row)
+            rows[i].append(_row(ft, i, action[i].float().clone(), success[i]))
             if not bool(done[i]):
                 continue
-            last = obs_row(nxt, i)
-            last["action"] = torch.zeros_like(action[i], dtype=torch.float32)
-            last["success"] = success[i].clone()
-            ep_rows = rows[i] + [last]
-            episode = torch.stack(ep_rows)
-            t = episode.batch_size[0]
-            episode["step"] = torch.arange(t)
-            has_action = torch.ones(t, dtype=torch.bool)
-            has_action[-1] = False
-            episode["has_action"] = has_action
-            tokens = tokenizer([texts[i]])[0]
-            episode[K.INSTRUCTION_TOKENS_KEY] = tokens.expand(t, -1).clone()
-            yield (i, done_count[i], texts[i]), episode
+            last = _row(nxt, i, torch.zeros_like(action[i], dtype=torch.float32), success[i])
+            yield (i, done_count[i], texts[i]), _episode(rows[i] + [last], tokenizer([texts[i]])[0])
             done_count[i] += 1
             rows[i] = []
         td = next_root
-        ft = flat(td)
+        ft = _flat(td, n)
         for i in range(n):
             if bool(done[i]):  # the sub-env was reset: read its new instruction
                 texts[i] = _text_of(ft, i)
     raise RuntimeError(f"rollout_episodes: max_steps={max_steps} reached with episodes {done_count} of {list(num_episodes)}")
 
 
-def write_dataset(
-    output: str | os.PathLike,
-    episodes: Iterable[tuple[EpisodeInfo, str, TensorDict]],
-    *,
-    capacity: int,
-    tasks: Sequence[str],
-    dimensions: Sequence[str],
-    config: dict[str, Any] | None = None,
-    keep_failures: bool = False,
-    overwrite: bool = False,
-) -> dict[str, Any]:
-    """Stream ``(info, instruction, episode)`` triples into a dataset at ``output``, atomically.
+def _flat(td: TensorDictBase, n: int) -> TensorDictBase:
+    """``td`` as a flat batch of ``n`` envs (an unbatched env's output gets a batch of one)."""
+    return td.reshape(n) if td.batch_dims else td.unsqueeze(0)
 
-    Everything is written under ``<output>.tmp-<uuid>`` (same filesystem) and
-    renamed to ``output`` at the end; an interrupted run leaves only that temp
-    directory, never a partial ``output``.
 
-    Args:
-        output: final dataset directory (must not exist unless ``overwrite``).
-        episodes: episodes as yielded by :func:`rollout_episodes`, with their info.
-        capacity: upper bound on the total rows (pre-allocated, sparse on disk).
-        tasks: task vocabulary (row ``task`` is an index into it).
-        dimensions: dimension vocabulary; ``dimensions[0]`` should be ``"none"``.
-        config: JSON-able collection config, stored in ``meta.json``.
-        keep_failures: also keep episodes without success (default: drop them).
-        overwrite: replace an existing ``output``.
+def _row(src: TensorDictBase, i: int, action: torch.Tensor, success: torch.Tensor) -> TensorDict:
+    """One frame of env ``i``: its image and state, the recorded action and the success flag."""
+    return TensorDict(
+        {
+            K.IMAGE_KEY: src[K.IMAGE_KEY][i].clone(),
+            K.STATE_KEY: src[K.STATE_KEY][i].float().clone(),
+            "action": action,
+            "success": success.clone(),
+        },
+        batch_size=[],
+    )
 
-    Returns:
-        the ``meta.json`` content.
-    """
-    output = Path(output)
-    if output.exists() and not overwrite:
-        raise FileExistsError(f"output={str(output)!r} exists; pass overwrite=True (--overwrite) to replace it")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.parent / f".{output.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    task_index = {t: i for i, t in enumerate(tasks)}
-    dim_index = {d: i for i, d in enumerate(dimensions)}
-    buffer: TensorDictBase | None = None
-    cursor = 0
-    kept = dropped = 0
-    lines: list[dict[str, Any]] = []
-    start_time = time.time()
-    try:
-        for info, text, ep in episodes:
-            ok = bool(ep["success"].any())
-            if not ok and not keep_failures:
-                dropped += 1
-                continue
-            t = ep.batch_size[0]
-            ep = ep.clone()
-            ep["episode"] = torch.full((t,), kept, dtype=torch.long)
-            ep["task"] = torch.full((t,), task_index[info.task], dtype=torch.long)
-            ep["dimension"] = torch.full((t,), dim_index[info.dimension], dtype=torch.long)
-            ep["level"] = torch.full((t,), int(info.level), dtype=torch.long)
-            if buffer is None:
-                # Lay the buffer out like the first episode: memmap files sized for
-                # `capacity` rows, written in place, trimmed at the end.
-                buffer = ep[0].expand(capacity).memmap_like(tmp / "buffer")
-            if cursor + t > capacity:
-                raise ValueError(f"capacity={capacity} rows is too small (episode {kept} ends at {cursor + t})")
-            buffer[cursor : cursor + t] = ep
-            lines.append(
-                {
-                    "episode": kept,
-                    "start": cursor,
-                    "length": t - 1,
-                    "success": ok,
-                    "task": info.task,
-                    "dimension": info.dimension,
-                    "level": int(info.level),
-                    "seed": int(info.seed),
-                    "instruction": text,
-                    **info.extra,
-                }
-            )
-            cursor += t
-            kept += 1
-        if buffer is None:
-            raise RuntimeError("write_dataset: no episode was kept (every expert episode failed?)")
-        buffer[:cursor].memmap(tmp / "steps", copy_existing=True)
-        del buffer
-        shutil.rmtree(tmp / "buffer")
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "num_episodes": kept,
-            "num_dropped": dropped,
-            "num_rows": cursor,
-            "num_transitions": cursor - kept,
-            "tasks": list(tasks),
-            "dimensions": list(dimensions),
-            "fields": STEP_FIELDS,
-            "wall_time_s": round(time.time() - start_time, 1),
-            "config": config or {},
-        }
-        with open(tmp / "episodes.jsonl", "w") as f:
-            for line in lines:
-                f.write(json.dumps(line) + "\n")
-        with open(tmp / "meta.json", "w") as f:
-            json.dump(meta, f, indent=2)
-        old = None
-        if output.exists():  # moved aside, not deleted in place: a failed delete never leaves half a dataset
-            old = output.parent / f".{output.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(output, old)
-        try:
-            os.replace(tmp, output)
-        except BaseException:
-            if old is not None:
-                os.replace(old, output)  # the previous dataset back in place
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    logger.info("wrote %d episodes (%d rows, %d dropped) to %s", kept, cursor, dropped, output)
-    return meta
+
+def _episode(rows: list[TensorDict], tokens: torch.Tensor) -> TensorDict:
+    """The frames of one episode stacked ``[T + 1]``, with ``step``, ``has_action`` and the instruction tokens."""
+    episode = torch.stack(rows)
+    t = episode.batch_size[0]
+    episode["step"] = torch.arange(t)
+    has_action = torch.ones(t, dtype=torch.bool)
+    has_action[-1] = False
+    episode["has_action"] = has_action
+    episode[K.INSTRUCTION_TOKENS_KEY] = tokens.expand(t, -1).clone()
+    return episode
 
 
 def _jsonable(obj: Any) -> Any:
@@ -452,6 +299,26 @@ def episode_specs(cfg: CollectConfig) -> list:
     return specs
 
 
+def split_over_envs(specs: Sequence, num_envs: int, episodes_per_task: int) -> list[list]:
+    """The episode list of each of ``min(num_envs, len(specs))`` envs, tasks interleaved over the envs.
+
+    Interleaving makes every env finish at about the same time (``specs`` is task-major).
+
+    Examples:
+        >>> split_over_envs(["a0", "a1", "a2", "b0", "b1", "b2"], num_envs=3, episodes_per_task=3)
+        [['a0', 'b1'], ['b0', 'a2'], ['a1', 'b2']]
+    """
+    n = max(1, min(num_envs, len(specs)))
+    order = sorted(range(len(specs)), key=lambda i: (i % episodes_per_task, i))
+    return [[specs[i] for i in order[e::n]] for e in range(n)]
+
+
+def episode_info(spec: Any, extra: dict[str, Any]) -> EpisodeInfo:
+    """The :class:`EpisodeInfo` of an :class:`~t3vf_rl.envs.EpisodeSpec` (a clean spec's dimension is ``none``)."""
+    return EpisodeInfo(spec.task, "none" if spec.dimension == "clean" else spec.dimension, spec.level, spec.seed,
+                       extra=extra)
+
+
 def dimension_vocabulary(specs: Sequence) -> list[str]:
     """``meta["dimensions"]`` of a dataset of ``specs``: ``none``, the seven visual dimensions (their
     indices as in every expert dataset so far), then any other dimension of ``specs`` (sorted)."""
@@ -477,10 +344,8 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     specs = episode_specs(cfg)
-    n = max(1, min(cfg.num_envs, len(specs)))
-    # Interleave tasks over envs so every env finishes at about the same time.
-    order = sorted(range(len(specs)), key=lambda i: (i % cfg.episodes_per_task, i))
-    per_env = [[specs[i] for i in order[e::n]] for e in range(n)]
+    per_env = split_over_envs(specs, cfg.num_envs, cfg.episodes_per_task)
+    n = len(per_env)
     env = SerialEnv(
         n,
         [partial(TabletopEnv, image_size=cfg.image_size, pool="train", episodes=per_env[e]) for e in range(n)],
@@ -516,11 +381,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
             kept += ok
             bar.update(1)
             bar.set_postfix(kept=kept)
-            info = EpisodeInfo(
-                spec.task, "none" if spec.dimension == "clean" else spec.dimension, spec.level, spec.seed,
-                extra={"noisy": bool(flags[e][k]), "pool": spec.pool or "train"},
-            )
-            yield info, text, ep
+            yield episode_info(spec, {"noisy": bool(flags[e][k]), "pool": spec.pool or "train"}), text, ep
 
     capacity = sum(TASKS[s.task].horizon + 1 for s in specs)
     try:

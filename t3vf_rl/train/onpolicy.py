@@ -53,7 +53,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from t3vf_rl import keys as K
-from t3vf_rl.train.collect import EXPERT_ACTION_KEY, _text_of
+from t3vf_rl.train.collect import EXPERT_ACTION_KEY, _flat, _text_of
 
 __all__ = ["POLICY_ACTION_KEY", "EXPERT_EXECUTED_KEY", "DAggerPolicy", "record_episodes", "collect_onpolicy"]
 
@@ -118,10 +118,6 @@ class DAggerPolicy(TensorDictModuleBase):
         tensordict.set(EXPERT_ACTION_KEY, label)
         tensordict.set(EXPERT_EXECUTED_KEY, mix)
         return tensordict
-
-
-def _flat(td: TensorDictBase, n: int) -> TensorDictBase:
-    return td.reshape(n) if td.batch_dims else td.unsqueeze(0)
 
 
 def record_episodes(
@@ -250,43 +246,26 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
     chosen ``dimensions``). Every episode is kept, failed ones included; the
     noise options (for expert demonstrations) are not used. Returns the meta.
     """
-    from functools import partial
-
     from tensordict.nn import InteractionType, set_interaction_type
-    from torchrl.envs import Compose, SerialEnv, TransformedEnv
     from tqdm.auto import tqdm
 
-    from t3vf_rl.envs import TASKS, TabletopEnv
-    from t3vf_rl.modules.checkpoint import load_checkpoint, resolve_checkpoint
-    from t3vf_rl.modules.tokenizer import ByteTokenizer
+    from t3vf_rl.envs import TASKS
+    from t3vf_rl.modules.checkpoint import resolve_checkpoint
     from t3vf_rl.train.collect import (
-        EpisodeInfo,
         _jsonable,
         dimension_vocabulary,
+        episode_info,
         episode_specs,
+        split_over_envs,
         write_dataset,
     )
-    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
     from t3vf_rl.ttt.recipe import make_policy
 
     torch.set_num_threads(1)
-    model = load_checkpoint(cfg.policy)
-    size = int(getattr(model.config, "image_size", cfg.image_size))
-    if size != cfg.image_size:
-        raise ValueError(f"image_size={cfg.image_size}, but the policy {cfg.policy!r} reads {size}x{size} images")
-    model.set_num_slots(1)
-    model.eval()
-    model.generator = torch.Generator().manual_seed(cfg.seed)  # the K action samples: seeded
+    model = _load_policy(cfg)
     specs = episode_specs(cfg)
-    n = max(1, min(cfg.num_envs, len(specs)))
-    order = sorted(range(len(specs)), key=lambda i: (i % cfg.episodes_per_task, i))
-    per_env = [[specs[i] for i in order[e::n]] for e in range(n)]
-    max_len = int(getattr(model.config, "max_instruction_length", 64))
-    env = TransformedEnv(
-        SerialEnv(n, [partial(TabletopEnv, image_size=cfg.image_size, pool="train", episodes=per_env[e])
-                      for e in range(n)]),
-        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_len)), AdaptationSlot(n, shared=True)),
-    )
+    per_env = split_over_envs(specs, cfg.num_envs, cfg.episodes_per_task)
+    env = _policy_env(per_env, cfg.image_size, model)
     policy = DAggerPolicy(env, make_policy(model), beta=cfg.beta, seed=cfg.seed)
     fields = {"action": EXPERT_ACTION_KEY, "executed_action": K.ACTION_KEY,
               "expert_executed": EXPERT_EXECUTED_KEY}
@@ -295,7 +274,7 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
     stats = {"success": 0, "episodes": 0}
     source = str(resolve_checkpoint(cfg.policy))
 
-    def episodes() -> Iterator[tuple[EpisodeInfo, str, TensorDict]]:
+    def episodes() -> Iterator[tuple[Any, str, TensorDict]]:
         for (e, k, text), ep in record_episodes(env, policy, [len(p) for p in per_env], horizon=horizon,
                                                 fields=fields):
             spec = per_env[e][k]
@@ -305,11 +284,8 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
             bar.update(1)
             bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.2f}")
             executed = ep["expert_executed"][ep["has_action"]]
-            yield EpisodeInfo(
-                spec.task, "none" if spec.dimension == "clean" else spec.dimension, spec.level, spec.seed,
-                extra={"pool": spec.pool or "train", "onpolicy": True,
-                       "expert_fraction": round(float(executed.float().mean()), 4)},
-            ), text, ep
+            yield episode_info(spec, {"pool": spec.pool or "train", "onpolicy": True,
+                                      "expert_fraction": round(float(executed.float().mean()), 4)}), text, ep
 
     config = {**_jsonable(cfg), "kind": "onpolicy", "policy_dir": source}
     capacity = sum(TASKS[s.task].horizon + 1 for s in specs)
@@ -324,3 +300,36 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
             env.close()
     logger.info("on-policy success of %s: %d / %d", cfg.policy, stats["success"], stats["episodes"])
     return meta
+
+
+def _load_policy(cfg: Any) -> Any:
+    """``cfg.policy``'s model, ready to roll: one slot, eval mode, its K action samples seeded by ``cfg.seed``."""
+    from t3vf_rl.modules.checkpoint import load_checkpoint
+
+    model = load_checkpoint(cfg.policy)
+    size = int(getattr(model.config, "image_size", cfg.image_size))
+    if size != cfg.image_size:
+        raise ValueError(f"image_size={cfg.image_size}, but the policy {cfg.policy!r} reads {size}x{size} images")
+    model.set_num_slots(1)
+    model.eval()
+    model.generator = torch.Generator().manual_seed(cfg.seed)
+    return model
+
+
+def _policy_env(per_env: Sequence[Sequence[Any]], image_size: int, model: Any) -> EnvBase:
+    """A ``SerialEnv`` of train-pool tabletop envs (env ``e`` runs ``per_env[e]``) with the policy's transforms."""
+    from functools import partial
+
+    from torchrl.envs import Compose, SerialEnv, TransformedEnv
+
+    from t3vf_rl.envs import TabletopEnv
+    from t3vf_rl.modules.tokenizer import ByteTokenizer
+    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
+
+    n = len(per_env)
+    max_len = int(getattr(model.config, "max_instruction_length", 64))
+    return TransformedEnv(
+        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, pool="train", episodes=per_env[e])
+                      for e in range(n)]),
+        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_len)), AdaptationSlot(n, shared=True)),
+    )
