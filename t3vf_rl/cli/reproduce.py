@@ -145,21 +145,42 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any]) -> int:
+    out = Path(config.output_dir)
+    start = time.perf_counter()
+    suite, results = _run_all(config)
+    out.mkdir(parents=True, exist_ok=True)  # the runs made it, unless none ran
+    elapsed = time.perf_counter() - start
+    command = "t3vf-rl reproduce " + " ".join(shlex.quote(a) for a in argv)
+    sections = [f"# Reproduction on the {getattr(suite, 'name', config.suite)} suite\n\nCommand: `{command.strip()}`  \n"
+                f"Run time of this invocation: {elapsed / 60:.1f} min (resumed runs count only the new part).\n"]
+    if chosen:
+        sections.append(f"TTT hyperparameters from `{config.hparams}`: `{json.dumps(chosen)}`\n")
+    from t3vf_rl.eval.ttt_settings import describe_ttt_settings
+
+    # each checkpoint runs the rule it was trained for unless an option (or --hparams) says otherwise
+    sections.append("Test-time settings (source: option, checkpoint metadata or the paper's default):\n\n"
+                    + "\n".join(f"- `{c}`: {describe_ttt_settings(r.ttt_settings)}" for c, r in results.items())
+                    + "\n")
+    payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen,
+                               "ttt_settings": {c: r.ttt_settings for c, r in results.items()}}
+    for table, write in (("table1", _table1), ("table2", _table2), ("efficiency", _efficiency)):
+        if with_any(config, table):
+            md, payload[table] = write(config, results, out)
+            sections.append(md)
+    (out / "reproduce.md").write_text("\n".join(sections))
+    (out / "reproduce.json").write_text(json.dumps(payload, indent=1, default=str))
+    print("\n".join(sections))
+    print(f"written: {out}/reproduce.md (+ table*.md/json/csv, efficiency.*, per-checkpoint run directories)")
+    return 0
+
+
+def _run_all(config: ReproduceConfig) -> tuple[Any, dict[str, Any]]:
+    """Every run of :func:`plan` (resumable): ``(suite, {checkpoint: its evaluation result})``."""
     from t3vf_rl.eval.fit import check_backbone_fits
-    from t3vf_rl.eval.report import (
-        ablation_table,
-        efficiency,
-        efficiency_table,
-        rows_to_csv,
-        success_table,
-        summarize,
-        summary_rows,
-    )
     from t3vf_rl.eval.runner import load_backbone, load_suite, select_episodes
     from t3vf_rl.eval.session import run_evaluation
 
     out = Path(config.output_dir)
-    start = time.perf_counter()
     suite = load_suite(config.suite)
     for ckpt, _, _ in plan(config):  # every checkpoint fits the suite before the first run starts
         check_backbone_fits(suite, load_backbone(ckpt, config.device), checkpoint=ckpt)
@@ -182,72 +203,63 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
         per_method = {m: ablation_eps for m in ("ttt", "ttt-fixed")} if with_ablation else None
         print(f"[{PROG}] {ckpt}: {', '.join(methods)} on {len(eps)} episodes -> {ecfg.output_dir}", flush=True)
         results[ckpt] = run_evaluation(ecfg, episodes=eps, method_episodes=per_method)
+    return suite, results
 
-    out.mkdir(parents=True, exist_ok=True)  # the runs made it, unless none ran
-    elapsed = time.perf_counter() - start
-    command = "t3vf-rl reproduce " + " ".join(shlex.quote(a) for a in argv)
-    sections = [f"# Reproduction on the {getattr(suite, 'name', config.suite)} suite\n\nCommand: `{command.strip()}`  \n"
-                f"Run time of this invocation: {elapsed / 60:.1f} min (resumed runs count only the new part).\n"]
-    if chosen:
-        sections.append(f"TTT hyperparameters from `{config.hparams}`: `{json.dumps(chosen)}`\n")
-    from t3vf_rl.eval.ttt_settings import describe_ttt_settings
 
-    # each checkpoint runs the rule it was trained for unless an option (or --hparams) says otherwise
-    sections.append("Test-time settings (source: option, checkpoint metadata or the paper's default):\n\n"
-                    + "\n".join(f"- `{c}`: {describe_ttt_settings(r.ttt_settings)}" for c, r in results.items())
-                    + "\n")
-    payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen,
-                               "ttt_settings": {c: r.ttt_settings for c, r in results.items()}}
+def _table1(config: ReproduceConfig, results: dict[str, Any], out: Path) -> tuple[str, Any]:
+    """Table 1 (base vs T3VF per checkpoint and dimension) as ``table1.md/json/csv``: ``(markdown, json)``."""
+    from t3vf_rl.eval.report import rows_to_csv, success_table, summarize, summary_rows
 
-    if "table1" in config.tables:
-        blocks, rows, js = [], [], {}
-        for ckpt in config.checkpoints:
-            recs = [r for r in results[ckpt].records if r["method"] in ("base", "t3vf")]
-            s = summarize(recs)
-            js[ckpt] = s
-            blocks.append(success_table(s, setting=_label(ckpt)))
-            rows += summary_rows(s, checkpoint=ckpt, setting=_label(ckpt))
-        md = ("## Table 1: success rate (%) by perturbation dimension\n\n"
-              "95% Wilson intervals in brackets; Δ = T3VF − base in points, p = exact McNemar on the paired "
-              "episodes.\n\n" + "\n\n".join(blocks) + "\n")
-        (out / "table1.md").write_text(md)
-        (out / "table1.json").write_text(json.dumps(js, indent=1))
-        (out / "table1.csv").write_text(rows_to_csv(rows))
-        sections.append(md)
-        payload["table1"] = js
-    if with_any(config, "table2"):
-        recs = results[config.ablation_checkpoint].records
-        md2, rows2 = ablation_table(recs, dimension=ad)
-        md = (f"## Table 2: ablation on the {ad.capitalize()} dimension ({_label(config.ablation_checkpoint)})\n\n"
-              + md2 + "\n")
-        (out / "table2.md").write_text(md)
-        (out / "table2.json").write_text(json.dumps(rows2, indent=1))
-        (out / "table2.csv").write_text(rows_to_csv([
-            {"method": r["method"], "ttt": r["ttt"], "var_filter": r["var_filter"],
-             "adaptive_buffer": r["adaptive_buffer"], **{f"success_{k}": v for k, v in r["success"].items()},
-             "delta_vs_base": (r["delta_vs_base"] or {}).get("delta", ""),
-             "p_mcnemar": (r["delta_vs_base"] or {}).get("p_value", "")} for r in rows2]))
-        sections.append(md)
-        payload["table2"] = rows2
-    if with_any(config, "efficiency"):
-        recs = results[config.ablation_checkpoint].records
-        eff = efficiency(recs, dimension=ad)
-        md = (f"## Efficiency: time per episode on the {ad.capitalize()} dimension, interleaved in one run "
-              f"({config.num_envs} envs)\n\n" + efficiency_table(eff) + "\n")
-        (out / "efficiency.md").write_text(md)
-        (out / "efficiency.json").write_text(json.dumps(eff, indent=1))
-        (out / "efficiency.csv").write_text(rows_to_csv([{"method": m, **e} for m, e in eff.items()]))
-        if config.plots:
-            from t3vf_rl.eval.plots import plot_efficiency
+    blocks, rows, js = [], [], {}
+    for ckpt in config.checkpoints:
+        recs = [r for r in results[ckpt].records if r["method"] in ("base", "t3vf")]
+        s = summarize(recs)
+        js[ckpt] = s
+        blocks.append(success_table(s, setting=_label(ckpt)))
+        rows += summary_rows(s, checkpoint=ckpt, setting=_label(ckpt))
+    md = ("## Table 1: success rate (%) by perturbation dimension\n\n"
+          "95% Wilson intervals in brackets; Δ = T3VF − base in points, p = exact McNemar on the paired "
+          "episodes.\n\n" + "\n\n".join(blocks) + "\n")
+    (out / "table1.md").write_text(md)
+    (out / "table1.json").write_text(json.dumps(js, indent=1))
+    (out / "table1.csv").write_text(rows_to_csv(rows))
+    return md, js
 
-            plot_efficiency(eff, out / "efficiency.png")
-        sections.append(md)
-        payload["efficiency"] = eff
-    (out / "reproduce.md").write_text("\n".join(sections))
-    (out / "reproduce.json").write_text(json.dumps(payload, indent=1, default=str))
-    print("\n".join(sections))
-    print(f"written: {out}/reproduce.md (+ table*.md/json/csv, efficiency.*, per-checkpoint run directories)")
-    return 0
+
+def _table2(config: ReproduceConfig, results: dict[str, Any], out: Path) -> tuple[str, Any]:
+    """Table 2 (the ablation on one dimension) as ``table2.md/json/csv``: ``(markdown, json)``."""
+    from t3vf_rl.eval.report import ablation_table, rows_to_csv
+
+    ad = config.ablation_dimension
+    md2, rows2 = ablation_table(results[config.ablation_checkpoint].records, dimension=ad)
+    md = (f"## Table 2: ablation on the {ad.capitalize()} dimension ({_label(config.ablation_checkpoint)})\n\n"
+          + md2 + "\n")
+    (out / "table2.md").write_text(md)
+    (out / "table2.json").write_text(json.dumps(rows2, indent=1))
+    (out / "table2.csv").write_text(rows_to_csv([
+        {"method": r["method"], "ttt": r["ttt"], "var_filter": r["var_filter"],
+         "adaptive_buffer": r["adaptive_buffer"], **{f"success_{k}": v for k, v in r["success"].items()},
+         "delta_vs_base": (r["delta_vs_base"] or {}).get("delta", ""),
+         "p_mcnemar": (r["delta_vs_base"] or {}).get("p_value", "")} for r in rows2]))
+    return md, rows2
+
+
+def _efficiency(config: ReproduceConfig, results: dict[str, Any], out: Path) -> tuple[str, Any]:
+    """The time-per-episode ratios as ``efficiency.md/json/csv`` (and a plot): ``(markdown, json)``."""
+    from t3vf_rl.eval.report import efficiency, efficiency_table, rows_to_csv
+
+    ad = config.ablation_dimension
+    eff = efficiency(results[config.ablation_checkpoint].records, dimension=ad)
+    md = (f"## Efficiency: time per episode on the {ad.capitalize()} dimension, interleaved in one run "
+          f"({config.num_envs} envs)\n\n" + efficiency_table(eff) + "\n")
+    (out / "efficiency.md").write_text(md)
+    (out / "efficiency.json").write_text(json.dumps(eff, indent=1))
+    (out / "efficiency.csv").write_text(rows_to_csv([{"method": m, **e} for m, e in eff.items()]))
+    if config.plots:
+        from t3vf_rl.eval.plots import plot_efficiency
+
+        plot_efficiency(eff, out / "efficiency.png")
+    return md, eff
 
 
 def with_any(config: ReproduceConfig, table: str) -> bool:
