@@ -19,17 +19,18 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
-from torchrl.envs import Compose, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, EnvBase, SerialEnv, TransformedEnv
 
 from t3vf_rl.modules.contract import VFBackbone
 
-__all__ = ["evaluate_episodes", "evaluate_clean", "summarize", "level_slice"]
+__all__ = ["evaluate_episodes", "evaluate_clean", "summarize", "level_slice", "policy_envs"]
 
 logger = logging.getLogger(__name__)
 
@@ -76,8 +77,8 @@ def evaluate_episodes(
     Returns:
         :func:`summarize` of the per-episode results, plus ``per_episode``.
     """
-    from t3vf_rl.envs import TabletopEnv
-    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
+    from tqdm.auto import tqdm
+
     from t3vf_rl.ttt.recipe import make_policy
 
     if mode not in ("random", "deterministic"):
@@ -89,48 +90,15 @@ def evaluate_episodes(
         backbone.set_num_slots(1)
     backbone.eval()
     max_len = getattr(backbone.config, "max_instruction_length", 64)
-    from t3vf_rl.modules.tokenizer import ByteTokenizer
-
-    env = TransformedEnv(
-        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, episodes=per_env[e]) for e in range(n)]),
-        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_len)), AdaptationSlot(n, shared=True)),
-    )
+    env = policy_envs(per_env, image_size=image_size, max_instruction_length=max_len)
     policy = make_policy(backbone)
     old_gen = getattr(backbone, "generator", None)
-    backbone.generator = torch.Generator().manual_seed(seed)
-    from tqdm.auto import tqdm
-
+    backbone.generator = torch.Generator().manual_seed(seed)  # one stream for every env's K samples
     bar = tqdm(total=len(episodes), desc=f"eval[{mode}]", disable=not progress, dynamic_ncols=True)
-    results: list[dict[str, Any]] = []
-    counts = [0] * n
-    steps = [0] * n
     it = InteractionType.RANDOM if mode == "random" else InteractionType.DETERMINISTIC
     try:
         with set_interaction_type(it):
-            td = env.reset()
-            while any(counts[e] < len(per_env[e]) for e in range(n)):
-                td = policy(td)
-                td, root = env.step_and_maybe_reset(td)
-                nxt = td["next"]
-                done = nxt["done"].reshape(n).tolist()
-                success = nxt["success"].reshape(n).tolist()
-                for e in range(n):
-                    if counts[e] >= len(per_env[e]):
-                        continue
-                    steps[e] += 1
-                    if done[e]:
-                        spec = per_env[e][counts[e]]
-                        results.append(
-                            {
-                                "task": spec.task, "dimension": spec.dimension, "level": spec.level,
-                                "seed": spec.seed, "success": bool(success[e]), "length": steps[e],
-                            }
-                        )
-                        counts[e] += 1
-                        steps[e] = 0
-                        bar.update(1)
-                        bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.2f}")
-                td = root
+            results = _rollout(env, policy, per_env, bar)
     finally:
         bar.close()
         env.close()
@@ -139,6 +107,63 @@ def evaluate_episodes(
     out["mode"] = mode
     out["per_episode"] = results
     return out
+
+
+def _rollout(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase],
+             per_env: Sequence[Sequence[Any]], bar: Any) -> list[dict[str, Any]]:
+    """Step ``env`` until env ``e`` has run ``per_env[e]``; one result row per episode, in finishing order."""
+    n = len(per_env)
+    results: list[dict[str, Any]] = []
+    counts = [0] * n
+    steps = [0] * n
+    td = env.reset()
+    while any(counts[e] < len(per_env[e]) for e in range(n)):
+        td = policy(td)
+        td, root = env.step_and_maybe_reset(td)
+        nxt = td["next"]
+        done = nxt["done"].reshape(n).tolist()
+        success = nxt["success"].reshape(n).tolist()
+        for e in range(n):
+            if counts[e] >= len(per_env[e]):
+                continue
+            steps[e] += 1
+            if done[e]:
+                spec = per_env[e][counts[e]]
+                results.append({"task": spec.task, "dimension": spec.dimension, "level": spec.level,
+                                "seed": spec.seed, "success": bool(success[e]), "length": steps[e]})
+                counts[e] += 1
+                steps[e] = 0
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.2f}")
+        td = root
+    return results
+
+
+def policy_envs(per_env: Sequence[Sequence[Any]], *, image_size: int, max_instruction_length: int,
+                pool: str = "eval") -> EnvBase:
+    """A ``SerialEnv`` of tabletop envs (env ``e`` runs the specs ``per_env[e]``) with a base policy's transforms.
+
+    The instruction is tokenized for the backbone (``max_instruction_length``) and
+    every env shares adaptation slot 0 (the policy runs without test-time training).
+    Also the env of :func:`t3vf_rl.train.onpolicy.collect_onpolicy` (``pool="train"``).
+
+    Examples:
+        >>> from t3vf_rl.envs import EpisodeSpec
+        >>> env = policy_envs([[EpisodeSpec("lift_red", "clean", 0, 7)]], image_size=32, max_instruction_length=64)
+        >>> env.reset()["t3vf", "instruction_tokens"].shape
+        torch.Size([1, 64])
+        >>> env.close()
+    """
+    from t3vf_rl.envs import TabletopEnv
+    from t3vf_rl.modules.tokenizer import ByteTokenizer
+    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
+
+    n = len(per_env)
+    return TransformedEnv(
+        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, pool=pool, episodes=per_env[e]) for e in range(n)]),
+        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_instruction_length)),
+                AdaptationSlot(n, shared=True)),
+    )
 
 
 def evaluate_clean(

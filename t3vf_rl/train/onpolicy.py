@@ -259,13 +259,15 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
         split_over_envs,
         write_dataset,
     )
+    from t3vf_rl.train.evaluate import policy_envs
     from t3vf_rl.ttt.recipe import make_policy
 
     torch.set_num_threads(1)
     model = _load_policy(cfg)
     specs = episode_specs(cfg)
     per_env = split_over_envs(specs, cfg.num_envs, cfg.episodes_per_task)
-    env = _policy_env(per_env, cfg.image_size, model)
+    env = policy_envs(per_env, image_size=cfg.image_size, pool="train",
+                      max_instruction_length=int(getattr(model.config, "max_instruction_length", 64)))
     policy = DAggerPolicy(env, make_policy(model), beta=cfg.beta, seed=cfg.seed)
     fields = {"action": EXPERT_ACTION_KEY, "executed_action": K.ACTION_KEY,
               "expert_executed": EXPERT_EXECUTED_KEY}
@@ -314,22 +316,3 @@ def _load_policy(cfg: Any) -> Any:
     model.eval()
     model.generator = torch.Generator().manual_seed(cfg.seed)
     return model
-
-
-def _policy_env(per_env: Sequence[Sequence[Any]], image_size: int, model: Any) -> EnvBase:
-    """A ``SerialEnv`` of train-pool tabletop envs (env ``e`` runs ``per_env[e]``) with the policy's transforms."""
-    from functools import partial
-
-    from torchrl.envs import Compose, SerialEnv, TransformedEnv
-
-    from t3vf_rl.envs import TabletopEnv
-    from t3vf_rl.modules.tokenizer import ByteTokenizer
-    from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
-
-    n = len(per_env)
-    max_len = int(getattr(model.config, "max_instruction_length", 64))
-    return TransformedEnv(
-        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, pool="train", episodes=per_env[e])
-                      for e in range(n)]),
-        Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_len)), AdaptationSlot(n, shared=True)),
-    )
