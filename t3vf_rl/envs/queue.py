@@ -36,7 +36,7 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Generic, TypeVar
 
-__all__ = ["EpisodeQueue", "QueueView"]
+__all__ = ["EpisodeQueue", "QueueView", "EpisodeSchedule"]
 
 T = TypeVar("T")
 
@@ -118,3 +118,59 @@ class QueueView:
     def map(self, fn: Callable[[Any], Any]) -> QueueView:
         inner = self._fn
         return QueueView(self.queue, lambda x: fn(inner(x)), self._counter)
+
+
+class EpisodeSchedule:
+    """What one env runs at each reset: a shared queue's next episode, the next of its own list, or a free one.
+
+    The episode bookkeeping of every env that takes ``episodes`` (the tabletop
+    env, LIBERO's): a :class:`QueueView` hands out episodes as the envs reset; a
+    list is run in order (``episode_id`` = index), then its last episode is
+    replayed with id -1; with neither the env runs free episodes of its own (id -1).
+
+    Examples:
+        >>> s = EpisodeSchedule()
+        >>> s.set(["a", "b"])
+        >>> [s.next(lambda: "free") for _ in range(3)], s.scheduled
+        ([('a', 0), ('b', 1), ('b', -1)], True)
+        >>> s.set(EpisodeQueue(["q"]).view())
+        >>> s.next(lambda: "free"), s.next(lambda: "free")
+        (('q', 0), ('q', -1))
+        >>> s.set(None)
+        >>> s.next(lambda: "free"), s.scheduled
+        (('free', -1), False)
+    """
+
+    def __init__(self) -> None:
+        self.queue: QueueView | None = None
+        self.episodes: list[Any] | None = None
+        self._next = 0
+
+    @property
+    def scheduled(self) -> bool:
+        """Whether the env runs given episodes (a queue or a list), so that id -1 means it has none left."""
+        return self.queue is not None or self.episodes is not None
+
+    def set(self, episodes: Sequence[Any] | QueueView | None) -> None:
+        """Run ``episodes`` (already checked by the env) from the next reset on; ``None``: free-running."""
+        if isinstance(episodes, QueueView):  # specs are checked as they are handed out
+            self.queue, self.episodes = episodes, None
+            return
+        self.queue = None
+        self.episodes = None if episodes is None else list(episodes)
+        self._next = 0
+
+    def next(self, free: Callable[[], Any], check: Callable[[Any], None] | None = None) -> tuple[Any, int]:
+        """``(episode, episode_id)`` of the next reset; ``free()`` makes a free-running one, ``check`` vets a queue's."""
+        if self.queue is not None:
+            spec, i = self.queue.next_episode()
+            if check is not None:
+                check(spec)
+            return spec, i
+        if self.episodes is not None:
+            i = self._next
+            if i < len(self.episodes):
+                self._next += 1
+                return self.episodes[i], i
+            return self.episodes[-1], -1
+        return free(), -1

@@ -12,7 +12,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
 from t3vf_rl.envs.perturbations import EpisodeSpec
-from t3vf_rl.envs.queue import QueueView
+from t3vf_rl.envs.queue import EpisodeSchedule, QueueView
 from t3vf_rl.envs.tabletop import ACTION_DIM, STATE_DIM, TabletopSim
 from t3vf_rl.envs.tasks import TASKS, get_task
 
@@ -21,6 +21,11 @@ __all__ = ["TabletopEnv"]
 
 def _as_tuple(key) -> tuple[str, ...]:
     return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _check_spec(spec: object) -> None:
+    if not isinstance(spec, EpisodeSpec):
+        raise TypeError(f"the episode queue handed out a {type(spec).__name__}, expected an EpisodeSpec.")
 
 
 class TabletopEnv(EnvBase):
@@ -89,9 +94,7 @@ class TabletopEnv(EnvBase):
         self.task = task
         self.sim = TabletopSim(image_size=image_size, pool=pool)
         self.image_size = int(image_size)
-        self._episodes: list[EpisodeSpec] | None = None
-        self._queue: QueueView | None = None
-        self._next_episode = 0
+        self._schedule = EpisodeSchedule()
         self._current_id = -1
         self._held: TensorDict | None = None  # the observation an exhausted env returns at every step
         if episodes is not None:
@@ -127,9 +130,8 @@ class TabletopEnv(EnvBase):
     # ------------------------------------------------------------------ episodes
     def set_episodes(self, episodes: Sequence[EpisodeSpec] | QueueView | str | None) -> None:
         """Run ``episodes`` from the next reset on (``None`` returns to free-running)."""
-        self._queue = None
         if isinstance(episodes, QueueView):
-            self._queue, self._episodes = episodes, None
+            self._schedule.set(episodes)
             return
         if isinstance(episodes, str):
             from t3vf_rl.envs.benchmark_sets import get_episode_set
@@ -144,8 +146,7 @@ class TabletopEnv(EnvBase):
                     )
             if not episodes:
                 raise ValueError("episodes must not be empty.")
-        self._episodes = episodes
-        self._next_episode = 0
+        self._schedule.set(episodes)
 
     @property
     def episode_spec(self) -> EpisodeSpec | None:
@@ -153,21 +154,14 @@ class TabletopEnv(EnvBase):
         return None if self.sim.config is None else self.sim.config.spec
 
     def _next_spec(self) -> tuple[EpisodeSpec, int]:
-        if self._queue is not None:
-            spec, i = self._queue.next_episode()
-            if not isinstance(spec, EpisodeSpec):
-                raise TypeError(f"the episode queue handed out a {type(spec).__name__}, expected an EpisodeSpec.")
-            return spec, i
-        if self._episodes is not None:
-            i = self._next_episode
-            if i < len(self._episodes):
-                self._next_episode += 1
-                return self._episodes[i], i
-            return self._episodes[-1], -1
+        return self._schedule.next(self._free_spec, check=_check_spec)
+
+    def _free_spec(self) -> EpisodeSpec:
+        """A clean episode of ``task`` (a random task when None) with a random seed."""
         task = (
             self.task if self.task is not None else list(TASKS)[int(self._rng.integers(len(TASKS)))]
         )
-        return EpisodeSpec(task, "clean", 0, int(self._rng.integers(2**31))), -1
+        return EpisodeSpec(task, "clean", 0, int(self._rng.integers(2**31)))
 
     # ------------------------------------------------------------------ EnvBase
     def _output(self, obs: dict) -> TensorDict:
@@ -189,7 +183,7 @@ class TabletopEnv(EnvBase):
         out = self._output(self.sim.reset(spec))
         false = torch.zeros(1, dtype=torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
-        exhausted = self._current_id < 0 and (self._queue is not None or self._episodes is not None)
+        exhausted = self._current_id < 0 and self._schedule.scheduled
         self._held = out.clone() if exhausted else None
         return out
 

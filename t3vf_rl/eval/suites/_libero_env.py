@@ -18,7 +18,7 @@ from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
 from t3vf_rl.envs.perturbations import apply_noise, axis_quat, quat_mul, random_sign
-from t3vf_rl.envs.queue import QueueView
+from t3vf_rl.envs.queue import EpisodeSchedule, QueueView
 from t3vf_rl.eval.suites._libero_episode import (
     _NOISE_KINDS,
     ACTION_DIM,
@@ -112,11 +112,9 @@ class LiberoEnv(EnvBase):
         self.wrist_image = wrist_image
         self.settle_steps = settle_steps
         self.max_steps = max_steps or LIBERO_SUITES[self.suite]
-        self._episodes: list[LiberoEpisode] | None = None
-        self._queue: QueueView | None = None
+        self._schedule = EpisodeSchedule()
         self._held: TensorDict | None = None  # what an exhausted env returns at every step
         self._last: TensorDict | None = None  # the last output (what an env exhausted after an episode holds)
-        self._next_episode = 0
         self._current_id = -1
         self._sim: Any = None
         self._sim_task = -1
@@ -156,9 +154,8 @@ class LiberoEnv(EnvBase):
     # ------------------------------------------------------------------ episodes
     def set_episodes(self, episodes: Sequence[LiberoEpisode] | QueueView | None) -> None:
         """Run ``episodes`` (a list, or a queue shared with other envs) from the next reset on (``None``: free-running)."""
-        self._queue = None
         if isinstance(episodes, QueueView):  # specs are checked as they are handed out
-            self._queue, self._episodes = episodes, None
+            self._schedule.set(episodes)
             return
         if episodes is not None:
             episodes = list(episodes)
@@ -171,8 +168,7 @@ class LiberoEnv(EnvBase):
                     raise ValueError(f"episodes[{i}].suite={e.suite!r} differs from the env's suite {self.suite!r}")
                 if not 0 <= e.task_id < self._bench.n_tasks:
                     raise ValueError(f"episodes[{i}].task_id={e.task_id} must lie in [0, {self._bench.n_tasks - 1}]")
-        self._episodes = episodes
-        self._next_episode = 0
+        self._schedule.set(episodes)
 
     @property
     def episode(self) -> LiberoEpisode | None:
@@ -180,18 +176,15 @@ class LiberoEnv(EnvBase):
         return self._episode
 
     def _next_spec(self) -> tuple[LiberoEpisode, int]:
-        if self._queue is not None:
-            spec, i = self._queue.next_episode()
-            if not isinstance(spec, LiberoEpisode) or _suite_name(spec.suite) != self.suite:
-                raise TypeError(f"the episode queue handed out {spec!r}, expected a LiberoEpisode of {self.suite!r}")
-            return spec, i
-        if self._episodes is not None:
-            i = self._next_episode
-            if i < len(self._episodes):
-                self._next_episode += 1
-                return self._episodes[i], i
-            return self._episodes[-1], -1
-        return LiberoEpisode(self.suite, self.task_id, int(self._rng.integers(NUM_INIT_STATES))), -1
+        return self._schedule.next(self._free_episode, check=self._check_episode)
+
+    def _free_episode(self) -> LiberoEpisode:
+        """An episode of ``task_id`` from a random initial state."""
+        return LiberoEpisode(self.suite, self.task_id, int(self._rng.integers(NUM_INIT_STATES)))
+
+    def _check_episode(self, spec: object) -> None:
+        if not isinstance(spec, LiberoEpisode) or _suite_name(spec.suite) != self.suite:
+            raise TypeError(f"the episode queue handed out {spec!r}, expected a LiberoEpisode of {self.suite!r}")
 
     # ------------------------------------------------------------------ LIBERO
     def _build(self, task_id: int) -> None:
@@ -281,7 +274,7 @@ class LiberoEnv(EnvBase):
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         ep, self._current_id = self._next_spec()
-        exhausted = self._current_id < 0 and (self._queue is not None or self._episodes is not None)
+        exhausted = self._current_id < 0 and self._schedule.scheduled
         if exhausted and self._last is not None:
             # nothing left to run: hold the last frame (a LIBERO reset settles, and may rebuild, for ~1-10 s)
             held = self._last.clone()
