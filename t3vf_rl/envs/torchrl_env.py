@@ -11,6 +11,7 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from t3vf_rl import keys
+from t3vf_rl.envs._specs import done_spec
 from t3vf_rl.envs.perturbations import EpisodeSpec
 from t3vf_rl.envs.queue import EpisodeSchedule, QueueView
 from t3vf_rl.envs.tabletop import ACTION_DIM, STATE_DIM, TabletopSim
@@ -120,12 +121,7 @@ class TabletopEnv(EnvBase):
         self.observation_spec = obs
         self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=dev)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
-            device=dev,
-        )
+        self.done_spec = done_spec(dev)
 
     # ------------------------------------------------------------------ episodes
     def set_episodes(self, episodes: Sequence[EpisodeSpec] | QueueView | str | None) -> None:
