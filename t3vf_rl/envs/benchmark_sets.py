@@ -30,7 +30,7 @@ set                          seeds        content
 Examples:
     >>> from t3vf_rl.envs import get_episode_set, select_episodes
     >>> eval_set = get_episode_set("eval")
-    >>> len(select_episodes(eval_set, dimension="camera"))
+    >>> len(select_episodes(eval_set, dimensions="camera"))
     160
 """
 
@@ -39,9 +39,10 @@ from __future__ import annotations
 import difflib
 from collections.abc import Sequence
 
+from t3vf_rl._selection import select_episodes  # the one selection (torch-free), re-exported here
 from t3vf_rl.envs.dynamics_sets import dynamics_set_builders
-from t3vf_rl.envs.perturbations import DIMENSIONS, LEVELS, EpisodeSpec, validate_dimension
-from t3vf_rl.envs.tasks import TASKS, get_task
+from t3vf_rl.envs.perturbations import DIMENSIONS, LEVELS, EpisodeSpec
+from t3vf_rl.envs.tasks import TASKS
 
 __all__ = ["get_episode_set", "select_episodes", "EPISODE_SET_NAMES"]
 
@@ -106,43 +107,3 @@ def get_episode_set(name: str) -> list[EpisodeSpec]:
             f"Unknown episode set {name!r}.{hint} Expected one of {list(EPISODE_SET_NAMES)}."
         ) from None
     return builder()
-
-
-def select_episodes(
-    episodes: Sequence[EpisodeSpec],
-    *,
-    dimension: str | Sequence[str] | None = None,
-    level: int | Sequence[int] | None = None,
-    task: str | Sequence[str] | None = None,
-    n: int | None = None,
-) -> list[EpisodeSpec]:
-    """Filter an episode list (order kept), then keep the first ``n``.
-
-    Examples:
-        >>> from t3vf_rl.envs import get_episode_set
-        >>> sub = select_episodes(get_episode_set("eval"), dimension="light", level=3, n=5)
-        >>> [(e.dimension, e.level) for e in sub][:2]
-        [('light', 3), ('light', 3)]
-    """
-
-    def as_set(v):
-        return None if v is None else ({v} if isinstance(v, (str, int)) else set(v))
-
-    dims, levels, tasks = as_set(dimension), as_set(level), as_set(task)
-    for d in dims or ():
-        validate_dimension(d)
-    for t in tasks or ():
-        get_task(t)
-    for lv in levels or ():
-        if lv not in (0, *LEVELS):
-            raise ValueError(f"level must be in 0-5, got {lv!r}.")
-    if n is not None and (not isinstance(n, int) or n < 0):
-        raise ValueError(f"n must be a non-negative int, got {n!r}.")
-    out = [
-        e
-        for e in episodes
-        if (dims is None or e.dimension in dims)
-        and (levels is None or e.level in levels)
-        and (tasks is None or e.task in tasks)
-    ]
-    return out if n is None else out[:n]

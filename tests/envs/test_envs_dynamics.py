@@ -211,7 +211,7 @@ def test_sets_sizes_pools_pairing_and_disjoint_seeds():
     assert len(ev) == len(set(ev)) == 3 * 8 * 5 * 4 and {e.pool for e in ev} == {"eval"}
     assert {e.dimension for e in ev} == set(DYNAMICS_DIMENSIONS)
     for d in DYNAMICS_DIMENSIONS:
-        assert get_episode_set(f"eval-{d}") == select_episodes(ev, dimension=d)
+        assert get_episode_set(f"eval-{d}") == select_episodes(ev, dimensions=d)
         assert len(get_episode_set(f"validation-{d}")) == 160
         assert len(get_episode_set(f"train-{d}")) == 1000
     assert {e.pool for e in get_episode_set("validation-dynamics")} == {"train"}

@@ -17,7 +17,7 @@ def test_eval_set_size_and_determinism():
     assert ev == get_episode_set("eval")
     assert len(ev) == len(set(ev)) == 7 * 8 * 5 * 4
     for d in DIMENSIONS:
-        sub = select_episodes(ev, dimension=d)
+        sub = select_episodes(ev, dimensions=d)
         assert len(sub) >= 150 and sub == get_episode_set(f"eval-{d}")
     assert {e.pool for e in ev} == {"eval"}
 
@@ -38,11 +38,14 @@ def test_clean_is_paired_with_eval_and_seeds_disjoint_from_validation_and_train(
 
 def test_select_episodes():
     ev = get_episode_set("eval")
-    sub = select_episodes(ev, dimension="noise", level=[1, 5], task="lift_red")
+    sub = select_episodes(ev, dimensions="noise", levels=[1, 5], tasks="lift_red")
     assert len(sub) == 8 and {e.level for e in sub} == {1, 5}
-    assert select_episodes(ev, n=3) == ev[:3]
-    with pytest.raises(ValueError, match="Unknown dimension"):
-        select_episodes(ev, dimension="nosie")
+    assert sub == [e for e in ev if e in sub]  # order kept
+    assert select_episodes(ev) == ev
+    with pytest.raises(ValueError, match="--dimensions: invalid value 'nosie'; did you mean 'noise'"):
+        select_episodes(ev, dimensions="nosie")
+    with pytest.raises(ValueError, match="--levels: invalid value 0"):
+        select_episodes(ev, levels=0)  # the eval set has no clean level
 
 
 def test_all_names_build():
