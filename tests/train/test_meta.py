@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -21,8 +24,8 @@ S = 32  # image side of the tiny config
 GAP = 2
 
 
-def tiny(**overrides) -> ReferenceVF:
-    torch.manual_seed(0)
+def tiny(seed: int = 0, **overrides) -> ReferenceVF:
+    torch.manual_seed(seed)
     cfg = dict(action_dim=1, state_dim=1, chunk_size=1, foresight_gap=GAP, flow_repeats=1, num_samples=2)
     return ReferenceVF(ReferenceVFConfig.tiny(**{**cfg, **overrides})).train()
 
@@ -131,39 +134,87 @@ class TestInnerStepGradient:
             assert moved == name.startswith("image_queries"), name
 
 
-def test_meta_training_beats_plain_training_after_one_step():
-    """A hidden per-episode drift only the image loss reveals. Both models are first
-    behaviour-cloned for 100 steps, then trained 150 more steps, plainly or with
-    ``ttt-meta``. After one inner step (normalised SGD) the meta-trained model's actions
-    follow the drift; the plainly trained model's cannot, at any step size of a grid."""
+#: The recipe of the meta-mechanism test (docs/adaptation.md, "What the meta-mechanism test takes"):
+#: BC_STEPS of behaviour cloning, shared, then MORE_STEPS plainly or with ttt-meta under a
+#: cosine-decayed outer lr, E episodes per batch, a fixed normalised inner step of INNER_LR, and the
+#: oracle branch and gradient alignment (ORACLE, ALIGN) that train q to be the actions' lever.
+BC_STEPS, MORE_STEPS, EPISODES, OUTER_LR, INNER_LR = 100, 100, 16, 3e-3, 0.3
+ORACLE, ALIGN = 1.0, 0.5
+STEPS, EARLY = 6, 3  # steps per episode; the first EARLY are the inner pairs
+PLAIN_GRID = (0.01, 0.05, 0.2, INNER_LR, 1.0, 3.0)  # the meta step size included
+
+
+def meta_vs_plain(seed: int) -> dict[str, float]:
+    """Adapted action error (chance 1.0) after one inner step: ``{"bc": best of PLAIN_GRID, "ttt-meta": ...}``.
+
+    ``seed`` draws the model's initialisation, the training episodes and the flow-matching
+    noise; the test episodes are the same for every seed. The behaviour-cloning phase is
+    run once and both continuations start from it (same weights, optimiser state and draws).
+    """
     torch.set_num_threads(1)
-    steps, b = 6, 3
+    model = tiny(seed=seed)
+    # why a fixed step: with a learned one (Meta-SGD) one seed of three fell back to chance after reaching 0.02
+    # why the oracle branch and alignment: without them the image step found the lever in some seeds only
+    meta = MetaConfig(inner_lr=INNER_LR, learn_inner_lr=False, oracle_weight=ORACLE, align_weight=ALIGN)
+    obj = MetaObjective(model, meta)
+    opt = torch.optim.Adam(model.parameters(), lr=OUTER_LR)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(BC_STEPS):
+        td, _ = shift_episodes(EPISODES, STEPS, g)
+        loss, _ = model.training_loss(td.reshape(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    start = (g.get_state(), torch.get_rng_state())
+    test_td, h = shift_episodes(64, STEPS, torch.Generator().manual_seed(1000))
     results = {}
     for objective in ("bc", "ttt-meta"):
-        model = tiny()
-        obj = MetaObjective(model, MetaConfig(inner_lr=0.05))
-        opt = torch.optim.Adam(list(model.parameters()) + [obj.log_inner_lr], lr=3e-3)
-        g = torch.Generator().manual_seed(0)
-        for i in range(250):
-            td, _ = shift_episodes(8, steps, g)
-            if objective == "bc" or i < 100:
-                loss, _ = model.training_loss(td.reshape(-1))
+        m, o, branch_opt = copy.deepcopy((model, obj, opt))  # one deepcopy: o and the optimiser keep pointing at m
+        g.set_state(start[0])
+        torch.set_rng_state(start[1])
+        # why cosine: with a constant lr the adapted error jumps between checkpoints; decayed, it settles
+        sched = torch.optim.lr_scheduler.LambdaLR(branch_opt, lambda k: 0.5 * (1 + math.cos(math.pi * k / MORE_STEPS)))
+        for _ in range(MORE_STEPS):
+            td, _ = shift_episodes(EPISODES, STEPS, g)
+            if objective == "bc":
+                loss, _ = m.training_loss(td.reshape(-1))
             else:
-                inner, outer = split(td, b)
-                loss, _ = obj(inner, outer, td[:, :2].reshape(-1))
-            opt.zero_grad()
+                inner, outer = split(td, EARLY)
+                loss, _ = o(inner, outer, td[:, :2].reshape(-1))
+            branch_opt.zero_grad()
             loss.backward()
-            opt.step()
-        test_td, h = shift_episodes(64, steps, torch.Generator().manual_seed(1000))
+            branch_opt.step()
+            sched.step()
         if objective == "bc":  # fair to plain training: its best step size of a grid
             errs = []
-            for lr in (0.01, 0.05, 0.2, 1.0):
+            for lr in PLAIN_GRID:
                 with torch.no_grad():
-                    obj.log_inner_lr.fill_(float(torch.tensor(lr).log()))
-                errs.append(adapted_action_error(model, obj, test_td, h, b))
+                    o.log_inner_lr.fill_(math.log(lr))
+                errs.append(adapted_action_error(m, o, test_td, h, EARLY))
             results[objective] = min(errs)
         else:
-            results[objective] = adapted_action_error(model, obj, test_td, h, b)
-    # chance level is 1.0 (predicting 0 for h = ±1)
-    assert results["ttt-meta"] < 0.5 * results["bc"], results
-    assert results["ttt-meta"] < 0.5, results
+            results[objective] = adapted_action_error(m, o, test_td, h, EARLY)
+    return results
+
+
+def _check_meta_beats_plain(seed: int) -> None:
+    results = meta_vs_plain(seed)
+    print(f"seed {seed}: {results}")  # the figures of docs/adaptation.md (pytest -s)
+    # chance level is 1.0 (predicting 0 for h = +-1); a sign error costs 4
+    assert results["ttt-meta"] < 0.5 * results["bc"], (seed, results)
+    assert results["ttt-meta"] < 0.5, (seed, results)
+
+
+def test_meta_training_beats_plain_training_after_one_step():
+    """A hidden per-episode drift only the image loss reveals. Both models are first
+    behaviour-cloned for BC_STEPS steps, then trained MORE_STEPS more, plainly or with
+    ``ttt-meta``. After one inner step (normalised SGD) the meta-trained model's actions
+    follow the drift; the plainly trained model's cannot, at any step size of a grid."""
+    _check_meta_beats_plain(0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(10))
+def test_meta_training_beats_plain_training_for_every_seed(seed):
+    """Not a lucky seed: the same claim for 10 initialisations, training streams and noise draws."""
+    _check_meta_beats_plain(seed)
