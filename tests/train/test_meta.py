@@ -140,6 +140,9 @@ class TestInnerStepGradient:
 #: oracle branch and gradient alignment (ORACLE, ALIGN) that train q to be the actions' lever.
 BC_STEPS, MORE_STEPS, EPISODES, OUTER_LR, INNER_LR = 100, 100, 16, 3e-3, 0.3
 ORACLE, ALIGN = 1.0, 0.5
+#: Outer gradient-norm clip, as the library's trainer does (``TrainConfig.grad_clip``). Why: without it two seeds
+#: of ten learned the lever and lost it (the inner gradients' cosine fell from 0.96 to -0.06 within 10 steps).
+CLIP = 1.0
 STEPS, EARLY = 6, 3  # steps per episode; the first EARLY are the inner pairs
 PLAIN_GRID = (0.01, 0.05, 0.2, INNER_LR, 1.0, 3.0)  # the meta step size included
 
@@ -183,6 +186,7 @@ def meta_vs_plain(seed: int) -> dict[str, float]:
                 loss, _ = o(inner, outer, td[:, :2].reshape(-1))
             branch_opt.zero_grad()
             loss.backward()
+            torch.nn.utils.clip_grad_norm_(m.parameters(), CLIP)
             branch_opt.step()
             sched.step()
         if objective == "bc":  # fair to plain training: its best step size of a grid
