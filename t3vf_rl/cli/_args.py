@@ -75,7 +75,8 @@ class Parser(argparse.ArgumentParser):
 
 
 def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:
-    """Library logs at ``level`` (INFO with ``verbose``); third-party INFO lines (torchrl's) only with ``verbose``.
+    """Library logs at ``level`` (INFO with ``verbose``); third-party INFO lines (torchrl's) and robosuite's
+    macro-file warnings only with ``verbose``.
 
     Call before torch/torchrl are imported: torchrl installs its own handler at
     the level of ``RL_LOGGING_LEVEL`` when it is first imported.
@@ -85,6 +86,21 @@ def configure_logging(verbose: bool, *, level: int = logging.WARNING) -> None:
     logging.basicConfig(level=logging.INFO if verbose else level, format="%(levelname)s %(name)s: %(message)s")
     if not verbose and "torchrl" in sys.modules:
         logging.getLogger("torchrl").setLevel(logging.WARNING)
+    # robosuite (LIBERO) warns at import that it has no private macro file, through its own handler and the
+    # root one (so twice): start-up noise, shown with ``verbose`` only. A filter, so its other warnings stay.
+    robosuite = logging.getLogger("robosuite_logs")
+    for f in [f for f in robosuite.filters if isinstance(f, _MacroFileFilter)]:
+        robosuite.removeFilter(f)
+    if not verbose:
+        robosuite.addFilter(_MacroFileFilter())
+
+
+class _MacroFileFilter(logging.Filter):
+    """Drops robosuite's start-up lines about its private macro file."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return "private macro file" not in message and "setup_macros.py" not in message
 
 
 def run_command(prog: str, body: Callable[[], int]) -> int:

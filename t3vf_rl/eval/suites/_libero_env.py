@@ -217,6 +217,10 @@ class LiberoEnv(EnvBase):
         cam = model.camera_name2id("agentview")
         self._cam_id = cam
         self._nominal_camera = (np.array(model.cam_pos[cam]), np.array(model.cam_quat[cam]))
+        # imports mujoco: only with LIBERO
+        from t3vf_rl.eval.suites._libero_mujoco import SceneEditor
+
+        self._scene = SceneEditor(model._model, self._sim.sim.data._data, self._upload_texture)
         logger.info("LIBERO %s task %d built (%s)", self.suite, task_id, task.name)
 
     def _perturb_camera(self, ep: LiberoEpisode) -> None:
@@ -243,6 +247,23 @@ class LiberoEnv(EnvBase):
         sim.model.cam_pos[self._cam_id] = pivot + offset
         quat = quat_mul(rz, quat0)
         sim.model.cam_quat[self._cam_id] = quat_mul(quat, axis_quat(np.array([0.0, 0.0, 1.0]), roll))
+
+    def _upload_texture(self, tex: int) -> None:
+        # robosuite creates its render context at the first render; until then the model's pixels are what it uploads
+        ctx = getattr(self._sim.sim, "_render_context_offscreen", None)
+        if ctx is not None:  # (its own upload_texture hands mujoco robosuite's model wrapper, which 3.x refuses)
+            import mujoco
+
+            ctx.gl_ctx.make_current()
+            mujoco.mjr_uploadTexture(self._sim.sim.model._model, ctx.con, tex)
+
+    def _perturb_scene(self, ep: LiberoEpisode) -> None:
+        """Light and background (:mod:`._libero_mujoco`), on the model before the initial state is loaded."""
+        self._scene.restore()
+        if ep.dimension == "light":
+            self._scene.light(ep.level, ep.magnitude(), ep.choice_rng("light"))
+        elif ep.dimension == "background":
+            self._scene.background(ep.level, ep.magnitude(), ep.choice_rng("background"))
 
     def _perturb_robot(self, ep: LiberoEpisode) -> None:
         if ep.dimension != "robot":
@@ -297,6 +318,7 @@ class LiberoEnv(EnvBase):
             self._sim.reset()
         self._episode = ep
         self._perturb_camera(ep)
+        self._perturb_scene(ep)
         if ep.init_state >= len(self._init_states):
             raise ValueError(f"init_state={ep.init_state}: task {ep.task_id} has {len(self._init_states)} states")
         # MjData holds more than the flattened state (solver warm start, actuator activations): clear it,
@@ -306,6 +328,9 @@ class LiberoEnv(EnvBase):
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         obs = self._sim.set_init_state(self._init_states[ep.init_state])
         self._perturb_robot(ep)
+        if ep.dimension == "layout":  # objects move within the workspace, each in its own level-free direction
+            moved = self._scene.layout(ep.magnitude(), lambda name: ep.choice_rng(f"layout/{name}"))
+            logger.info("LIBERO layout L%d: moved %s", ep.level, moved)
         for _ in range(self.settle_steps):
             obs, _, _, _ = self._sim.step(SETTLE_ACTION)
         self._instruction = self._task_language

@@ -26,8 +26,10 @@ LIBERO_SUITES: dict[str, int] = {
     "libero_10": 520,
     "libero_90": 400,
 }
-#: The LIBERO-Plus dimensions that run offline on LIBERO scenes (plus ``"clean"``, level 0).
-LIBERO_DIMENSIONS: tuple[str, ...] = ("camera", "robot", "noise", "language")
+#: The LIBERO-Plus dimensions, all seven on LIBERO scenes offline (plus ``"clean"``, level 0). The last three
+#: are our approximations made with MuJoCo's own lights and texture generators (:mod:`._libero_scene`);
+#: they come last so the first four keep their episode indices.
+LIBERO_DIMENSIONS: tuple[str, ...] = ("camera", "robot", "noise", "language", "light", "background", "layout")
 LEVELS: tuple[int, ...] = (1, 2, 3, 4, 5)
 #: Fixed initial states per task (LIBERO ships 50).
 NUM_INIT_STATES = 50
@@ -101,6 +103,10 @@ class LiberoEpisode:
     def rng(self, part: str) -> np.random.Generator:
         """The generator of one part of the episode's draws (stable across processes)."""
         return np.random.default_rng([self.seed, zlib.crc32(f"{self.dimension}/{self.level}/{part}".encode())])
+
+    def choice_rng(self, part: str) -> np.random.Generator:
+        """A generator that ignores the level: a higher level makes the same choices (directions, textures), only larger."""
+        return np.random.default_rng([self.seed, zlib.crc32(f"{self.dimension}/{part}".encode())])
 
     def magnitude(self) -> float:
         return float(self.rng("magnitude").uniform(self.level - 0.25, self.level + 0.25))

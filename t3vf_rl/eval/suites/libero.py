@@ -75,6 +75,7 @@ __all__ = [
     "LiberoEnv",
     "LiberoSuite",
     "libero_available",
+    "libero_contact_sheet_array",
     "rewrite_instruction",
 ]
 
@@ -97,7 +98,7 @@ class LiberoSuite:
     Examples:
         >>> suite = LiberoSuite("libero_spatial")
         >>> len(suite.episodes("eval"))
-        10500
+        18000
     """
 
     calibration_split = "validation"
@@ -147,3 +148,28 @@ class LiberoSuite:
         specs = (episodes.map(operator.attrgetter("spec")) if isinstance(episodes, QueueView)
                  else [e.spec for e in episodes])
         return LiberoEnv(self.name, episodes=specs, image_size=image_size, wrist_image=self.wrist_image)
+
+
+# ------------------------------------------------------------------------------------------ contact sheet
+def libero_contact_sheet_array(suite: str = "libero_spatial", task_id: int = 0, *, init_state: int = 0,
+                               seed: int = 0, image_size: int = 128, settle_steps: int = 10):
+    """Every LIBERO dimension x (clean, levels 1-5) as one ``[7*S, 6*S, 3]`` uint8 array, with row and column labels.
+
+    Each tile is the first observation (what the policy sees, sensor noise
+    included) of ``LiberoEpisode(suite, task_id, init_state, dimension, level, seed)``;
+    the first column is the clean episode (the same in every row). Needs the
+    ``libero`` extra (``t3vf-rl contact-sheet --suite libero_spatial``).
+    """
+    import numpy as np
+
+    specs = [LiberoEpisode(suite, task_id, init_state, d, lv, seed) for d in LIBERO_DIMENSIONS for lv in LEVELS]
+    env = LiberoEnv(suite, episodes=[LiberoEpisode(suite, task_id, init_state), *specs], image_size=image_size,
+                    settle_steps=settle_steps)
+    try:
+        tiles = [env.reset()["observation", "image"].permute(1, 2, 0).numpy() for _ in range(len(specs) + 1)]
+    finally:
+        env.close()
+    clean, rest = tiles[0], tiles[1:]
+    rows = [np.concatenate([clean, *rest[i * len(LEVELS):(i + 1) * len(LEVELS)]], axis=1)
+            for i in range(len(LIBERO_DIMENSIONS))]
+    return np.concatenate(rows, axis=0), list(LIBERO_DIMENSIONS), ["clean"] + [f"L{lv}" for lv in LEVELS]
