@@ -237,9 +237,16 @@ def test_light_background_layout_on_a_libero_scene_and_restored_after():
     dims = [LiberoEpisode("libero_spatial", 0, 0, d, 5, 0) for d in ("light", "background", "layout")]
     eps = [LiberoEpisode("libero_spatial", 0, 0), *dims, LiberoEpisode("libero_spatial", 0, 0)]
     env = LiberoEnv("libero_spatial", episodes=eps, image_size=64, settle_steps=2)
-    clean, light, background, layout, again = (env.reset() for _ in eps)
-    objects = {name: adr for name, adr, _ in env._scene.objects}
+    outs, xy = [], []
+    for _ in eps:
+        outs.append(env.reset())
+        qpos = env._sim.sim.data.qpos
+        xy.append(np.array([qpos[adr:adr + 2] for _, adr, _ in env._scene.objects]))
     env.close()
+    clean, light, background, layout, again = outs
+    shifts = np.linalg.norm(xy[3] - xy[0], axis=1)
+    assert shifts.max() > 0.03 and shifts.max() < 0.075  # 1.2 cm * m with m ~ 5 (plus settling)
+    assert np.abs(xy[1] - xy[0]).max() < 1e-3 and np.abs(xy[4] - xy[0]).max() < 1e-3
 
     def diff(a, b):
         return (a[K.IMAGE_KEY].float() - b[K.IMAGE_KEY].float()).abs().mean().item()
@@ -248,4 +255,3 @@ def test_light_background_layout_on_a_libero_scene_and_restored_after():
     for td in (light, background):  # the scene's look changed, not its state
         assert torch.allclose(td[K.STATE_KEY], clean[K.STATE_KEY], atol=1e-3)
     assert diff(again, clean) < 0.5  # lights, materials and textures restored for the next episode
-    assert len(objects) >= 2

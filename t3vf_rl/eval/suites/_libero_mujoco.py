@@ -90,6 +90,10 @@ class SceneEditor:
         self.objects = [(_name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.jnt_bodyid[j])),
                          int(model.jnt_qposadr[j]), int(model.jnt_bodyid[j]))
                         for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        # what the lights turn about: the objects' centre as built (fixed here: at a later reset ``data`` holds
+        # whatever placement robosuite drew, which depends on the episodes before)
+        self.centre = (np.array(data.xpos[[b for _, _, b in self.objects]]).mean(0) if self.objects
+                       else np.zeros(3))
 
     def _pixels(self, tex: int) -> np.ndarray:
         m = self.model
@@ -111,8 +115,7 @@ class SceneEditor:
     def light(self, level: int, m: float, rng: np.random.Generator) -> None:
         """Apply :func:`light_plan` (about the objects' centre)."""
         nominal = {**self._lights, "headlight_ambient": self._headlight}
-        centre = self.data.xpos[[b for _, _, b in self.objects]].mean(0) if self.objects else np.zeros(3)
-        plan = light_plan(nominal, level, m, rng, centre=centre)
+        plan = light_plan(nominal, level, m, rng, centre=self.centre)
         for f in LIGHT_FIELDS:
             getattr(self.model, f)[:] = plan[f].astype(getattr(self.model, f).dtype)
         self.model.vis.headlight.ambient[:] = plan["headlight_ambient"]
