@@ -39,6 +39,7 @@ def test_tool_is_a_subcommand_with_help(command, capsys):
     (["contact-sheet", "--image-size", "2"], "--image-size: got 2; expected an integer >= 8"),
     (["dynamics-sheet", "--tasks", "lift_rd"], "--tasks: invalid value 'lift_rd'; did you mean 'lift_red'?"),
     (["contact-sheet", "--bogus"], "unrecognized arguments: --bogus"),
+    (["contact-sheet", "--suite", "libero_100"], "--suite: invalid value 'libero_100' (expected 'tabletop' or a LIBERO"),
 ])
 def test_bad_arguments_are_one_line_with_exit_code_2(argv, message, capsys):
     assert cli.main(argv) == 2

@@ -4,6 +4,9 @@ Each tile is the first observation (what the policy sees, sensor noise
 included) of the episode ``EpisodeSpec(task, dim, level, seed)``
 (:func:`t3vf_rl.envs.contact_sheet.contact_sheet_array`). Needs the ``plots``
 extra (matplotlib). Formerly ``python -m t3vf_rl.envs.contact_sheet``.
+``--suite libero_spatial`` (or another LIBERO suite; the ``libero`` extra) draws
+LIBERO's seven dimensions x (clean, levels 1-5) on its task 0 instead
+(:func:`t3vf_rl.eval.suites.libero.libero_contact_sheet_array`).
 """
 
 from __future__ import annotations
