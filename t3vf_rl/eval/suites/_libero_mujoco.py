@@ -144,14 +144,18 @@ class SceneEditor:
     def layout(self, m: float, rngs: Callable[[str], np.random.Generator]) -> list[str]:
         """Shift the objects that rest on the table (:func:`layout_shifts`); returns the names of those moved.
 
-        Call after the initial state is loaded; ``rngs(name)`` is the object's own generator.
+        Call after the initial state is loaded; ``rngs(name)`` is the object's own generator. The objects
+        moved are the lowest layer (within 2 cm of the lowest body height): those on the table.
         An object's radius is the horizontal reach of its collision geoms' bounding spheres.
         """
         model, data = self.model, self.data
         mujoco.mj_forward(model, data)
         tables = {b for b in range(model.nbody) if "table" in _name(model, mujoco.mjtObj.mjOBJ_BODY, b)}
-        contacts = [(self._root(c.geom[0]), self._root(c.geom[1]), c.dist) for c in data.contact[:data.ncon]]
-        resting = {a if b in tables else b for a, b, _ in contacts if (a in tables) != (b in tables)}
+        # The objects on the table are the lowest layer (body heights within 2 cm of the lowest): what sits
+        # on a plate, a box or in a drawer is higher, and stays. (Resting objects often touch the table
+        # without a contact, so contacts do not tell.)
+        z = np.array([data.xpos[b, 2] for _, _, b in self.objects])
+        resting = {b for (_, _, b), zi in zip(self.objects, z, strict=True) if zi < z.min() + 0.02}
         movable = [i for i, (_, _, b) in enumerate(self.objects) if b in resting]
         if not movable:
             return []
