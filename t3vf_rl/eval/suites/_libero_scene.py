@@ -19,7 +19,7 @@ background wall changes at L>=1, floor at L>=2, table at L>=3; a changed
            surface is tinted towards a pool colour (blend 0.2 m, table 0.06 m)
            below its texture level (wall 2, floor 4, table 5) and gets a
            procedural texture of that colour at or above it
-layout     every object resting on the table shifted by 1.2 cm*m in its own
+layout     every object on the table (the lowest layer) shifted by 1.2 cm*m in its own
            direction (L5 ~6 cm), within the objects' box + 6 cm, clear of the
            other objects; one that would then penetrate anything stays put.
            No distractor objects are added (that needs a recompiled scene)
