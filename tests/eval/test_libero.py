@@ -251,7 +251,9 @@ def test_light_background_layout_on_a_libero_scene_and_restored_after():
     def diff(a, b):
         return (a[K.IMAGE_KEY].float() - b[K.IMAGE_KEY].float()).abs().mean().item()
 
-    assert diff(light, clean) > 3 and diff(background, clean) > 3 and diff(layout, clean) > 0.5
+    assert diff(light, clean) > 10 and diff(background, clean) > 10 and diff(layout, clean) > 0.5
     for td in (light, background):  # the scene's look changed, not its state
         assert torch.allclose(td[K.STATE_KEY], clean[K.STATE_KEY], atol=1e-3)
-    assert diff(again, clean) < 0.5  # lights, materials and textures restored for the next episode
+    # lights, materials and textures restored for the next episode: what remains is the renderer's own
+    # episode-to-episode difference (llvmpipe: two clean episodes in a row differ by ~1.6-2.5 at 64 px)
+    assert diff(again, clean) < 4
