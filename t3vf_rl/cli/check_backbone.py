@@ -15,7 +15,7 @@ import argparse
 import os
 import sys
 
-from t3vf_rl.cli._args import configure_logging, run_command, scalar_type
+from t3vf_rl.cli._args import Parser, configure_logging, run_command, scalar_type
 from t3vf_rl.validation import (
     ConfigError,
     check_device,
@@ -27,14 +27,9 @@ DESCRIPTION = ("Check a VF backbone against the backbone contract (keys and shap
                "per-slot parameters, image loss, update and reset); one line per failure, exit code 2.")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # type: ignore[override]
-        raise ConfigError(message)
-
-
 def parser() -> argparse.ArgumentParser:
     """The command's argument parser (also read by the docs test)."""
-    p = _Parser(prog=PROG, description=DESCRIPTION, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(prog=PROG, description=DESCRIPTION)
     p.add_argument("backbone", help="module:function returning the backbone, a shipped checkpoint name "
                                     "(tabletop-perturbed) or a checkpoint directory")
     p.add_argument("--state-dim", type=scalar_type(int), default=4,
