@@ -167,7 +167,7 @@ class MetaObjective(nn.Module):
 
     @property
     def inner_lr(self) -> float:
-        return float(self.log_inner_lr.exp())
+        return float(self.log_inner_lr.detach().exp())  # a number, not a graph node
 
     def adapted_names(self) -> list[str]:
         return list(self.model.adapted_parameters(self.config.group))
