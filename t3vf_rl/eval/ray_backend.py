@@ -299,22 +299,19 @@ class RayEvaluator:
         ray = self.ray
         unavailable = getattr(ray.exceptions, "ActorUnavailableError", ())
         deadline = time.monotonic() + self.restart_timeout_s
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise RuntimeError(f"Ray worker {w} did not come back within {self.restart_timeout_s:.0f} s "
-                                   f"of its restart; {died()}")
+        late = f"Ray worker {w} did not come back within {self.restart_timeout_s:.0f} s of its restart"
+        while (left := deadline - time.monotonic()) > 0:
             try:
                 ray.get(self.actors[w].pid.remote(), timeout=left)
                 return
             except unavailable:
-                time.sleep(min(1.0, max(0.0, left)))  # still restarting: ask again
+                time.sleep(min(1.0, left))  # still restarting: ask again
             except ray.exceptions.GetTimeoutError as err:
-                raise RuntimeError(f"Ray worker {w} did not come back within {self.restart_timeout_s:.0f} s "
-                                   f"of its restart; {died()}") from err
+                raise RuntimeError(f"{late}; {died()}") from err
             except ray.exceptions.RayActorError as err:  # dead for good (restarts spent by Ray itself)
                 raise RuntimeError(f"Ray worker {w} could not be restarted ({type(err).__name__}); "
                                    f"{died()}") from err
+        raise RuntimeError(f"{late}; {died()}")
 
     def _stream(self, submit: Callable[[int], Any], workers: int,
                 died: Callable[[], str]) -> Iterator[tuple[int, Any]]:

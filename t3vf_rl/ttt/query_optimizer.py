@@ -166,16 +166,7 @@ class SlotQueryOptimizer:
     @torch.no_grad()
     def reset(self, slots: torch.Tensor | None = None) -> None:
         """Restore the checkpoint's values of ``slots`` (all when ``None``) and clear their state."""
-        slots = self._slots(slots)
-        if slots.numel() == 0:
-            return
-        for name, p in self.params.items():
-            idx = slots.to(p.device)
-            p.data[idx] = self.initial[name][idx]
-            self.exp_avg[name][idx] = 0
-            if name in self.exp_avg_sq:
-                self.exp_avg_sq[name][idx] = 0
-        self.steps[slots] = 0
+        self.shrink(slots, 0.0)
 
     @torch.no_grad()
     def shrink(self, slots: torch.Tensor | None, carry: float) -> None:
@@ -197,7 +188,8 @@ class SlotQueryOptimizer:
         for name, p in self.params.items():
             idx = slots.to(p.device)
             q0 = self.initial[name][idx]
-            p.data[idx] = q0 + carry * (p.data[idx] - q0)
+            # carry 0 copies q0 exactly (0 * (q - q0) would turn a non-finite q into NaN, not q0)
+            p.data[idx] = q0 if carry == 0 else q0 + carry * (p.data[idx] - q0)
             self.exp_avg[name][idx] = 0
             if name in self.exp_avg_sq:
                 self.exp_avg_sq[name][idx] = 0
