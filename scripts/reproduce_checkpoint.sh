@@ -4,6 +4,7 @@
 #   scripts/reproduce_checkpoint.sh tabletop-clean       # clean demos only ("w/o perturbed train")
 #   scripts/reproduce_checkpoint.sh tabletop-perturbed   # + train-pool perturbations ("w/ perturbed train")
 #   scripts/reproduce_checkpoint.sh tabletop-meta        # tabletop-perturbed, then fine-tuned with --objective ttt-meta
+#   scripts/reproduce_checkpoint.sh tabletop-onpolicy    # tabletop-meta meta-trained on its own on-policy rollouts
 #
 # tabletop-meta starts from the tabletop-perturbed run of the same WORK directory (reproduced first when it is
 # missing: ~35 min more); INIT=tabletop-perturbed starts from the shipped checkpoint instead (the same weights
@@ -23,7 +24,9 @@ case "$name" in
   tabletop-clean)     pool=none;  seed=0 ;;
   tabletop-perturbed) pool=train; seed=0 ;;
   tabletop-meta)      pool=train; seed=0 ;;
-  *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed or tabletop-meta)" >&2; exit 2 ;;
+  tabletop-onpolicy)  pool=train; seed=0 ;;
+  *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed, tabletop-meta or tabletop-onpolicy)" >&2
+     exit 2 ;;
 esac
 # INSTALL=1: copy the run's final model, configs and dataset meta into t3vf_rl/checkpoints/<name>/.
 install_run() {
@@ -36,6 +39,36 @@ install_run() {
     echo "installed $dest"
   fi
 }
+if [ "$name" = "tabletop-onpolicy" ]; then
+  # DAgger-style data: the shipped tabletop-meta's own rollouts (beta 0.2 expert steps) under the train
+  # pools, dynamics shifts weighted x2 beside the seven visual dimensions, labelled by the shift-aware
+  # expert; expert demonstrations for the plain-loss batches; then ttt-meta from tabletop-meta.
+  init="${INIT:-tabletop-meta}"
+  data="$work/$name/onpolicy"
+  demos="$work/$name/demos"
+  run="$work/$name/run"
+  mkdir -p "$work/$name"
+  start=$(date +%s)
+  if [ ! -f "$data/meta.json" ]; then
+    "$t3vf" collect --policy "$init" --beta 0.2 --pool train --episodes-per-task 48 --seed "$seed" \
+      --dimensions bias rotation latency bias rotation latency camera robot language light background noise layout \
+      --output "$data" --no-progress
+  fi
+  if [ ! -f "$demos/meta.json" ]; then
+    "$t3vf" collect --pool train --output "$demos" --seed "$seed" --no-progress
+  fi
+  collected=$(date +%s)
+  "$t3vf" train --objective ttt-meta --dataset "$data" --base-dataset "$demos" --init-checkpoint "$init" \
+    --model-overrides '{"change_weight": 2.0}' --output "$run" --steps "${STEPS:-1200}" --batch-size 16 \
+    --lr 2e-4 --warmup-steps 100 --min-lr-ratio 0.05 --weight-decay 0.01 --log-every 25 --checkpoint-every 200 \
+    --meta-inner-rule nsgd --meta-inner-lr 0.05 --meta-oracle-weight 1.0 --meta-align-weight 0.5 \
+    --seed "$seed" --held-out 0.05 --eval-episodes 10 --max-minutes "${MAX_MINUTES:-60}" --no-progress
+  end=$(date +%s)
+  echo "{\"collect_s\": $((collected - start)), \"train_and_eval_s\": $((end - collected)), \"total_s\": $((end - start))}" \
+    | tee "$work/$name/wall_time.json"
+  install_run
+  exit 0
+fi
 if [ "$name" = "tabletop-meta" ]; then
   init="${INIT:-$work/tabletop-perturbed/run/model}"
   if [ -z "${INIT:-}" ] && [ ! -f "$init/model.safetensors" ]; then

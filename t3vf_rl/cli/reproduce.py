@@ -5,7 +5,12 @@
 * Table 2: the Robot dimension with the perturbed-train checkpoint: base, TTT
   (unfiltered), + fixed-threshold filter, + adaptive buffer (= T3VF);
 * efficiency: time per episode of base, unfiltered TTT and T3VF as ratios to
-  base, from the same interleaved run as Table 2.
+  base, from the same interleaved run as Table 2;
+* the dynamics table (ours, not the paper's): per checkpoint, base, TTT, T3VF
+  and the oracle ceiling (TTT on the expert's action labels,
+  :mod:`t3vf_rl.eval.oracle`) on the dynamics shifts' eval set
+  (``eval-dynamics``: bias, rotation, latency), with T3VF's share of the
+  oracle's gain.
 
 Each checkpoint gets its own resumable run directory under ``--output-dir``;
 the tables are written beside them as markdown, JSON and CSV
@@ -29,10 +34,14 @@ from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
 PROG = "t3vf-rl reproduce"
-TABLES: tuple[str, ...] = ("table1", "table2", "efficiency")
+TABLES: tuple[str, ...] = ("table1", "table2", "efficiency", "dynamics")
 #: Paper setting names of the shipped checkpoints.
 SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train",
                             "tabletop-meta": "w/ Perturbed Train + ttt-meta"}
+#: The dynamics dimensions (``t3vf_rl.envs.dynamics.DYNAMICS_DIMENSIONS``, written out: parsing imports no torch).
+DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency")
+#: Methods of the dynamics table, in its row order.
+DYNAMICS_METHODS: tuple[str, ...] = ("base", "ttt", "t3vf", "oracle")
 #: TTT fields a sweep's ``best.json`` may set.
 HPARAM_FIELDS: tuple[str, ...] = ("lr", "optimizer", "weight_decay", "grad_steps", "group", "reset_policy",
                                   "gate_mode", "rho", "window", "batch_size", "warmup")
@@ -48,8 +57,14 @@ class ReproduceConfig(EvalConfig):
     """Checkpoint of Table 2 and the efficiency comparison."""
     ablation_dimension: str = "robot"
     """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
+    dynamics_checkpoints: tuple[str, ...] = ("tabletop-meta", "tabletop-perturbed", "tabletop-clean")
+    """Checkpoints of the dynamics table (base, TTT, T3VF and the oracle on the dynamics shifts)."""
+    dynamics_dimensions: tuple[str, ...] = choice_field(DYNAMICS_DIMENSIONS, DYNAMICS_DIMENSIONS)
+    """Dynamics dimensions of the dynamics table."""
+    dynamics_episodes: int = 0
+    """Episodes per dynamics dimension (0: --episodes)."""
     tables: tuple[str, ...] = choice_field(TABLES, TABLES)
-    """Which outputs to produce: table1, table2, efficiency (a subset runs only what it needs)."""
+    """Which outputs to produce: table1, table2, efficiency, dynamics (a subset runs only what it needs)."""
     hparams: str = ""
     """JSON of chosen TTT hyperparameters (e.g. benchmarks/sweep_ttt.py's best.json); overrides the options."""
     episodes: int = 0
@@ -67,6 +82,15 @@ class ReproduceConfig(EvalConfig):
             raise ConfigError("--tables: needs at least one of " + ", ".join(TABLES))
         if "table1" in self.tables and not self.checkpoints:
             raise ConfigError("--checkpoints: table1 needs at least one checkpoint")
+        if "dynamics" in self.tables:
+            if not self.dynamics_checkpoints:
+                raise ConfigError("--dynamics-checkpoints: the dynamics table needs at least one checkpoint")
+            if not self.dynamics_dimensions:
+                raise ConfigError("--dynamics-dimensions: the dynamics table needs at least one dimension")
+            for d in self.dynamics_dimensions:
+                check_choice("--dynamics-dimensions", d, DYNAMICS_DIMENSIONS)
+        if self.dynamics_episodes < 0:
+            raise ConfigError(f"--dynamics-episodes: got {self.dynamics_episodes}; expected an integer >= 0")
         if self.hparams and not Path(self.hparams).is_file():
             raise ConfigError(f"--hparams: no such file {self.hparams!r}")
         return self
@@ -158,6 +182,7 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
     out = Path(config.output_dir)
     start = time.perf_counter()
     suite, results = _run_all(config)
+    dynamics = _run_dynamics(config) if with_any(config, "dynamics") else {}
     out.mkdir(parents=True, exist_ok=True)  # the runs made it, unless none ran
     elapsed = time.perf_counter() - start
     command = "t3vf-rl reproduce " + " ".join(shlex.quote(a) for a in argv)
@@ -169,14 +194,18 @@ def _reproduce(config: ReproduceConfig, argv: list[str], chosen: dict[str, Any])
 
     # each checkpoint runs the rule it was trained for unless an option (or --hparams) says otherwise
     sections.append("Test-time settings (source: option, checkpoint metadata or the paper's default):\n\n"
-                    + "\n".join(f"- `{c}`: {describe_ttt_settings(r.ttt_settings)}" for c, r in results.items())
+                    + "\n".join(f"- `{c}`: {describe_ttt_settings(r.ttt_settings)}"
+                                for c, r in {**results, **dynamics}.items())
                     + "\n")
     payload: dict[str, Any] = {"command": command, "seconds": elapsed, "hparams": chosen,
-                               "ttt_settings": {c: r.ttt_settings for c, r in results.items()}}
+                               "ttt_settings": {c: r.ttt_settings for c, r in {**results, **dynamics}.items()}}
     for table, write in (("table1", _table1), ("table2", _table2), ("efficiency", _efficiency)):
         if with_any(config, table):
             md, payload[table] = write(config, results, out)
             sections.append(md)
+    if dynamics:
+        md, payload["dynamics"] = _dynamics(config, dynamics, out)
+        sections.append(md)
     (out / "reproduce.md").write_text("\n".join(sections))
     (out / "reproduce.json").write_text(json.dumps(payload, indent=1, default=str))
     print("\n".join(sections))
@@ -214,6 +243,58 @@ def _run_all(config: ReproduceConfig) -> tuple[Any, dict[str, Any]]:
         print(f"[{PROG}] {ckpt}: {', '.join(methods)} on {len(eps)} episodes -> {ecfg.output_dir}", flush=True)
         results[ckpt] = run_evaluation(ecfg, episodes=eps, method_episodes=per_method)
     return suite, results
+
+
+def _run_dynamics(config: ReproduceConfig) -> dict[str, Any]:
+    """The dynamics table's runs (resumable, ``<output-dir>/dynamics/<checkpoint>``): ``{checkpoint: result}``."""
+    from t3vf_rl.eval.session import run_evaluation
+
+    out = Path(config.output_dir) / "dynamics"
+    eval_fields = {f.name for f in dataclasses.fields(EvalConfig)}
+    results: dict[str, Any] = {}
+    for ckpt in config.dynamics_checkpoints:
+        values = {k: v for k, v in dataclasses.asdict(config).items() if k in eval_fields}
+        # --split eval with dynamics dimensions: the run takes their eval set (eval-dynamics)
+        values.update(checkpoint=ckpt, methods=DYNAMICS_METHODS, dimensions=tuple(config.dynamics_dimensions),
+                      split="eval", episodes=config.dynamics_episodes or config.episodes,
+                      output_dir=str(out / _run_name(ckpt)))
+        ecfg = EvalConfig(**values).validate()
+        print(f"[{PROG}] dynamics {ckpt}: {', '.join(DYNAMICS_METHODS)} -> {ecfg.output_dir}", flush=True)
+        results[ckpt] = run_evaluation(ecfg)
+    return results
+
+
+def _dynamics(config: ReproduceConfig, results: dict[str, Any], out: Path) -> tuple[str, Any]:
+    """The dynamics table as ``dynamics.md/json/csv``: ``(markdown, json)``."""
+    from t3vf_rl.eval.report import (
+        oracle_share,
+        rows_to_csv,
+        success_table,
+        summarize,
+        summary_rows,
+    )
+
+    blocks, rows, js = [], [], {}
+    for ckpt, result in results.items():
+        s = summarize(result.records)
+        s["t3vf_share_of_oracle"] = oracle_share(s, "t3vf")
+        js[ckpt] = s
+        share = s["t3vf_share_of_oracle"]
+        share_txt = "; ".join(f"{d.capitalize() if d != 'avg' else 'Avg'} {v:.2f}" if v is not None
+                              else f"{d.capitalize() if d != 'avg' else 'Avg'} –" for d, v in share.items())
+        blocks.append(success_table(s, setting=_label(ckpt))
+                      + f"\n\nT3VF's share of the oracle's gain (Δ T3VF / Δ oracle, – where the oracle gains "
+                        f"nothing): {share_txt}")
+        rows += summary_rows(s, checkpoint=ckpt, setting=_label(ckpt))
+    md = ("## Dynamics table: success rate (%) under dynamics shifts (eval-dynamics)\n\n"
+          "Base, TTT, T3VF and the oracle ceiling (the same test-time updates on the scripted expert's "
+          "action labels: the room an episode's own data gives the adapted group). 95% Wilson intervals in "
+          "brackets; Δ in points vs base, p = exact McNemar on the paired episodes.\n\n"
+          + "\n\n".join(blocks) + "\n")
+    (out / "dynamics.md").write_text(md)
+    (out / "dynamics.json").write_text(json.dumps(js, indent=1))
+    (out / "dynamics.csv").write_text(rows_to_csv(rows))
+    return md, js
 
 
 def _table1(config: ReproduceConfig, results: dict[str, Any], out: Path) -> tuple[str, Any]:

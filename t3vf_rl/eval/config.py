@@ -37,8 +37,9 @@ __all__ = [
     "did_you_mean",
 ]
 
-#: Methods selectable on the command line (the rows of Table 1 / Table 2).
-EVAL_METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf")
+#: Methods selectable on the command line (the rows of Table 1 / Table 2, and the oracle ceiling:
+#: test-time training on the expert's action labels, :mod:`t3vf_rl.eval.oracle`).
+EVAL_METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf", "oracle")
 #: Gate modes of ``t3vf``: the paper's rolling window or the official code's whole-history gate.
 GATE_MODES: tuple[str, ...] = ("rolling", "history")
 #: Where the episodes run (``--backend``): this process, or Ray actors (:mod:`t3vf_rl.eval.ray_backend`).
@@ -89,7 +90,8 @@ class EvalConfig:
     checkpoint: str = "tabletop-perturbed"
     """Shipped checkpoint name, checkpoint directory, or ``module:function`` returning a backbone."""
     methods: tuple[str, ...] = choice_field(EVAL_METHODS, ("base", "t3vf"))
-    """Methods to compare: base, ttt (unfiltered), ttt-fixed (fixed threshold), t3vf (adaptive buffer)."""
+    """Methods to compare: base, ttt (unfiltered), ttt-fixed (fixed threshold), t3vf (adaptive buffer), oracle
+    (the ceiling: the same updates on the scripted expert's action labels; needs a suite with an expert)."""
     gate_mode: str = choice_field(GATE_MODES, "rolling")
     """Gate of t3vf: rolling (the paper's |V|-window quantile) or history (the official code)."""
     split: str = "eval"

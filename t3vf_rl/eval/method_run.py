@@ -36,17 +36,21 @@ def method_for(name: str, config: EvalConfig, fixed_threshold: float | None = No
     (used by ``base``, which only reports it, and ``t3vf``), restricted to
     :data:`~t3vf_rl.eval.config.EVAL_METHODS`, its errors naming the option.
 
+    ``oracle`` runs un-adapted and ungated: :func:`~t3vf_rl.eval.oracle.oracle_wrapper` adapts it.
+
     Examples:
         >>> method_for("ttt", EvalConfig()).gate.mode
         'off'
     """
     from t3vf_rl.eval.config import EVAL_METHODS
-    from t3vf_rl.ttt.recipe import GateConfig, method_preset
+    from t3vf_rl.ttt.recipe import GateConfig, Method, method_preset
 
     if name not in EVAL_METHODS:
         raise ConfigError(f"--methods: invalid value {name!r}")
     if name == "ttt-fixed" and fixed_threshold is None:
         raise ConfigError("--fixed-threshold: method 'ttt-fixed' needs a threshold (none was calibrated)")
+    if name == "oracle":  # the run adapts nothing itself: its ExpertOracle wrapper does (eval.oracle)
+        return Method(name, adapt=False, gate=GateConfig(mode="off"))
     gate = GateConfig(mode=config.gate_mode, window=config.window, rho=config.rho, warmup=config.warmup)
     return method_preset(name, gate=gate, fixed_threshold=fixed_threshold)
 
@@ -158,11 +162,12 @@ class MethodRun:
         from torchrl.collectors import Collector
         from torchrl.envs import ParallelEnv, SerialEnv, StepCounter
 
+        from t3vf_rl.eval.oracle import ttt_config_of
         from t3vf_rl.eval.seeding import EpisodeNoise, SeededPolicy, noise_dim
         from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
         from t3vf_rl.eval.video import FrameRecorder
         from t3vf_rl.ttt.recipe import make_policy, make_t3vf_env
-        from t3vf_rl.ttt.trainer import TTTConfig, TTTTrainer
+        from t3vf_rl.ttt.trainer import TTTTrainer
 
         resolve_ttt_settings(config)  # unset options: the checkpoint's ttt metadata, else the paper's
 
@@ -216,10 +221,7 @@ class MethodRun:
                                    auto_register_policy_transforms=False, **devices)
         self.trainer = None
         if method.adapt:
-            self.trainer = TTTTrainer(self.backbone, TTTConfig(
-                batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
-                weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
-                reset_policy=config.reset_policy, anchor_carry=config.anchor_carry))
+            self.trainer = TTTTrainer(self.backbone, ttt_config_of(config))
         self.tracker = EpisodeTracker(n)
         self.tracker.pause()
         # envs past their episodes (id -1) hold still and adapt nothing: no update is spent on them

@@ -25,6 +25,7 @@ from t3vf_rl.eval.stats import aggregate, paired_test, rate, wilson_interval
 __all__ = [
     "DIMENSION_ORDER",
     "summarize",
+    "oracle_share",
     "success_table",
     "ablation_table",
     "efficiency",
@@ -35,10 +36,11 @@ __all__ = [
     "rows_to_csv",
 ]
 
-#: Column order of Table 1 (the paper's), then anything else in order of appearance.
-DIMENSION_ORDER: tuple[str, ...] = ("robot", "language", "noise", "layout", "background", "camera", "light")
+#: Column order of Table 1 (the paper's), the dynamics table's, then anything else in order of appearance.
+DIMENSION_ORDER: tuple[str, ...] = ("robot", "language", "noise", "layout", "background", "camera", "light",
+                                    "bias", "rotation", "latency")
 METHOD_LABELS: dict[str, str] = {"base": "Base", "ttt": "TTT", "ttt-fixed": "TTT + fixed filter",
-                                 "t3vf": "T3VF"}
+                                 "t3vf": "T3VF", "oracle": "Oracle"}
 
 
 def _dims(records: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -83,6 +85,25 @@ def summarize(records: Sequence[Mapping[str, Any]], *, baseline: str = "base") -
                          for d in dims}
             deltas[m]["avg"] = paired_test(_success(records, baseline), _success(records, m)).to_dict()
     return {"dimensions": dims, "methods": methods, "rates": rates, "deltas": deltas, "baseline": baseline}
+
+
+def oracle_share(summary: Mapping[str, Any], method: str = "t3vf") -> dict[str, float | None]:
+    """``Δ method / Δ oracle`` (vs the baseline) per dimension and ``avg``; ``None`` where the oracle gains nothing.
+
+    Examples:
+        >>> recs = [{"method": m, "key": str(i), "dimension": "bias", "success": s}
+        ...         for i in range(4) for m, s in (("base", i < 1), ("t3vf", i < 2), ("oracle", i < 3))]
+        >>> oracle_share(summarize(recs))
+        {'bias': 0.5, 'avg': 0.5}
+    """
+    deltas = summary["deltas"]
+    if method not in deltas or "oracle" not in deltas:
+        return {}
+    out: dict[str, float | None] = {}
+    for d, test in deltas["oracle"].items():
+        gain = test["delta"] if test["n"] else 0.0
+        out[d] = round(deltas[method][d]["delta"] / gain, 4) if gain > 0 else None
+    return out
 
 
 def _pct(r: Mapping[str, Any], ci: bool = True) -> str:

@@ -130,8 +130,8 @@ def iter_records(
         shared = shares_episodes(config, suite)
         for name in config.methods:
             eps = list(method_episodes.get(name, episodes)) if method_episodes else list(episodes)
-            queue = None
-            if shared:  # one queue per method: its envs take the next episode as they reset
+            queue, wrap = None, None
+            if shared and name != "oracle":  # one queue per method: its envs take the next episode as they reset
                 from t3vf_rl.envs.queue import EpisodeQueue
 
                 todo = [e for e in eps if (name, e.key) not in done]
@@ -144,10 +144,16 @@ def iter_records(
                 if not any(lists):
                     continue
             run_cls = MethodRun
-            if config.overlap:  # env groups stepped concurrently (env steps beside the forwards)
+            if name == "oracle":  # fixed lists: its loss draws are seeded per (env, episode index)
+                from t3vf_rl.eval.oracle import check_oracle, oracle_wrapper
+
+                check_oracle(suite, backbone)
+                wrap = oracle_wrapper(suite, config, lists)
+            elif config.overlap:  # env groups stepped concurrently (env steps beside the forwards)
                 from t3vf_rl.eval.overlap import OverlappedRun as run_cls
+            kwargs = {"wrap_policy": wrap} if wrap is not None else {}
             runs.append(run_cls(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
-                                config, video_targets=video_keys, queue=queue))
+                                config, video_targets=video_keys, queue=queue, **kwargs))
         while runs:
             for run in list(runs):
                 for ep, stats, frames in run.take(chunk):

@@ -357,6 +357,10 @@ def run_evaluation(
     if backbone is None:
         backbone = load_backbone(config.checkpoint, config.device)
     check_backbone_fits(suite, backbone, checkpoint=config.checkpoint)  # before any env or file is made
+    if "oracle" in config.methods:
+        from t3vf_rl.eval.oracle import check_oracle
+
+        check_oracle(suite, backbone)
     _prepare_run_dir(run_dir)
     with RunLock(run_dir):
         return _run_locked(config, run_dir, suite, episodes, method_episodes, backbone, given_backbone,

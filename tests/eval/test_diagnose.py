@@ -320,7 +320,7 @@ def test_oracle_adapts_with_expert_labels_and_resets_every_episode():
     base = {t.episode.key: t for t in run_method("base", method_for("base", cfg), episodes, backbone, suite, cfg)}
     torch.manual_seed(0)
     oracle = run_method("oracle", method_for("base", cfg), episodes, backbone, suite, cfg,
-                        oracle=TTTConfig(batch_size=2, lr=0.5))
+                        oracle=True)
     changed = 0
     for traj in oracle:
         ref = base[traj.episode.key]

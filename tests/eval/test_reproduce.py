@@ -10,7 +10,7 @@ def test_reproduce_writes_all_tables(tmp_path, capsys):
     rc = reproduce.main(["--suite", "eval.fakes:FakeSuite", "--checkpoints", "eval.fakes:tiny_backbone",
                          "eval.fakes:tiny_backbone_b", "--ablation-checkpoint", "eval.fakes:tiny_backbone",
                          "--episodes", "2", "--num-envs", "2", "--batch-size", "2", "--videos", "0",
-                         "--no-plots", "--output-dir", str(out)])
+                         "--no-plots", "--tables", "table1", "table2", "efficiency", "--output-dir", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "## Table 1" in text and "## Table 2" in text and "## Efficiency" in text

@@ -13,11 +13,8 @@ assignment, per-episode seeded noise and collector loop:
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import hashlib
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,15 +25,21 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from t3vf_rl import keys as K
-from t3vf_rl.eval.runner import EvalEpisode, MethodRun, Suite, assign_episodes, policy_seed
-from t3vf_rl.ttt.trainer import TTTConfig, TTTTrainer
+from t3vf_rl.eval.oracle import (  # re-exported: the diagnosis' public names
+    STEP_COUNT_KEY,
+    ExpertOracle,
+    chunk_shape,
+    draw_seed,
+    expert_action_loss,
+    oracle_wrapper,
+    seeded_global_rng,
+)
+from t3vf_rl.eval.runner import EvalEpisode, MethodRun, Suite, assign_episodes
 
 __all__ = ["Version", "Trajectory", "TrajectoryRecorder", "ExpertOracle", "expert_action_loss", "run_method",
            "chunk_shape", "draw_seed", "seeded_global_rng"]
 
 logger = logging.getLogger(__name__)
-
-STEP_COUNT_KEY = "step_count"
 
 
 @dataclass
@@ -76,11 +79,6 @@ class Trajectory:
     def pair_steps(self, gap: int) -> torch.Tensor:
         """Input steps s of the recorded pairs (o_s -> o_{s+gap})."""
         return torch.arange(max(self.length - gap, 0))
-
-
-def chunk_shape(backbone: nn.Module) -> tuple[int, int]:
-    """``(chunk, action_dim)`` of a backbone's action chunk (contract members ``chunk_size``, ``action_dim``)."""
-    return int(backbone.chunk_size), int(backbone.action_dim)
 
 
 def raw_input_keys(backbone: nn.Module) -> list[NestedKey]:
@@ -174,149 +172,24 @@ class TrajectoryRecorder(TensorDictModuleBase):
         return out
 
 
-def expert_action_loss(backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:
-    """``loss_fn`` of :class:`~t3vf_rl.ttt.TTTTrainer` for the oracle: the backbone's action loss on expert labels."""
-    return backbone.action_loss(pairs.get("inputs"), pairs.get("target_action"), mask=pairs.get("target_mask"),
-                                group=group)
-
-
-def draw_seed(episode_seed: int, step: int, call: int) -> int:
-    """The RNG seed of one oracle loss call: a hash of the episode's seed, the update's last step and the grad step.
-
-    Examples:
-        >>> draw_seed(7, 3, 1) == draw_seed(7, 3, 1) != draw_seed(7, 3, 2)
-        True
-    """
-    digest = hashlib.blake2b(f"oracle|{episode_seed}|{step}|{call}".encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") & ((1 << 63) - 1)
-
-
-@contextlib.contextmanager
-def seeded_global_rng(seed: int, device: torch.device):
-    """torch's global RNG (the CPU's, and ``device``'s on CUDA) seeded with ``seed`` inside; restored on exit."""
-    cuda = device.type == "cuda"
-    index = (device.index if device.index is not None else torch.cuda.current_device()) if cuda else None
-    with torch.random.fork_rng(devices=[index] if cuda else []):
-        torch.default_generator.manual_seed(seed)
-        if cuda:
-            torch.cuda.default_generators[index].manual_seed(seed)
-        yield
-
-
-class ExpertOracle(TensorDictModuleBase):
-    """Policy wrapper: test-time training of the same group and schedule with the expert's action labels.
-
-    At each step, after the policy acted, the expert labels the current state
-    of every env (from the true simulator state, :meth:`Suite.expert_actions`);
-    the pair (inputs of step t, label) enters a :class:`~t3vf_rl.ttt.TTTTrainer`
-    whose loss is ``backbone.action_loss`` (step 0 of the chunk labelled, the
-    executed one) instead of L_img: one update of the group per B labelled
-    states, used from the next step on, reset at every episode start.
-
-    Departure: the schedule is always the unfiltered one (every state is
-    labelled; the gate is not applied), as in the measurement the issue cites.
-
-    Per-episode draws: ``backbone.action_loss`` samples its flow-matching
-    (noise, time) from torch's global RNG. So that an episode's oracle does not
-    depend on which episodes run beside it (the env batch, a Ray worker's
-    shard), each ready slot's B pairs get their own loss call under the global
-    RNG seeded by :func:`draw_seed` (the episode's policy seed, the update's
-    last step, the grad step), restored afterwards. That is one call per ready
-    slot at each update (every B steps), not one batched call; and the draws
-    differ from the version that seeded the RNG once per run (same
-    statistics, other samples).
-
-    Args:
-        policy: the policy to run.
-        backbone: the backbone inside ``policy`` (must have ``action_loss``).
-        env: the batched env the expert reads.
-        expert: ``expert(env) -> [N, A]`` labels.
-        config: the TTT hyperparameters (group, B, lr, ...).
-        num_envs: N.
-        seeds: int64 ``[N, E]``: the seed of the e-th episode of env i's list (default: zeros).
-    """
-
-    def __init__(self, policy: TensorDictModuleBase, backbone: nn.Module, env: Any,
-                 expert: Callable[[Any], torch.Tensor], config: TTTConfig, num_envs: int,
-                 seeds: torch.Tensor | None = None):
-        super().__init__()
-        if not hasattr(backbone, "action_loss"):
-            raise TypeError(f"{type(backbone).__name__} has no action_loss(inputs, actions, mask, group): "
-                            "the oracle ceiling needs one")
-        self.policy = policy
-        self.backbone = [backbone]
-        self.env = [env]
-        self.expert = expert
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
-        self.num_envs = num_envs
-        self.chunk, self.action_dim = chunk_shape(backbone)
-        if hasattr(backbone, "prepare_group"):  # e.g. a prefix group needs the raw inputs in each pair
-            backbone.prepare_group(config.group)
-        self.seeds = torch.zeros(num_envs, 1, dtype=torch.long) if seeds is None else torch.as_tensor(seeds).long()
-        self._calls = 0
-        self.trainer = TTTTrainer(backbone, copy.copy(config), loss_fn=self._loss, pair_target_key="target_action")
-
-    def _loss(self, backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:
-        b = self.trainer.config.batch_size
-        seeds = pairs.get("rng_seed").tolist()
-        last = pairs.get("rng_step").reshape(-1, b).amax(1).tolist()
-        device = pairs.get("target_action").device
-        self._calls += 1
-        losses = []
-        for r, step in enumerate(last):  # a ready slot's B consecutive pairs: one episode, one update
-            with seeded_global_rng(draw_seed(seeds[r * b], step, self._calls), device):
-                losses.append(expert_action_loss(backbone, pairs[r * b:(r + 1) * b], group))
-        return torch.cat(losses)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        n = self.num_envs
-        steps = tensordict.get(STEP_COUNT_KEY).reshape(n)
-        slots = tensordict.get(K.SLOT_KEY).reshape(n).long()
-        start = steps == 0
-        if start.any():
-            self.trainer.end_episodes(slots[start])  # the reset policy, at every episode start
-        tensordict = self.policy(tensordict)
-        label = self.expert(self.env[0]).to(torch.float32).reshape(n, self.action_dim)
-        target = torch.zeros(n, self.chunk, self.action_dim)
-        target[:, 0] = label
-        mask = torch.zeros(n, self.chunk, dtype=torch.bool)
-        mask[:, 0] = True
-        backbone = self.backbone[0]
-        ids = tensordict.get(K.EPISODE_ID_KEY).reshape(n).long()
-        seed = self.seeds.gather(1, ids.clamp(min=0).unsqueeze(1)).squeeze(1)
-        pairs = TensorDict({"inputs": tensordict.select(*backbone.pair_input_keys).clone().reshape(n),
-                            "target_action": target, "target_mask": mask,
-                            "rng_seed": seed, "rng_step": steps.long().cpu()}, [n])
-        self.trainer.observe(pairs, valid=ids >= 0)
-        self._calls = 0
-        self.trainer.update()
-        return tensordict
-
-
 def run_method(name: str, method, episodes: Sequence[EvalEpisode], backbone: nn.Module, suite: Suite, config, *,
-               record_group: str | None = None, oracle: TTTConfig | None = None) -> list[Trajectory]:
+               record_group: str | None = None, oracle: bool = False) -> list[Trajectory]:
     """Run ``method`` over ``episodes`` through :class:`MethodRun`, recording every episode's trajectory.
 
-    ``oracle`` (a :class:`TTTConfig`) wraps the policy in :class:`ExpertOracle`
-    (the suite must have ``expert_actions``). Returns one :class:`Trajectory` per
-    episode, in completion order, with ``episode``, ``success`` and ``updates`` set.
+    ``oracle`` wraps the recording policy in :class:`ExpertOracle` with the
+    test-time options of ``config`` (the suite must have ``expert_actions``).
+    Returns one :class:`Trajectory` per episode, in completion order, with
+    ``episode``, ``success`` and ``updates`` set.
     """
     num_envs = min(config.num_envs, len(episodes))
     assignment = assign_episodes(episodes, num_envs)
     holder: dict[str, Any] = {}
 
-    def wrap(policy, bb, env):
-        rec = TrajectoryRecorder(policy, bb, num_envs, group=record_group)
-        holder["recorder"] = rec
-        if oracle is not None:
-            seeds = torch.zeros(num_envs, max(len(a) for a in assignment), dtype=torch.long)
-            for i, lst in enumerate(assignment):
-                seeds[i, :len(lst)] = torch.tensor([policy_seed(e, config.seed) for e in lst], dtype=torch.long)
-            holder["oracle"] = ExpertOracle(rec, bb, env, suite.expert_actions, oracle, num_envs, seeds=seeds)
-            return holder["oracle"]
-        return rec
+    def record(policy, bb, env):
+        holder["recorder"] = TrajectoryRecorder(policy, bb, num_envs, group=record_group)
+        return holder["recorder"]
 
+    wrap = oracle_wrapper(suite, config, assignment, inner=record) if oracle else record
     run = MethodRun(name, method, assignment, backbone, suite, config, wrap_policy=wrap)
     try:
         finished = run.take(run.total)
@@ -330,7 +203,7 @@ def run_method(name: str, method, episodes: Sequence[EvalEpisode], backbone: nn.
             raise RuntimeError(f"{name}: episode {ep.key} finished but no step of it was recorded")
         traj.episode, traj.success = ep, bool(stats["success"])
         traj.updates = int(stats["updates"])
-        if oracle is not None:
+        if oracle:
             traj.updates = -1  # counted by the oracle's own trainer, not the run's
         out.append(traj)
     return out

@@ -20,6 +20,7 @@ from t3vf_rl.eval.diagnose._replay import action_shifts, heldout_gains, replay_v
 from t3vf_rl.eval.diagnose._report import aggregate_cell, markdown_report, write_plots
 from t3vf_rl.eval.fit import check_backbone_fits
 from t3vf_rl.eval.foresight_quality import quality_table, summarize_quality, trajectory_quality
+from t3vf_rl.eval.oracle import ttt_config_of
 from t3vf_rl.eval.runner import (
     EvalEpisode,
     load_backbone,
@@ -29,8 +30,6 @@ from t3vf_rl.eval.runner import (
     select_episodes,
 )
 from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
-from t3vf_rl.ttt.recipe import GateConfig, Method
-from t3vf_rl.ttt.trainer import TTTConfig
 from t3vf_rl.validation import check_output_dir
 
 __all__ = ["DiagnoseResult", "run_diagnose", "diagnose_episodes", "iter_diagnose", "base_foresight_quality",
@@ -56,12 +55,6 @@ class DiagnoseResult:
 def default_output_dir(config: DiagnoseConfig) -> Path:
     name = Path(config.checkpoint).name.replace(":", "_")
     return Path("runs") / f"diagnose-{name}-{config.split}-{time.strftime('%Y%m%d-%H%M%S')}"
-
-
-def _ttt_config(config: DiagnoseConfig) -> TTTConfig:
-    return TTTConfig(batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
-                     weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
-                     reset_policy=config.reset_policy, anchor_carry=config.anchor_carry)
 
 
 def _setup(config: DiagnoseConfig) -> tuple[Any, nn.Module, list[EvalEpisode]]:
@@ -152,7 +145,7 @@ def iter_diagnose(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episo
     """
     ks = list(config.updates)
     resolve_ttt_settings(config)
-    ttt_cfg = _ttt_config(config)
+    ttt_cfg = ttt_config_of(config)
     t0 = time.perf_counter()
     yield "stage", f"base: {len(episodes)} episodes"
     base = run_method("base", method_for("base", config), episodes, backbone, suite, config)
@@ -165,8 +158,8 @@ def iter_diagnose(config: DiagnoseConfig, suite: Any, backbone: nn.Module, episo
     if config.oracle and has_expert and has_loss:
         yield "stage", f"oracle: expert action loss in place of L_img ({time.perf_counter() - t0:.0f}s)"
         # the action loss's (noise, time) draws are keyed per episode and update (ExpertOracle), not global
-        oracle = run_method("oracle", Method("oracle", adapt=False, gate=GateConfig(mode="off")), episodes,
-                            backbone, suite, config, oracle=ttt_cfg)
+        oracle = run_method("oracle", method_for("oracle", config), episodes,
+                            backbone, suite, config, oracle=True)
     elif config.oracle:
         logger.warning("oracle ceiling skipped: %s", "the suite has no expert_actions" if not has_expert
                        else f"{type(backbone).__name__} has no action_loss")
