@@ -5,15 +5,18 @@ directories; the base may come from the same directory as the method). Δ is the
 success difference in points, its interval the normal approximation of a paired
 difference of proportions, p the exact McNemar test (:mod:`t3vf_rl.eval.stats`). The
 oracle ceiling (optional, per dimension) is read from a ``t3vf-rl diagnose`` run's
-``diagnose.json`` (gained / lost outcomes of the same schedule on the expert's action
-loss).
+``diagnose.json`` or from an eval run with the ``oracle`` method (gained / lost outcomes
+of the same schedule on the expert's action loss). A run directory holding several
+dimensions gives each cell the episodes of the cell's dimension.
 
 Run::
 
     python benchmarks/adaptation_map.py --out docs/adaptation_map.png \\
         --cell camera continual runs/cont-camera-never runs/cont-camera-never \\
         --cell camera anchor runs/cont-camera-never runs/cont-camera-anchor \\
-        --oracle rotation runs/diag-dyn-tabletop-perturbed
+        --oracle rotation runs/diag-dyn-tabletop-perturbed \\
+        --cell latency "per episode" runs/rep/dynamics/tabletop-onpolicy runs/rep/dynamics/tabletop-onpolicy \\
+        --oracle latency runs/rep/dynamics/tabletop-onpolicy
 """
 
 from __future__ import annotations
@@ -27,12 +30,12 @@ from pathlib import Path
 from t3vf_rl.eval.stats import paired_test
 
 
-def _successes(run: Path, method: str) -> dict[str, bool]:
-    out = {}
-    for line in (run / "episodes.jsonl").read_text().splitlines():
-        r = json.loads(line)
-        if r["method"] == method:
-            out[r["key"]] = bool(r["success"])
+def _successes(run: Path, method: str, dim: str | None = None) -> dict[str, bool]:
+    """``key -> success`` of ``method``'s episodes in ``run``; only ``dim``'s when the run holds that dimension."""
+    rows = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    if dim is not None and any(r["dimension"] == dim for r in rows):  # a run of several dimensions
+        rows = [r for r in rows if r["dimension"] == dim]
+    out = {r["key"]: bool(r["success"]) for r in rows if r["method"] == method}
     if not out:
         raise SystemExit(f"--cell: {run} has no episode of method {method!r}")
     return out
@@ -55,6 +58,10 @@ def paired_delta(base: dict[str, bool], method: dict[str, bool]) -> dict:
 
 
 def _oracle(run: Path, dim: str) -> dict:
+    """The oracle's gained / lost of ``dim``: a ``diagnose`` run, or an eval run with the ``oracle`` method."""
+    if not (run / "diagnose.json").exists():
+        d = paired_delta(_successes(run, "base", dim), _successes(run, "oracle", dim))
+        return {"gained": d["gained"], "lost": d["lost"], "p": d["p"], "n": d["n"]}
     data = json.loads((run / "diagnose.json").read_text())
     cell = data.get("dimensions", data).get(dim)
     if cell is None:
@@ -122,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     cells = []
     for dim, regime, base_run, run in args.cell:
-        d = paired_delta(_successes(Path(base_run), "base"), _successes(Path(run), args.method))
+        d = paired_delta(_successes(Path(base_run), "base", dim), _successes(Path(run), args.method, dim))
         cells.append({"dimension": dim, "regime": regime, **d})
     oracles = {dim: _oracle(Path(run), dim) for dim, run in args.oracle}
     md = to_markdown(cells, oracles)

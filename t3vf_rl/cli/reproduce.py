@@ -37,7 +37,8 @@ PROG = "t3vf-rl reproduce"
 TABLES: tuple[str, ...] = ("table1", "table2", "efficiency", "dynamics")
 #: Paper setting names of the shipped checkpoints.
 SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train",
-                            "tabletop-meta": "w/ Perturbed Train + ttt-meta"}
+                            "tabletop-meta": "w/ Perturbed Train + ttt-meta",
+                            "tabletop-onpolicy": "w/ Perturbed Train + ttt-meta on own rollouts"}
 #: The dynamics dimensions (``t3vf_rl.envs.dynamics.DYNAMICS_DIMENSIONS``, written out: parsing imports no torch).
 DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency")
 #: Methods of the dynamics table, in its row order.

@@ -38,6 +38,15 @@ _DESCRIPTIONS = {
         "term (1 - cos of grad_q L_img and grad_q L_act) make the image-loss step move q the way the "
         "actions need. L_img is weighted toward the pixels that change (change_weight 2)."
     ),
+    "tabletop-onpolicy": (
+        "`tabletop-meta` meta-trained on its own mistakes (issue 17): the ttt-meta objective on "
+        "DAgger-style rollouts of `tabletop-meta` itself under the train pools of the dynamics shifts "
+        "(bias, rotation, latency, weighted x2) and the seven visual dimensions, labelled by the "
+        "shift-aware scripted expert. The inner image-loss step on q sees the policy's own early pairs, "
+        "where an uncompensated action meets the shift; the outer loss is behaviour cloning of the "
+        "expert's labels on the policy's later states with the adapted q. The plain-loss batches come "
+        "from expert demonstrations of the seven visual dimensions, so it stays a general model."
+    ),
 }
 
 
@@ -65,15 +74,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         "",
         "## Data",
         "",
-        f"- {meta['num_episodes']} successful scripted-expert episodes ({meta['num_transitions']} transitions), "
-        f"{meta['num_dropped']} failed expert episodes dropped; 8 tasks x "
-        f"{meta['config']['episodes_per_task']} episodes, pool `{meta['config']['pool']}`"
-        + (f", clean fraction {meta['config']['clean_fraction']}" if meta["config"]["pool"] == "train" else "")
-        + ".",
-        f"- DART-style noise: {int(100 * meta['config']['noise_fraction'])}% of episodes executed with "
-        f"xyz action noise std {meta['config']['noise_std']} (labels: the clean expert action).",
-        f"- Seeds from the training ranges (clean 100000+, perturbed 200000+), disjoint from every "
-        f"evaluation set. Held out for the foresight report: {summary['held_out_episodes']} episodes.",
+        *_data_lines(meta, summary, train_cfg),
         "",
         "## Training",
         "",
@@ -104,6 +105,37 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         "",
     ]
     return "\n".join([*lines, *_results_lines(name, summary, bench)])
+
+
+def _data_lines(meta: dict[str, Any], summary: dict[str, Any], train_cfg: dict[str, Any]) -> list[str]:
+    """The card's data section: expert demonstrations, or on-policy rollouts (``collect --policy``)."""
+    cfg = meta["config"]
+    held = f"Held out for the foresight report: {summary['held_out_episodes']} episodes."
+    if cfg.get("kind") == "onpolicy":
+        dims = ", ".join(dict.fromkeys(cfg["dimensions"]))
+        return [
+            f"- {meta['num_episodes']} on-policy episodes ({meta['num_transitions']} transitions, failed ones "
+            f"kept) of `{Path(str(cfg['policy'])).name}`: 8 tasks x {cfg['episodes_per_task']} episodes, "
+            f"pool `{cfg['pool']}`, dimensions drawn from [{dims}] (the list "
+            f"`{' '.join(cfg['dimensions'])}`, so repeated ones are weighted), clean fraction "
+            f"{cfg['clean_fraction']}. The executed action is the policy's (K-sample mean), or with "
+            f"probability beta = {cfg['beta']} the expert's; the label is the shift-aware scripted expert's "
+            "action on the state reached.",
+            f"- Plain-loss batches: `{train_cfg.get('base_dataset') or train_cfg['dataset']}` (expert "
+            "demonstrations, `t3vf-rl collect --pool train`).",
+            f"- Seeds from the training ranges, disjoint from every validation and evaluation set. {held}",
+        ]
+    return [
+        f"- {meta['num_episodes']} successful scripted-expert episodes ({meta['num_transitions']} transitions), "
+        f"{meta['num_dropped']} failed expert episodes dropped; 8 tasks x "
+        f"{cfg['episodes_per_task']} episodes, pool `{cfg['pool']}`"
+        + (f", clean fraction {cfg['clean_fraction']}" if cfg["pool"] == "train" else "")
+        + ".",
+        f"- DART-style noise: {int(100 * cfg['noise_fraction'])}% of episodes executed with "
+        f"xyz action noise std {cfg['noise_std']} (labels: the clean expert action).",
+        "- Seeds from the training ranges (clean 100000+, perturbed 200000+), disjoint from every "
+        f"evaluation set. {held}",
+    ]
 
 
 def _results_lines(name: str, summary: dict[str, Any], bench: dict[str, Any]) -> list[str]:
