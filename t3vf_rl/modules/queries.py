@@ -13,7 +13,43 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["SlotQueries", "EmbeddingRowQueries", "replicate_first_slot"]
+__all__ = ["SlotQueries", "EmbeddingRowQueries", "replicate_first_slot", "check_slot_range"]
+
+
+def check_slot_range(slot: torch.Tensor, num_slots: int, who: str = "") -> None:
+    """Refuse slot values outside ``[0, num_slots)``, without a host sync on CUDA.
+
+    On the CPU the values are read and an out-of-range one raises
+    ``IndexError`` naming the values and the range. On CUDA, reading them would
+    stall the per-step path on a device-to-host copy (every forward of the TTT
+    loop), so the check is queued on the device instead
+    (``torch._assert_async``): a bad slot then fails the next synchronizing
+    call with a device-side assert (the indexing that follows would fail there
+    anyway, with a less clear message). Other devices read the values as on the CPU.
+
+    Args:
+        slot: integer slot indices (any shape).
+        num_slots: S, the number of allocated slots.
+        who: prefix of the error message (the module that checks).
+
+    Examples:
+        >>> check_slot_range(torch.tensor([0, 2]), 3)
+        >>> check_slot_range(torch.tensor([0, 3]), 3)
+        Traceback (most recent call last):
+        ...
+        IndexError: slot index out of range: got values in [0, 3], expected [0, 2] (call set_num_slots first)
+    """
+    if slot.numel() == 0:
+        return
+    if slot.device.type == "cuda":
+        torch._assert_async(((slot >= 0) & (slot < num_slots)).all())
+        return
+    low, high = int(slot.min()), int(slot.max())
+    if low < 0 or high >= num_slots:
+        raise IndexError(
+            f"{who}slot index out of range: got values in [{low}, {high}], "
+            f"expected [0, {num_slots - 1}] (call set_num_slots first)"
+        )
 
 
 def replicate_first_slot(param: torch.Tensor, num_slots: int) -> nn.Parameter:
@@ -60,11 +96,7 @@ class SlotQueries(nn.Module):
 
     def forward(self, slot: torch.Tensor) -> torch.Tensor:
         slot = slot.reshape(-1).long()
-        if slot.numel() and (int(slot.min()) < 0 or int(slot.max()) >= self.num_slots):
-            raise IndexError(
-                f"slot index out of range: got values in [{int(slot.min())}, {int(slot.max())}], "
-                f"expected [0, {self.num_slots - 1}] (call set_num_slots first)"
-            )
+        check_slot_range(slot, self.num_slots)
         return self.weight[slot]
 
 
@@ -132,8 +164,7 @@ class EmbeddingRowQueries(nn.Module):
         slot = slot.reshape(-1).long()
         if slot.numel() != input_ids.shape[0]:
             raise ValueError(f"slot has {slot.numel()} entries for a batch of {input_ids.shape[0]} prompts")
-        if slot.numel() and (int(slot.min()) < 0 or int(slot.max()) >= self.num_slots):
-            raise IndexError(f"slot index out of range: expected [0, {self.num_slots - 1}] (call set_num_slots first)")
+        check_slot_range(slot, self.num_slots)
         with torch.no_grad():
             base = self.embedding(input_ids)  # the frozen table: no gradient, no optimizer state
         index = self._position[input_ids]  # [B, L]

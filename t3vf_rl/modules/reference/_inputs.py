@@ -25,6 +25,7 @@ from tensordict.utils import NestedKey
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules.contract import check_input_keys
+from t3vf_rl.modules.queries import check_slot_range
 
 __all__ = ["InputReader"]
 
@@ -104,12 +105,6 @@ class InputReader:
                 raise TypeError(f"{who}: key {K.SLOT_KEY!r} must be int64 [*B], got {slot.dtype}")
             lead_of(K.SLOT_KEY, slot, 0)
             out["slot"] = slot.reshape(-1).long()
-            if out["slot"].numel() and (
-                int(out["slot"].min()) < 0 or int(out["slot"].max()) >= self.num_slots
-            ):
-                raise IndexError(
-                    f"{who}: slot index out of range: got values in [{int(out['slot'].min())}, "
-                    f"{int(out['slot'].max())}], expected [0, {self.num_slots - 1}] (call set_num_slots first)"
-                )
+            check_slot_range(out["slot"], self.num_slots, who=f"{who}: ")  # no host sync on CUDA
         assert lead is not None
         return out, lead
