@@ -91,8 +91,11 @@ class PrefixCache:
         the previous call's (every step of the same episodes) skips the pooling.
         Keyed by parameter versions, which every optimizer step and
         ``load_state_dict`` bump (the instruction pooler is never adapted).
+        On the CPU only: elsewhere the comparison would cost a host sync per forward.
         """
-        if not self._shortcuts():
+        if not self._shortcuts() or tokens.device.type != "cpu":
+            # on an accelerator the token comparison (torch.equal) is a host sync in every forward,
+            # dearer than pooling the few instruction tokens again: no reuse there (same values)
             return self._embed_instruction(tokens)
         key = tuple((id(p), p.data_ptr(), p._version)
                     for m in self._instruction_modules() for p in m.parameters())
