@@ -243,7 +243,10 @@ def make_pairs(model: torch.nn.Module, acted: TensorDictBase, target: torch.Tens
 
 
 def check_timings(plan: Plan, n: int) -> Row:
-    """Stage (b): the act-time forward and one TTT update (every slot ready) at batch ``n``."""
+    """Stage (b): the act-time forward and one TTT update (every slot ready) at batch ``n``.
+
+    A failing update still reports the forward's time (the row fails, naming the error).
+    """
     from t3vf_rl.ttt.recipe import make_policy
 
     sync = _sync(plan.device)
@@ -251,22 +254,28 @@ def check_timings(plan: Plan, n: int) -> Row:
     trainer = _trainer(model, plan.timing_checkpoint)
     policy = make_policy(model)
     td = make_inputs(model, n, plan.device)
-    forward_ms = _median_ms(lambda: _act(policy, td), plan.repeats, sync)
+    figures: dict[str, Any] = {"batch": n, "checkpoint": plan.timing_checkpoint,
+                               "pairs_per_slot": trainer.config.batch_size}
+    figures["forward_ms"] = _median_ms(lambda: _act(policy, td), plan.repeats, sync)
+    note = f"forward {figures['forward_ms']:.2f} ms"
     pairs = make_pairs(model, _act(policy, td), make_inputs(model, n, plan.device, seed=1)[K.IMAGE_KEY])
-    b = trainer.config.batch_size
 
     def fill() -> None:  # B pairs in every slot: the next update adapts all n slots
-        for _ in range(b):
+        for _ in range(trainer.config.batch_size):
             trainer.observe(pairs)
 
     updated: list[int] = []
-    update_ms = _median_ms(lambda: updated.append(trainer.update().slots.numel()), plan.repeats, sync, setup=fill)
+    try:
+        figures["update_ms"] = _median_ms(lambda: updated.append(trainer.update().slots.numel()),
+                                          plan.repeats, sync, setup=fill)
+    except Exception as err:  # noqa: BLE001 - reported in the row
+        return Row("timings", f"batch {n}", FAIL, f"{note}; update failed: {_error_text(err)}", figures)
     ok = all(u == n for u in updated)
+    if not ok:
+        figures["slots_updated"] = sorted(set(updated))
     return Row("timings", f"batch {n}", OK if ok else FAIL,
-               f"forward {forward_ms:.2f} ms, update {update_ms:.2f} ms ({n} slots x B={b} pairs)",
-               {"forward_ms": forward_ms, "update_ms": update_ms, "batch": n, "pairs_per_slot": b,
-                "checkpoint": plan.timing_checkpoint,
-                **({} if ok else {"slots_updated": sorted(set(updated))})})
+               f"{note}, update {figures['update_ms']:.2f} ms ({n} slots x B={trainer.config.batch_size} pairs)",
+               figures)
 
 
 class SyncLog:
@@ -278,6 +287,17 @@ class SyncLog:
 
     def __init__(self) -> None:
         self.sites: list[str] = []
+        self._phase = ""
+
+    @contextlib.contextmanager
+    def phase(self, counts: dict[str, int], name: str) -> Iterator[None]:
+        """Count the syncs inside into ``counts[name]``; their sites are prefixed with ``[name]``."""
+        before, self._phase = len(self.sites), name
+        try:
+            yield
+        finally:
+            counts[name] = len(self.sites) - before
+            self._phase = ""
 
     @staticmethod
     def site() -> str:
@@ -299,7 +319,7 @@ class SyncLog:
         """Count every warning about a synchronizing operation issued inside (the debug mode set elsewhere)."""
         def hook(message, category, filename, lineno, file=None, line=None) -> None:
             if "synchroniz" in str(message):
-                self.sites.append(self.site())
+                self.sites.append(f"[{self._phase}] {self.site()}" if self._phase else self.site())
 
         with warnings.catch_warnings():
             warnings.simplefilter("always")
@@ -317,18 +337,35 @@ class SyncLog:
                 torch.cuda.set_sync_debug_mode("default")
 
 
-def _ttt_step(policy, trainer, td: TensorDictBase, target: torch.Tensor, model) -> int:
-    """One step of :func:`run_ttt`'s per-step work on the device; returns the slots updated."""
-    acted = _act(policy, td)
-    pairs = make_pairs(model, acted, target)
-    live = pairs.get("valid") & (td.get(K.EPISODE_ID_KEY).reshape(-1) >= 0)
-    trainer.observe(pairs, live)
-    td.set("step_count", td.get("step_count") + 1)
-    return trainer.update().slots.numel()
+#: The per-step work of :func:`~t3vf_rl.ttt.loop.run_ttt`, in order.
+PHASES: tuple[str, ...] = ("forward", "observe", "update")
 
 
-def check_syncs(plan: Plan, n: int = 8) -> Row:
-    """Stage (c): host syncs of the TTT loop's per-step work (forward, observe, update)."""
+def _ttt_steps(policy, trainer, td: TensorDictBase, target: torch.Tensor, model, steps: int, log: SyncLog,
+               done: list[dict[str, int]]) -> None:
+    """``steps`` steps of the loop's per-step work on the device; one dict per finished step appended to
+    ``done``: the syncs of each phase and whether the step updated (kept when a later step raises)."""
+    for _ in range(steps):
+        step: dict[str, int] = {}
+        with log.phase(step, "forward"):
+            acted = _act(policy, td)
+        with log.phase(step, "observe"):
+            pairs = make_pairs(model, acted, target)
+            live = pairs.get("valid") & (td.get(K.EPISODE_ID_KEY).reshape(-1) >= 0)
+            trainer.observe(pairs, live)
+        with log.phase(step, "update"):
+            step["updated"] = int(trainer.update().slots.numel() > 0)
+        td.set("step_count", td.get("step_count") + 1)
+        done.append(step)
+
+
+def check_syncs(plan: Plan, n: int = 8, count: bool | None = None) -> Row:
+    """Stage (c): host syncs of the TTT loop's per-step work (forward, observe, update), per phase.
+
+    The first 2B steps warm up (lazy storage, caches, optimizer state) and are not counted; a step
+    that raises ends the stage with what was counted so far. ``count``: watch for syncs (default:
+    on CUDA, the only device ``set_sync_debug_mode`` covers).
+    """
     from t3vf_rl.eval.seeding import EpisodeNoise, SeededPolicy, noise_dim
     from t3vf_rl.ttt.recipe import make_policy
 
@@ -340,29 +377,38 @@ def check_syncs(plan: Plan, n: int = 8) -> Row:
     policy = SeededPolicy(noise, make_policy(model), model).to(plan.device)
     td = make_inputs(model, n, plan.device).exclude(K.ACTION_NOISE_KEY)
     target = make_inputs(model, n, plan.device, seed=1)[K.IMAGE_KEY]
-    b = trainer.config.batch_size
-    for _ in range(2 * b):  # warm-up: lazy storage, caches, optimizer state
-        _ttt_step(policy, trainer, td, target, model)
-    steps = max(plan.sync_steps, b)
-    if torch.device(plan.device).type != "cuda":
-        updates = sum(bool(_ttt_step(policy, trainer, td, target, model)) for _ in range(steps))
+    warm, steps = 2 * trainer.config.batch_size, max(plan.sync_steps, trainer.config.batch_size)
+    cuda = torch.device(plan.device).type == "cuda" if count is None else count
+    log, done, error, mark = SyncLog(), [], "", None
+    try:
+        with log.watch() if cuda else contextlib.nullcontext():
+            _ttt_steps(policy, trainer, td, target, model, warm, log, done)
+            mark = len(log.sites)  # the counted steps' syncs start here
+            _ttt_steps(policy, trainer, td, target, model, steps, log, done)
+    except Exception as err:  # noqa: BLE001 - reported in the row (CPU: raised, nothing to report)
+        if not cuda:
+            raise
+        error = f"step {len(done) + 1} raised {_error_text(err)}"
+    watched = done[warm:]
+    updates = sum(s["updated"] for s in watched)
+    if not cuda:
         return Row("syncs", name, SKIPPED, f"set_sync_debug_mode covers CUDA only; {steps} steps ran on "
-                   f"{plan.device} ({updates} with an update), no sync counted", {"steps": steps})
-    log = SyncLog()
-    per_step, updates = [], 0
-    with log.watch():
-        for _ in range(steps):
-            before = len(log.sites)
-            updates += bool(_ttt_step(policy, trainer, td, target, model))
-            per_step.append(len(log.sites) - before)
-    sites = Counter(log.sites).most_common()
-    worst = max(per_step)
-    first = log.sites[0] if log.sites else ""
-    note = f"{sum(per_step)} syncs in {steps} steps ({updates} with an update), at most {worst} per step"
+                   f"{plan.device} ({updates} with an update), no sync counted", {"steps": len(watched)})
+    # the counted steps' sites; those of the warm-up when it raised before any step was counted
+    sites = Counter(log.sites[mark or 0:]).most_common()
+    totals = {p: sum(s.get(p, 0) for s in watched) for p in PHASES}
+    worst = max((sum(s.get(p, 0) for p in PHASES) for s in watched), default=0)
+    note = (f"{sum(totals.values())} syncs in {len(watched)} steps ({updates} with an update): "
+            + ", ".join(f"{p} {c}" for p, c in totals.items()) + f"; at most {worst} per step")
+    if error:
+        note += f"; {error}"
+    first = log.sites[mark or 0] if len(log.sites) > (mark or 0) else ""  # what "error" mode would raise at
     if first:
         note += f"; first: {first}"
-    return Row("syncs", name, OK if worst <= plan.sync_budget else FAIL, note,
-               {"steps": steps, "updates": updates, "per_step": per_step, "budget": plan.sync_budget,
+    ok = not error and len(watched) == steps and worst <= plan.sync_budget
+    return Row("syncs", name, OK if ok else FAIL, note,
+               {"steps": len(watched), "updates": updates, "per_phase": totals, "per_step": watched,
+                "warmup_per_step": done[:warm], "budget": plan.sync_budget,
                 "sites": [{"site": s, "count": c} for s, c in sites]})
 
 
@@ -378,14 +424,20 @@ def check_ray(plan: Plan, name: str, episodes: list, ref: dict | None, work: Pat
     return row
 
 
+def _error_text(err: BaseException) -> str:
+    """``Type: message at file:line`` (the innermost frame of this library, else the innermost one)."""
+    tb = traceback.extract_tb(err.__traceback__)
+    ours = [f for f in tb if "t3vf_rl" in f.filename] or tb
+    where = f" at {Path(ours[-1].filename).name}:{ours[-1].lineno}" if ours else ""
+    return f"{type(err).__name__}: {err}{where}"[:400]
+
+
 def _guarded(stage: str, subject: str, fn: Callable[[], Row]) -> Row:
     """``fn()``, or a failed row naming the exception (one broken stage does not hide the others)."""
     try:
         return fn()
     except Exception as err:  # noqa: BLE001 - reported, and the exit code says it failed
-        tb = traceback.extract_tb(err.__traceback__)
-        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-        return Row(stage, subject, FAIL, f"{type(err).__name__}: {err}{where}"[:400])
+        return Row(stage, subject, FAIL, _error_text(err))
 
 
 def run_checks(plan: Plan, log: Callable[[str], None] = print) -> list[Row]:

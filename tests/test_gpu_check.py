@@ -106,3 +106,27 @@ def test_sync_log_attributes_each_sync_warning_to_its_caller():
 def test_cuda_without_cuda_is_a_user_error(capsys):
     assert gc.main(["--device", "cuda"]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_sync_stage_counts_per_phase_and_fails_above_the_budget(monkeypatch):
+    # the CUDA branch on the CPU: SyncLog.watch without the debug mode, and an observe that "syncs" once
+    monkeypatch.setattr(gc.SyncLog, "watch", gc.SyncLog.record)
+    from t3vf_rl.ttt.trainer import TTTTrainer
+
+    observe = TTTTrainer.observe
+
+    def syncing_observe(self, *args, **kwargs):
+        warnings.warn("called a synchronizing CUDA operation", stacklevel=1)
+        return observe(self, *args, **kwargs)
+
+    monkeypatch.setattr(TTTTrainer, "observe", syncing_observe)
+    plan = gc.Plan(device="cpu", sync_steps=4)
+    row = gc.check_syncs(plan, count=True)
+    assert row.status == "fail"
+    assert row.figures["per_phase"] == {"forward": 0, "observe": 4, "update": 0}
+    assert row.figures["steps"] == 4 and row.figures["updates"] == 1  # B = 4: one update in 4 steps
+    assert row.figures["sites"][0]["count"] == 4 and row.figures["sites"][0]["site"].startswith("[observe]")
+    # attributed to the innermost frame of the library or the script, with the innermost frame beside it
+    assert "first: [observe] gpu_check.py:" in row.note and "trainer.observe" in row.note
+    assert "(in test_gpu_check.py:" in row.note
+    assert gc.check_syncs(gc.Plan(device="cpu", sync_steps=4, sync_budget=1), count=True).status == "ok"
