@@ -42,6 +42,7 @@ import argparse
 import contextlib
 import importlib.util
 import json
+import logging
 import statistics
 import sys
 import tempfile
@@ -514,6 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gpu_check: {err}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its storage INFO lines would bury the table
     start = time.perf_counter()
     print(f"gpu_check: {plan.device} against cpu{' (dry run)' if args.dry_run else ''}", file=sys.stderr)
     rows = run_checks(plan, log=lambda line: print(line, file=sys.stderr))
