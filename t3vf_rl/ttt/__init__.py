@@ -1,17 +1,27 @@
-"""Test-time training: the per-slot query optimizer, the TTT trainer and the collector loop."""
+"""Test-time training: the per-slot query optimizer, the TTT trainer, the collector loop and their settings.
 
-from t3vf_rl.ttt.loop import EpisodeRecord, EpisodeTracker, run_ttt
-from t3vf_rl.ttt.query_optimizer import OPTIMIZERS, SlotQueryOptimizer
-from t3vf_rl.ttt.trainer import RESET_POLICIES, TTTConfig, TTTTrainer, UpdateResult
+Names are imported on first use, so ``t3vf_rl.ttt.config`` (the torch-free
+:class:`TTTConfig` and :class:`GateConfig` the command lines validate) loads
+without torch; ``from t3vf_rl.ttt import TTTTrainer`` works as before.
+"""
 
-__all__ = [
-    "SlotQueryOptimizer",
-    "OPTIMIZERS",
-    "TTTConfig",
-    "TTTTrainer",
-    "UpdateResult",
-    "RESET_POLICIES",
-    "EpisodeRecord",
-    "EpisodeTracker",
-    "run_ttt",
-]
+import importlib
+from typing import Any
+
+#: Public name -> defining submodule (imported on first use: the settings stay torch-free for the CLI).
+_EXPORTS = {
+    "TTTConfig": "config", "GateConfig": "config", "OPTIMIZERS": "config", "RESET_POLICIES": "config",
+    "SlotQueryOptimizer": "query_optimizer",
+    "TTTTrainer": "trainer", "UpdateResult": "trainer",
+    "EpisodeRecord": "loop", "EpisodeTracker": "loop", "run_ttt": "loop",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

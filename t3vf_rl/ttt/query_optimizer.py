@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal
 
 import torch
 from torch import nn
 
 from t3vf_rl.transforms._utils import check_positive_int
+from t3vf_rl.ttt.config import OPTIMIZERS, OptimizerName
 
 __all__ = ["SlotQueryOptimizer", "OPTIMIZERS"]
-
-OPTIMIZERS: tuple[str, ...] = ("adam", "adamw", "sgd", "nsgd")
 
 
 class SlotQueryOptimizer:
@@ -58,7 +56,7 @@ class SlotQueryOptimizer:
         self,
         params: Mapping[str, nn.Parameter],
         *,
-        optimizer: Literal["adam", "adamw", "sgd", "nsgd"] = "adam",
+        optimizer: OptimizerName = "adam",
         lr: float = 1e-2,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,

@@ -18,25 +18,9 @@ from t3vf_rl.transforms import (
     RollingQuantileGate,
     TokenizeInstruction,
 )
+from t3vf_rl.ttt.config import GateConfig
 
 __all__ = ["GateConfig", "METHODS", "Method", "make_t3vf_env", "make_policy", "method_preset"]
-
-
-@dataclass
-class GateConfig:
-    """Arguments of :class:`~t3vf_rl.transforms.RollingQuantileGate` (paper defaults)."""
-
-    mode: str = "rolling"
-    """``rolling`` (paper), ``history`` (official code), ``fixed`` or ``off``."""
-    window: int = 10
-    """|V|."""
-    rho: float | None = None
-    """Quantile (None: 0.3 for rolling, 0.7 for history)."""
-    warmup: int = 10
-    """``history``: accept-all steps at episode start."""
-    threshold: float | None = None
-    """``fixed``: tau."""
-    interpolation: str = "linear"
 
 
 @dataclass

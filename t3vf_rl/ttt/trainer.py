@@ -6,7 +6,6 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -14,53 +13,13 @@ from tensordict.utils import NestedKey
 
 from t3vf_rl import keys as K
 from t3vf_rl.data.pair_buffer import PairBuffer
-from t3vf_rl.modules.contract import DEFAULT_GROUP, VFBackbone
-from t3vf_rl.transforms._utils import check_positive_int
+from t3vf_rl.modules.contract import VFBackbone
+from t3vf_rl.ttt.config import RESET_POLICIES, TTTConfig
 from t3vf_rl.ttt.query_optimizer import SlotQueryOptimizer
 
 __all__ = ["TTTConfig", "TTTTrainer", "UpdateResult", "RESET_POLICIES"]
 
 logger = logging.getLogger(__name__)
-
-#: ``episode``: the paper; ``never``: continual; ``anchor``: continual, pulled back toward q0 at every episode end.
-RESET_POLICIES: tuple[str, ...] = ("episode", "never", "anchor")
-
-
-@dataclass
-class TTTConfig:
-    """Hyperparameters of the test-time update (defaults: the paper's B=4)."""
-
-    batch_size: int = 4
-    """B: accepted pairs per update (per slot)."""
-    lr: float = 5e-2
-    """Learning rate of the query optimizer."""
-    optimizer: Literal["adam", "adamw", "sgd", "nsgd"] = "adam"
-    """Query optimizer."""
-    weight_decay: float = 0.0
-    """Weight decay (AdamW: decoupled). The official code uses AdamW's default 1e-2 on all embeddings."""
-    grad_steps: int = 1
-    """Gradient steps per update on the same B pairs (the paper: 1)."""
-    group: str = DEFAULT_GROUP
-    """Adapted parameter group (the paper: the image queries)."""
-    reset_policy: Literal["episode", "never", "anchor"] = "episode"
-    """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual;
-    ``anchor``: continual but safe: at every episode end ``q <- q0 + anchor_carry (q - q0)`` (our addition)."""
-    anchor_carry: float = 0.5
-    """``anchor``: fraction of q's offset from the checkpoint's q0 carried into the next episode, in [0, 1)."""
-    capacity: int = 16
-    """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
-
-    def __post_init__(self) -> None:
-        check_positive_int("batch_size", self.batch_size)
-        check_positive_int("grad_steps", self.grad_steps)
-        check_positive_int("capacity", self.capacity)
-        if self.reset_policy not in RESET_POLICIES:
-            raise ValueError(
-                f"reset_policy={self.reset_policy!r} is not supported; expected one of {list(RESET_POLICIES)}"
-            )
-        if not 0.0 <= self.anchor_carry < 1.0:
-            raise ValueError(f"anchor_carry={self.anchor_carry!r}: expected a fraction in [0, 1) "
-                             "(1 would be reset_policy='never')")
 
 
 @dataclass

@@ -95,7 +95,7 @@ def test_anchor_reset_policy_carries_a_bounded_fraction_of_the_drift():
 
 @pytest.mark.parametrize("carry", [1.0, -0.1, float("nan")])
 def test_anchor_carry_is_a_fraction(carry):
-    with pytest.raises(ValueError, match="anchor_carry"):
+    with pytest.raises(ValueError, match="--anchor-carry: got"):  # a ConfigError, still a ValueError
         TTTConfig(reset_policy="anchor", anchor_carry=carry)
 
 
@@ -118,9 +118,9 @@ def test_nan_loss_leaves_q_untouched(monkeypatch):
 
 
 def test_errors():
-    with pytest.raises(ValueError, match="batch_size=0"):
+    with pytest.raises(ValueError, match="--batch-size: got 0; expected an integer >= 1"):
         TTTConfig(batch_size=0)
-    with pytest.raises(ValueError, match="reset_policy='sometimes'"):
+    with pytest.raises(ValueError, match="--reset-policy: invalid value 'sometimes'"):
         TTTConfig(reset_policy="sometimes")
     with pytest.raises(ValueError, match="group='norm'"):
         TTTTrainer(TinyBackbone(), TTTConfig(group="norm"))
