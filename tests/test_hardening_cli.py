@@ -212,20 +212,42 @@ def test_train_missing_dataset_and_output_file(dataset, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------ defaults
-def test_eval_defaults_agree_with_ttt_and_gate_configs():
-    """eval/config.py writes the defaults out (no torch at parse time); they must stay equal."""
+def test_eval_takes_its_ttt_and_gate_settings_from_their_configs(monkeypatch):
+    """EvalConfig's TTT/gate defaults, choices and range checks are TTTConfig's and GateConfig's (no copy)."""
+    import dataclasses
+
     from t3vf_rl.eval.config import OPTIMIZER_CHOICES, RESET_CHOICES, EvalConfig
     from t3vf_rl.eval.ttt_settings import TTT_SETTINGS, resolve_ttt_settings
-    from t3vf_rl.ttt import OPTIMIZERS, RESET_POLICIES, TTTConfig
-    from t3vf_rl.ttt.recipe import GateConfig
+    from t3vf_rl.modules.contract import DEFAULT_GROUP
+    from t3vf_rl.transforms import gate as gate_transform
+    from t3vf_rl.ttt import OPTIMIZERS, RESET_POLICIES, GateConfig, TTTConfig
+    from t3vf_rl.ttt import config as ttt_config
+    from t3vf_rl.validation import ConfigError
 
     cfg, ttt, gate = EvalConfig(), TTTConfig(), GateConfig()
     assert all(getattr(cfg, name) is None for name in TTT_SETTINGS)  # unset: the checkpoint's, else the paper's
     resolve_ttt_settings(cfg)  # tabletop-perturbed has no ttt metadata: the paper's defaults
-    for name in ("batch_size", "lr", "optimizer", "weight_decay", "grad_steps", "group", "reset_policy"):
-        assert getattr(cfg, name) == getattr(ttt, name), name
-    assert (cfg.window, cfg.warmup) == (gate.window, gate.warmup)
-    assert OPTIMIZER_CHOICES == OPTIMIZERS and RESET_CHOICES == RESET_POLICIES
+    shared = [f.name for f in dataclasses.fields(TTTConfig) if hasattr(cfg, f.name)]
+    assert len(shared) == 8 and all(getattr(cfg, name) == getattr(ttt, name) for name in shared), shared
+    assert (cfg.window, cfg.warmup, cfg.rho) == (gate.window, gate.warmup, gate.rho)
+    assert OPTIMIZER_CHOICES is OPTIMIZERS and RESET_CHOICES is RESET_POLICIES
+    # below the ttt layer the torch side keeps its own copies: they must agree
+    assert ttt_config.GATE_MODES == gate_transform.GATE_MODES
+    assert ttt_config.INTERPOLATIONS == gate_transform._INTERPOLATIONS
+    assert ttt_config.DEFAULT_GROUP == DEFAULT_GROUP
+    # EvalConfig.validate() runs TTTConfig.validate(): a tighter bound there is one here too
+    EvalConfig(lr=2.0).validate()
+    monkeypatch.setattr(ttt_config, "MAX_LR", 1.0)
+    with pytest.raises(ConfigError, match="--lr: got 2.0; expected a finite number > 0 and <= 1"):
+        EvalConfig(lr=2.0).validate()
+
+
+def test_eval_help_imports_no_torch():
+    code = ("import sys; from t3vf_rl.cli.main import main; rc = main(['eval', '--help']); "
+            "print(rc, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.stdout.split()[-2:] == ["0", "False"], out.stdout[-2000:] + out.stderr
+    assert "--reset-policy {episode,never,anchor}" in out.stdout and "--optimizer {adam,adamw,sgd,nsgd}" in out.stdout
 
 
 def test_collect_image_size_range_is_the_env_range():

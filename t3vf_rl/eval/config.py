@@ -16,6 +16,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from t3vf_rl._fields import choice_field, field_docs
+from t3vf_rl.ttt.config import (  # noqa: F401 (MAX_LR, MAX_WEIGHT_DECAY: importable here as before)
+    CONTINUAL_POLICIES,
+    MAX_LR,
+    MAX_WEIGHT_DECAY,
+    OPTIMIZERS,
+    RESET_POLICIES,
+    GateConfig,
+    TTTConfig,
+)
 from t3vf_rl.validation import (
     DEFAULT_MAX_MEMORY_GB,
     ConfigError,
@@ -52,23 +61,14 @@ MAX_WORKERS: int = 4096
 MAX_OVERLAP: int = 64
 
 
-#: Defaults shared with :class:`~t3vf_rl.ttt.TTTConfig` and :class:`~t3vf_rl.ttt.recipe.GateConfig`,
-#: written out here so that parsing imports no torch (``tests/test_hardening_cli.py`` checks they agree).
-#: optimizer, lr, batch_size, group and grad_steps are unset (None) in :class:`EvalConfig`: a run takes them
-#: from the checkpoint's ``ttt`` metadata, else these (:mod:`t3vf_rl.eval.ttt_settings`).
-_TTT_DEFAULTS: dict[str, Any] = {"batch_size": 4, "lr": 5e-2, "optimizer": "adam", "weight_decay": 0.0,
-                                 "grad_steps": 1, "group": "image_queries", "reset_policy": "episode",
-                                 "anchor_carry": 0.5}
-_GATE_DEFAULTS: dict[str, Any] = {"window": 10, "warmup": 10}
-#: Choices of ``--optimizer`` / ``--reset-policy`` (``ttt.query_optimizer.OPTIMIZERS``, ``ttt.trainer.RESET_POLICIES``).
-OPTIMIZER_CHOICES: tuple[str, ...] = ("adam", "adamw", "sgd", "nsgd")
-RESET_CHOICES: tuple[str, ...] = ("episode", "never", "anchor")
-#: Reset policies that carry q from one episode into the next (continual adaptation).
-CONTINUAL_POLICIES: tuple[str, ...] = ("never", "anchor")
-#: Largest accepted learning rate / weight decay: beyond, one Adam step moves q by more than any
-#: activation scale of the backbones and the next forward overflows.
-MAX_LR: float = 10.0
-MAX_WEIGHT_DECAY: float = 10.0
+#: The defaults of the TTT and gate fields below are those of :class:`~t3vf_rl.ttt.config.TTTConfig`
+#: and :class:`~t3vf_rl.ttt.config.GateConfig` (torch-free), and :meth:`EvalConfig.validate` runs their
+#: ``validate()``. optimizer, lr, batch_size, group and grad_steps are unset (None) here: a run takes them
+#: from the checkpoint's ``ttt`` metadata, else TTTConfig's (:mod:`t3vf_rl.eval.ttt_settings`).
+_TTT, _GATE = TTTConfig(), GateConfig()
+#: Choices of ``--optimizer`` / ``--reset-policy``: the trainer's own (:mod:`t3vf_rl.ttt.config`).
+OPTIMIZER_CHOICES: tuple[str, ...] = OPTIMIZERS
+RESET_CHOICES: tuple[str, ...] = RESET_POLICIES
 
 
 def effective_rho(rho: float | None, gate_mode: str) -> float:
@@ -132,11 +132,11 @@ class EvalConfig:
     """B: accepted pairs per query update (unset: the checkpoint's ttt setting, else 4, the paper's)."""
     num_samples: int = 5
     """K: action samples per step (the executed action is their mean, for every method)."""
-    window: int = _GATE_DEFAULTS["window"]
+    window: int = _GATE.window
     """|V|: size of the rolling variance buffer."""
     rho: float | None = None
     """Gate quantile (default: 0.3 rolling, 0.7 history)."""
-    warmup: int = _GATE_DEFAULTS["warmup"]
+    warmup: int = _GATE.warmup
     """history gate: accept-all steps at episode start."""
     fixed_threshold: float | None = None
     """tau of ttt-fixed (default: the rho-quantile of base variances on validation episodes)."""
@@ -144,16 +144,16 @@ class EvalConfig:
     """Learning rate of the query optimizer (unset: the checkpoint's ttt setting, else 5e-2, the paper's)."""
     optimizer: str | None = choice_field(OPTIMIZER_CHOICES, None)
     """Query optimizer (unset: the checkpoint's ttt setting, else adam, the paper's)."""
-    weight_decay: float = _TTT_DEFAULTS["weight_decay"]
+    weight_decay: float = _TTT.weight_decay
     """Weight decay of the query optimizer."""
     grad_steps: int | None = None
     """Gradient steps per update on the same B pairs (unset: the checkpoint's ttt setting, else 1)."""
     group: str | None = None
     """Adapted parameter group of the backbone (unset: the checkpoint's ttt setting, else image_queries)."""
-    reset_policy: str = choice_field(RESET_CHOICES, _TTT_DEFAULTS["reset_policy"])
+    reset_policy: str = choice_field(RESET_CHOICES, _TTT.reset_policy)
     """episode: restore q at every episode start (the paper); never: continual adaptation; anchor: continual,
     q pulled back to q0 + anchor_carry (q - q0) at every episode end (ours: its drift stays bounded)."""
-    anchor_carry: float = _TTT_DEFAULTS["anchor_carry"]
+    anchor_carry: float = _TTT.anchor_carry
     """--reset-policy anchor: fraction of q's offset from the checkpoint carried into the next episode, in [0, 1)."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
@@ -191,13 +191,7 @@ class EvalConfig:
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"--methods: duplicate methods in {list(self.methods)}")
         check_choice("--gate-mode", self.gate_mode, GATE_MODES)
-        if self.optimizer is not None:  # None: resolved from the checkpoint (eval.ttt_settings)
-            check_choice("--optimizer", self.optimizer, OPTIMIZER_CHOICES)
-        check_choice("--reset-policy", self.reset_policy, RESET_CHOICES)
-        check_float("--anchor-carry", self.anchor_carry, min=0.0)
-        if self.anchor_carry >= 1.0:
-            raise ConfigError(f"--anchor-carry: got {self.anchor_carry}; expected a fraction in [0, 1) "
-                              "(1 is --reset-policy never)")
+        self._check_ttt_and_gate()
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
         if self.env_processes and self.assignment == "shared":
@@ -227,21 +221,12 @@ class EvalConfig:
                                       "it applies to --backend ray only")
         elif importlib.util.find_spec("ray") is None:  # last: bad values are named first
             raise ConfigError('--backend ray: needs the optional extra ray (pip install -e ".[ray]")')
-        for name in ("num_envs", "gap", "batch_size", "window", "grad_steps"):
-            if getattr(self, name) is not None:
-                check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
+        for name in ("num_envs", "gap"):
+            check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
         if self.num_samples < 2:
             raise ConfigError(f"--num-samples: got {self.num_samples}; the action variance needs K >= 2")
-        for name in ("episodes", "chunk", "videos", "warmup", "threads"):
+        for name in ("episodes", "chunk", "videos", "threads"):
             check_int(f"--{name}", getattr(self, name), min=0)
-        if self.rho is not None and not 0.0 < self.rho < 1.0:
-            raise ConfigError(f"--rho: got {self.rho}; expected a quantile in the open interval (0, 1)")
-        if self.fixed_threshold is not None:
-            check_float("--fixed-threshold", self.fixed_threshold, min=0.0,
-                        what=" (a threshold on the action variance sigma^2, which is >= 0)")
-        if self.lr is not None:
-            check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
-        check_float("--weight-decay", self.weight_decay, min=0.0, max=MAX_WEIGHT_DECAY)
         check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
         for level in self.levels:
             if not 1 <= level <= 5:
@@ -250,6 +235,16 @@ class EvalConfig:
         if self.output_dir:
             check_output_dir("--output-dir", self.output_dir)
         return self
+
+    def _check_ttt_and_gate(self) -> None:
+        """The test-time settings' own checks (:mod:`t3vf_rl.ttt.config`); an unset (None) one is not checked.
+
+        The gate's ``threshold`` is ``--fixed-threshold`` (ttt-fixed's gate); t3vf's runs ``--gate-mode``.
+        """
+        given = {f.name: getattr(self, f.name) for f in dataclasses.fields(TTTConfig) if hasattr(self, f.name)}
+        TTTConfig(**{name: value for name, value in given.items() if value is not None}).validate()
+        GateConfig(mode=self.gate_mode, window=self.window, rho=self.rho, warmup=self.warmup,
+                   threshold=self.fixed_threshold).validate()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -35,15 +35,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from t3vf_rl.eval.config import _TTT_DEFAULTS
+from t3vf_rl.ttt.config import TTTConfig
 from t3vf_rl.validation import ConfigError
 
 __all__ = ["TTT_SETTINGS", "PAPER_TTT_SETTINGS", "checkpoint_ttt", "resolve_ttt_settings", "describe_ttt_settings"]
 
 #: The options a checkpoint's ``ttt`` metadata may set (``--optimizer --lr --batch-size --group --grad-steps``).
 TTT_SETTINGS: tuple[str, ...] = ("optimizer", "lr", "batch_size", "group", "grad_steps")
-#: The paper's values (``t3vf_rl.ttt.TTTConfig``'s defaults), used where neither an option nor the checkpoint says.
-PAPER_TTT_SETTINGS: dict[str, Any] = {n: _TTT_DEFAULTS[n] for n in TTT_SETTINGS}
+#: The paper's values (:class:`~t3vf_rl.ttt.config.TTTConfig`'s defaults), used where neither an option nor
+#: the checkpoint says.
+PAPER_TTT_SETTINGS: dict[str, Any] = {n: getattr(TTTConfig(), n) for n in TTT_SETTINGS}
 #: Attribute of a resolved config holding the table (not a dataclass field: never an option).
 _TABLE_ATTR = "_ttt_settings"
 
