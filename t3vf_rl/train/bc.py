@@ -181,7 +181,7 @@ class _Run:
         return info, gnorm
 
     def checkpoint(self, run_dir: Path, step: int, elapsed_s: float, *, keep: int) -> None:
-        extra = {"elapsed_s": elapsed_s, **({} if self.meta is None else {"log_inner_lr": float(self.meta.log_inner_lr)})}
+        extra = {"elapsed_s": elapsed_s, **({} if self.meta is None else {"log_inner_lr": float(self.meta.log_inner_lr.detach())})}
         write_checkpoint(run_dir, self.model, self.optimizer, self.scheduler, step, keep=keep, extra=extra)
 
     def resume(self, run_dir: Path) -> tuple[int, float]:
