@@ -58,7 +58,7 @@ class ReproduceConfig(EvalConfig):
     """Checkpoint of Table 2 and the efficiency comparison."""
     ablation_dimension: str = "robot"
     """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
-    dynamics_checkpoints: tuple[str, ...] = ("tabletop-meta", "tabletop-perturbed", "tabletop-clean")
+    dynamics_checkpoints: tuple[str, ...] = ("tabletop-onpolicy", "tabletop-meta", "tabletop-perturbed", "tabletop-clean")
     """Checkpoints of the dynamics table (base, TTT, T3VF and the oracle on the dynamics shifts)."""
     dynamics_dimensions: tuple[str, ...] = choice_field(DYNAMICS_DIMENSIONS, DYNAMICS_DIMENSIONS)
     """Dynamics dimensions of the dynamics table."""

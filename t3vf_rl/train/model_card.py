@@ -54,6 +54,24 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
+def _wall_line(meta: dict[str, Any], wall: dict[str, Any] | None) -> str:
+    """The reproduction script's own end-to-end measure when it wrote one (every dataset collected).
+
+    Examples:
+        >>> _wall_line({"wall_time_s": 60}, {"collect_s": 180, "train_and_eval_s": 1200, "total_s": 1380})[:57]
+        '; the one-command reproduction end to end 23.0 min (every'
+        >>> _wall_line({"wall_time_s": 60}, {"train_and_eval_s": 1200})
+        '; collection + training + final evaluation 21.0 min'
+    """
+    if not wall:
+        return ""
+    if "total_s" in wall and "collect_s" in wall:
+        return (f"; the one-command reproduction end to end {wall['total_s'] / 60:.1f} min (every collection "
+                f"{wall['collect_s'] / 60:.1f} min, training + final evaluation {wall['train_and_eval_s'] / 60:.1f} "
+                "min, `wall_time.json` of the script)")
+    return f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
+
+
 def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta: dict[str, Any],
                 train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str) -> str:
     """The markdown of the model card (``train_cfg``: a ``train_config.json``, flat ``meta_*`` or nested)."""
@@ -83,10 +101,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
         f"{train_cfg['min_lr_ratio']}x, weight decay {train_cfg['weight_decay']}, seed {train_cfg['seed']}.",
         f"- Wall time on the shared 2-core CPU machine (other jobs running beside it): collection "
         f"{meta['wall_time_s'] / 60:.1f} min, training {summary['train_wall_s'] / 60:.1f} min"
-        + (
-            f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
-            if wall else ""
-        )
+        + _wall_line(meta, wall)
         + f"; mean step time {summary['train_wall_s'] / max(1, summary['steps']):.2f} s with the load of the other jobs.",
         *(
             [

@@ -45,11 +45,12 @@ __all__ = [
 #: Update rules of :class:`~t3vf_rl.ttt.SlotQueryOptimizer` (``nsgd``: normalised SGD, ttt-meta's inner step).
 OptimizerName = Literal["adam", "adamw", "sgd", "nsgd"]
 OPTIMIZERS: tuple[str, ...] = typing.get_args(OptimizerName)
-#: ``episode``: the paper; ``never``: continual; ``anchor``: continual, pulled back toward q0 at every episode end.
-ResetPolicy = Literal["episode", "never", "anchor"]
+#: ``episode``: the paper; ``never``: continual; ``anchor``: continual, pulled back toward q0 at every episode end;
+#: ``deferred``: ``anchor`` whose carried offset waits for the next episode's first update (ours, both).
+ResetPolicy = Literal["episode", "never", "anchor", "deferred"]
 RESET_POLICIES: tuple[str, ...] = typing.get_args(ResetPolicy)
 #: Reset policies that carry q from one episode into the next (continual adaptation).
-CONTINUAL_POLICIES: tuple[str, ...] = ("never", "anchor")
+CONTINUAL_POLICIES: tuple[str, ...] = ("never", "anchor", "deferred")
 #: Modes of :class:`~t3vf_rl.transforms.RollingQuantileGate` and the quantile interpolations it accepts
 #: (the transform sits below this layer and keeps its own copy; ``tests/test_hardening_cli.py`` ties them).
 GATE_MODES: tuple[str, ...] = ("rolling", "history", "fixed", "off")
@@ -94,9 +95,14 @@ class TTTConfig:
     """Adapted parameter group (the paper: the image queries)."""
     reset_policy: ResetPolicy = "episode"
     """``episode``: restore q and clear optimizer state at every episode end (the paper); ``never``: continual;
-    ``anchor``: continual but safe: at every episode end ``q <- q0 + anchor_carry (q - q0)`` (our addition)."""
-    anchor_carry: float = 0.5
-    """``anchor``: fraction of q's offset from the checkpoint's q0 carried into the next episode, in [0, 1)."""
+    ``anchor``: continual but bounded: at every episode end ``q <- q0 + anchor_carry (q - q0)`` (our addition);
+    ``deferred``: the same carried offset, but each episode starts at q0 exactly and the offset joins q
+    just before the episode's first update (our addition: an episode the gate never updates runs exactly
+    as under ``episode``)."""
+    anchor_carry: float = 0.25
+    """``anchor``, ``deferred``: fraction of q's offset from the checkpoint's q0 carried into the next episode, in [0, 1).
+    0.25 was chosen on validation dimensions (noise, robot: mean delta +1.0 points against 0.5's -1.0;
+    ``docs/adaptation.md`` section 7); 0 is the paper's per-episode reset."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 

@@ -123,6 +123,9 @@ class TTTTrainer:
             capacity=self.config.capacity,
             slot_key=inputs + slot,
         )
+        # ``deferred``: the offset each slot carries into its episode, held back until its first update
+        self._held = {n: torch.zeros_like(p, requires_grad=False) for n, p in self.params.items()}
+        self._holding = torch.zeros(self.num_slots, dtype=torch.bool)
         self.num_updates = torch.zeros(self.num_slots, dtype=torch.long)
         self.num_skipped = 0
         self.num_unchanged = 0  # slot updates that moved nothing (not in num_updates)
@@ -165,6 +168,7 @@ class TTTTrainer:
                 "TTTTrainer: the backbone's adapted parameters were replaced (set_num_slots after the "
                 "trainer was built?); build the trainer after allocating the slots"
             )
+        self._release(slots)
         names = list(self.params)
         first_losses = None
         skipped = torch.zeros(self.num_slots, dtype=torch.bool)
@@ -233,12 +237,42 @@ class TTTTrainer:
         return still
 
     # -- episodes ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def _release(self, slots: torch.Tensor) -> None:
+        """``deferred``: add the held offset to the slots about to take their episode's first update."""
+        take = slots[self._holding[slots.to(self._holding.device)]]
+        if take.numel() == 0:
+            return
+        for name, p in self.params.items():
+            idx = take.to(p.device)
+            p.data[idx] += self._held[name][idx]
+            self._held[name][idx] = 0
+        self._holding[take] = False
+
+    @torch.no_grad()
+    def _hold(self, slots: torch.Tensor) -> None:
+        """``deferred``: hold ``carry`` x the slots' offset from q0 (held part included) and restore q0."""
+        carry = self.config.anchor_carry
+        for name, p in self.params.items():
+            idx = slots.to(p.device)
+            offset = p.data[idx] - self.optimizer.initial[name][idx] + self._held[name][idx]
+            self._held[name][idx] = carry * offset
+        self.optimizer.reset(slots)
+        self._holding[slots] = True
+
     def end_episodes(self, slots: torch.Tensor) -> None:
         """Apply the reset policy to the slots whose episode ended."""
         slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).unique()
         if slots.numel() == 0 or self.config.reset_policy == "never":
             return
-        if self.config.reset_policy == "anchor":
+        if self.config.reset_policy == "deferred":
+            # Why: the losses of anchor's continual runs were episodes the base policy solves in a few
+            # steps (the per-episode run updates them 0-1 times), started from the offset carried in. Here
+            # each episode starts at q0 exactly, as under the paper's reset, and the head start joins q
+            # only when the gate has accepted B pairs of this episode: an episode that is never updated
+            # runs exactly as with ``episode``; the carried offset keeps anchor's bound max|d| / (1 - c).
+            self._hold(slots)
+        elif self.config.reset_policy == "anchor":
             # Why this is safe by construction: after episodes with drifts d_1..d_k the carried offset is
             # sum_j carry^(k-j) d_j, bounded by max|d| / (1 - carry): q never wanders further from q0 than a
             # few single episodes' adaptation (which the paper's per-episode reset already runs), while a
@@ -251,4 +285,7 @@ class TTTTrainer:
     def reset(self) -> None:
         """Restore every slot and empty the buffer."""
         self.optimizer.reset()
+        for held in self._held.values():
+            held.zero_()
+        self._holding.zero_()
         self.buffer.clear()

@@ -92,12 +92,15 @@ def test_bad_values_name_the_option():
         MetaConfig(outer_image_weight=float("nan")).validate()
 
 
-@pytest.mark.parametrize("name", ["tabletop-meta", "tabletop-perturbed", "tabletop-clean"])
-def test_stored_flat_train_configs_load_and_round_trip(name):
+@pytest.mark.parametrize("name", ["tabletop-onpolicy", "tabletop-meta", "tabletop-perturbed", "tabletop-clean"])
+def test_stored_train_configs_load_and_round_trip(name):
+    """Stored configs, flat (written before the nesting) or nested (tabletop-onpolicy), read as their run's."""
     flat = json.loads((PACKAGED / name / "train_config.json").read_text())
     cfg = TrainConfig.from_dict(flat)
     for key, value in flat.items():  # every old key lands on its field
-        if key.startswith("meta_"):
+        if key == "meta":  # the nested layout
+            assert json.loads(json.dumps(cfg.to_dict()))["meta"] == value
+        elif key.startswith("meta_"):
             field = {"meta_learn_lr": "learn_inner_lr"}.get(key, key[len("meta_"):])
             assert getattr(cfg.meta, field) == value, key
         else:

@@ -45,7 +45,7 @@ def _assert_same(model, td: TensorDict) -> None:
             assert (new[key] - old[key]).abs().max().item() <= TOL, key
 
 
-@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean", "tabletop-meta"])
+@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean", "tabletop-meta", "tabletop-onpolicy"])
 def test_shipped_checkpoints_unchanged_batch8_k5(name):
     model = load_checkpoint(name).eval()
     model.set_num_slots(8)
@@ -126,7 +126,7 @@ def _ttt_update(model, td: TensorDict, slots: torch.Tensor, group: str = "image_
     opt.step(slots)
 
 
-@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean", "tabletop-meta"])
+@pytest.mark.parametrize("name", ["tabletop-perturbed", "tabletop-clean", "tabletop-meta", "tabletop-onpolicy"])
 def test_shipped_checkpoints_fast_path_after_ttt_and_with_adapters(name):
     model = load_checkpoint(name).eval()
     model.set_num_slots(8)

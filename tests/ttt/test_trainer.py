@@ -93,6 +93,37 @@ def test_anchor_reset_policy_carries_a_bounded_fraction_of_the_drift():
     assert float((q_of(backbone)[0] - q0[0]).norm()) <= max(drifts) / (1 - 0.25) + 1e-6
 
 
+def test_deferred_reset_policy_starts_at_q0_and_adds_the_offset_at_the_first_update():
+    """``deferred``: anchor's carried offset, held back until the next episode's first update."""
+    cfg = dict(batch_size=2, lr=0.1, anchor_carry=0.25)
+    backbone, twin = TinyBackbone(num_slots=2), TinyBackbone(num_slots=2)
+    twin.load_state_dict(backbone.state_dict())
+    q0 = q_of(backbone)
+    trainer = TTTTrainer(backbone, TTTConfig(reset_policy="deferred", **cfg))
+    anchor = TTTTrainer(twin, TTTConfig(reset_policy="anchor", **cfg))
+    for t in (trainer, anchor):
+        t.observe(TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1]))
+        t.update()
+    q = q_of(backbone)
+    trainer.end_episodes(torch.tensor([0]))
+    anchor.end_episodes(torch.tensor([0]))
+    after = q_of(backbone)
+    assert torch.equal(after[0], q0[0])  # the next episode starts exactly where the paper's reset would
+    assert torch.equal(after[1], q[1])  # the other slot's episode goes on
+    assert trainer.optimizer.steps[0] == 0 and trainer.buffer.counts[0] == 0
+    trainer.end_episodes(torch.tensor([0]))  # an episode without an update: the held offset shrinks again
+    anchor.end_episodes(torch.tensor([0]))
+    assert torch.equal(q_of(backbone)[0], q0[0]) and trainer._holding[0]
+    # the first update of an episode: the held offset joins q first, so q moves exactly as anchor's does
+    for t in (trainer, anchor):
+        t.observe(TinyBackbone.random_pairs(2, slots=[0, 0], seed=3))
+        t.update()
+    torch.testing.assert_close(q_of(backbone)[0], q_of(twin)[0])
+    assert not trainer._holding[0] and all(not h[0].any() for h in trainer._held.values())
+    trainer.reset()
+    assert torch.equal(q_of(backbone), q0) and not trainer._holding.any()
+
+
 @pytest.mark.parametrize("carry", [1.0, -0.1, float("nan")])
 def test_anchor_carry_is_a_fraction(carry):
     with pytest.raises(ValueError, match="--anchor-carry: got"):  # a ConfigError, still a ValueError
