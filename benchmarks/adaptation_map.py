@@ -11,6 +11,7 @@ dimensions gives each cell the episodes of the cell's dimension.
 
 Run::
 
+    python benchmarks/adaptation_map.py --results docs/results/continual --out docs/adaptation_map.png
     python benchmarks/adaptation_map.py --out docs/adaptation_map.png \\
         --cell camera continual runs/cont-camera-never runs/cont-camera-never \\
         --cell camera anchor runs/cont-camera-never runs/cont-camera-anchor \\
@@ -119,14 +120,47 @@ def plot(cells: list[dict], oracles: dict[str, dict], out: Path) -> None:
     plt.close(fig)
 
 
+#: Run-directory suffixes of ``--results`` (``<dim>-<tag>``) and the regime each one is.
+REGIMES: dict[str, str] = {"ep": "per episode (paper)", "never": "continual: never (paper's rule)",
+                           "a05": "continual: anchor 0.5", "a025": "continual: anchor 0.25",
+                           "d025": "continual: deferred 0.25"}
+
+
+def results_cells(root: Path, tags: Sequence[str]) -> tuple[list[tuple[str, str, str, str]], list[tuple[str, str]]]:
+    """``--cell`` and ``--oracle`` arguments from a results folder of ``<dim>-<tag>`` runs.
+
+    The base episodes of dimension ``dim`` come from ``<dim>-never`` (the run of ``--methods base t3vf``);
+    ``<dim>-oracle`` (``--methods base oracle``), where present, gives the dimension's oracle star.
+    """
+    cells, oracles = [], []
+    dims = sorted({d.name.rsplit("-", 1)[0] for d in root.iterdir() if (d / "episodes.jsonl").exists()})
+    for dim in dims:
+        for tag in tags:
+            if (root / f"{dim}-{tag}" / "episodes.jsonl").exists():
+                cells.append((dim, REGIMES.get(tag, tag), str(root / f"{dim}-never"), str(root / f"{dim}-{tag}")))
+        if (root / f"{dim}-oracle" / "episodes.jsonl").exists():
+            oracles.append((dim, str(root / f"{dim}-oracle")))
+    return cells, oracles
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cell", nargs=4, action="append", default=[], metavar=("DIM", "REGIME", "BASE_RUN", "RUN"),
                    help="a cell: base from BASE_RUN's 'base' episodes, the method from RUN")
     p.add_argument("--method", default="t3vf", help="the method of every cell's RUN")
     p.add_argument("--oracle", nargs=2, action="append", default=[], metavar=("DIM", "DIAGNOSE_RUN"))
+    p.add_argument("--results", default="", help="a folder of <dim>-<tag> runs (docs/results/continual): "
+                   "one cell per --regimes tag found, the oracle from <dim>-oracle")
+    p.add_argument("--regimes", nargs="*", default=["ep", "never", "a025", "d025"], choices=list(REGIMES),
+                   help="--results: the run tags to draw, in order")
     p.add_argument("--out", default="", help="PNG of the map (and the table next to it as .md)")
     args = p.parse_args(argv)
+    if args.results:
+        extra_cells, extra_oracles = results_cells(Path(args.results), args.regimes)
+        args.cell += extra_cells
+        args.oracle += extra_oracles
+    if not args.cell:
+        p.error("no cell: give --cell or --results")
     cells = []
     for dim, regime, base_run, run in args.cell:
         d = paired_delta(_successes(Path(base_run), "base", dim), _successes(Path(run), args.method, dim))

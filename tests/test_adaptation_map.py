@@ -1,0 +1,51 @@
+"""``benchmarks/adaptation_map.py``: cells from a results folder pair the right episodes, and the shipped table holds."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def amap():
+    spec = importlib.util.spec_from_file_location("adaptation_map", ROOT / "benchmarks" / "adaptation_map.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(folder: Path, method: str, successes: dict[str, bool], base: dict[str, bool] | None = None) -> None:
+    folder.mkdir(parents=True)
+    rows = [{"method": method, "key": k, "dimension": "camera", "success": v} for k, v in successes.items()]
+    rows += [{"method": "base", "key": k, "dimension": "camera", "success": v} for k, v in (base or {}).items()]
+    (folder / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_results_folder_pairs_each_regime_with_the_base_of_the_never_run(tmp_path, amap, capsys):
+    base = {"a": True, "b": True, "c": False, "d": False}
+    _run(tmp_path / "camera-never", "t3vf", {"a": False, "b": False, "c": False, "d": False}, base)
+    _run(tmp_path / "camera-d025", "t3vf", {"a": True, "b": True, "c": True, "d": False})
+    _run(tmp_path / "camera-oracle", "oracle", {"a": True, "b": False, "c": True, "d": True}, base)
+    assert amap.main(["--results", str(tmp_path), "--regimes", "never", "d025"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| camera")]
+    assert len(rows) == 2
+    assert "| continual: never (paper's rule) | 4 | 50.0 | 0.0 | -50.0" in rows[0] and "+0 / −2" in rows[0]
+    assert "| continual: deferred 0.25 | 4 | 50.0 | 75.0 | +25.0" in rows[1] and "+1 / −0" in rows[1]
+    assert rows[1].endswith("+2 / −1 (p=1) |")  # the oracle's star: base vs oracle of camera-oracle
+
+
+def test_no_cell_is_an_error(tmp_path, amap):
+    with pytest.raises(SystemExit) as err:
+        amap.main(["--results", str(tmp_path)])
+    assert err.value.code == 2
+
+
+def test_shipped_continual_results_hold_the_documented_numbers(amap, capsys):
+    """docs/adaptation.md section 7 quotes these cells; they are recomputed from the shipped episodes."""
+    assert amap.main(["--results", str(ROOT / "docs" / "results" / "continual"), "--regimes", "never", "d025"]) == 0
+    out = capsys.readouterr().out
+    assert "| light | continual: never (paper's rule) | 48 | 39.6 | 2.1 | -37.5" in out
+    assert "| camera | continual: deferred 0.25 | 48 | 18.8 | 18.8 | +0.0" in out
