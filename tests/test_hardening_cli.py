@@ -247,7 +247,7 @@ def test_eval_help_imports_no_torch():
             "print(rc, 'torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.stdout.split()[-2:] == ["0", "False"], out.stdout[-2000:] + out.stderr
-    assert "--reset-policy {episode,never,anchor}" in out.stdout and "--optimizer {adam,adamw,sgd,nsgd}" in out.stdout
+    assert "--reset-policy {episode,never,anchor,deferred}" in out.stdout and "--optimizer {adam,adamw,sgd,nsgd}" in out.stdout
 
 
 def test_collect_image_size_range_is_the_env_range():
