@@ -1,20 +1,17 @@
 """``benchmarks/adaptation_map.py``: cells from a results folder pair the right episodes, and the shipped table holds."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from benchmark_loader import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def amap():
-    spec = importlib.util.spec_from_file_location("adaptation_map", ROOT / "benchmarks" / "adaptation_map.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("adaptation_map")
 
 
 def _run(folder: Path, method: str, successes: dict[str, bool], base: dict[str, bool] | None = None) -> None:

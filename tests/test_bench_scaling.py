@@ -1,20 +1,17 @@
 """``benchmarks/bench_scaling.py`` runs its whole grid and writes what docs/scale.md shows (no timing is asserted)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from benchmark_loader import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_scaling", ROOT / "benchmarks" / "bench_scaling.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_scaling")
 
 
 def test_a_tiny_grid_writes_json_markdown_and_plot(tmp_path, bench, capsys):

@@ -4,6 +4,7 @@ The HF-transformers backbone (``t3vf_rl.modules.hf_backbone``) is imported lazil
 it needs the ``hf`` extra.
 """
 
+from t3vf_rl._lazy import lazy_getattr
 from t3vf_rl.modules.action_variance import ActionVariance
 from t3vf_rl.modules.check import BackboneContractError, BackboneReport, check_backbone
 from t3vf_rl.modules.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -31,9 +32,5 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    if name in ("HFVFBackbone", "HFVFConfig"):
-        from t3vf_rl.modules import hf_backbone
-
-        return getattr(hf_backbone, name)
-    raise AttributeError(f"module 't3vf_rl.modules' has no attribute {name!r}")
+# the HF backbone needs the ``hf`` extra: imported on first use
+__getattr__ = lazy_getattr(__name__, {"HFVFBackbone": "hf_backbone", "HFVFConfig": "hf_backbone"}, globals())

@@ -5,8 +5,7 @@ Names are imported on first use, so ``t3vf_rl.ttt.config`` (the torch-free
 without torch; ``from t3vf_rl.ttt import TTTTrainer`` works as before.
 """
 
-import importlib
-from typing import Any
+from t3vf_rl._lazy import lazy_getattr
 
 #: Public name -> defining submodule (imported on first use: the settings stay torch-free for the CLI).
 _EXPORTS = {
@@ -19,9 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _EXPORTS, globals())

@@ -25,8 +25,7 @@ suites, episode selection, seeding, collector loop) through policy wrappers.
 See ``docs/diagnose.md``.
 """
 
-import importlib
-from typing import Any
+from t3vf_rl._lazy import lazy_getattr
 
 #: Public name -> defining submodule (imported on first use: the config stays torch-free for the CLI).
 _EXPORTS = {
@@ -42,9 +41,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _EXPORTS, globals())
