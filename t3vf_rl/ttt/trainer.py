@@ -124,7 +124,8 @@ class TTTTrainer:
             slot_key=inputs + slot,
         )
         # ``deferred``: the offset each slot carries into its episode, held back until its first update
-        self._held = {n: torch.zeros_like(p, requires_grad=False) for n, p in self.params.items()}
+        deferred = self.config.reset_policy == "deferred"
+        self._held = {n: torch.zeros_like(p, requires_grad=False) for n, p in self.params.items()} if deferred else {}
         self._holding = torch.zeros(self.num_slots, dtype=torch.bool)
         self.num_updates = torch.zeros(self.num_slots, dtype=torch.long)
         self.num_skipped = 0
@@ -240,6 +241,8 @@ class TTTTrainer:
     @torch.no_grad()
     def _release(self, slots: torch.Tensor) -> None:
         """``deferred``: add the held offset to the slots about to take their episode's first update."""
+        if not self._held:
+            return
         take = slots[self._holding[slots.to(self._holding.device)]]
         if take.numel() == 0:
             return
