@@ -5,7 +5,10 @@ Used at the end of ``t3vf-rl train`` and for the model cards. The policy is
 chunks, the executed action is the first step of their mean (receding
 horizon, re-planned every step). ``mode="random"`` samples the K chunks
 (the rule every T3VF method executes); ``mode="deterministic"`` collapses
-them to the flow's deterministic decode.
+them to the flow's deterministic decode. The rollout is the evaluator's loop
+(:func:`t3vf_rl.ttt.loop.run_ttt` over a TorchRL ``Collector``) without a trainer; the
+action noise is one generator stream seeded by ``seed`` (the evaluator keys it per episode
+and step instead), so these numbers are the model cards' own.
 
 Examples:
     >>> from t3vf_rl.envs import get_episode_set
@@ -19,13 +22,13 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from functools import partial
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.collectors import Collector
 from torchrl.envs import Compose, EnvBase, SerialEnv, TransformedEnv
 
 from t3vf_rl.modules.contract import VFBackbone
@@ -91,16 +94,19 @@ def evaluate_episodes(
     backbone.eval()
     max_len = getattr(backbone.config, "max_instruction_length", 64)
     env = policy_envs(per_env, image_size=image_size, max_instruction_length=max_len)
-    policy = make_policy(backbone)
+    it = InteractionType.RANDOM if mode == "random" else InteractionType.DETERMINISTIC
     old_gen = getattr(backbone, "generator", None)
+    # the collector runs the policy once while it is built (to learn its output keys): seeded after it
+    collector = Collector(env, make_policy(backbone), frames_per_batch=n, total_frames=-1,
+                          auto_register_policy_transforms=False, exploration_type=it)
     backbone.generator = torch.Generator().manual_seed(seed)  # one stream for every env's K samples
     bar = tqdm(total=len(episodes), desc=f"eval[{mode}]", disable=not progress, dynamic_ncols=True)
-    it = InteractionType.RANDOM if mode == "random" else InteractionType.DETERMINISTIC
     try:
         with set_interaction_type(it):
-            results = _rollout(env, policy, per_env, bar)
+            results = _rollout(collector, per_env, bar)
     finally:
         bar.close()
+        collector.shutdown(close_env=False)
         env.close()
         backbone.generator = old_gen
     out = summarize(results)
@@ -109,33 +115,31 @@ def evaluate_episodes(
     return out
 
 
-def _rollout(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase],
-             per_env: Sequence[Sequence[Any]], bar: Any) -> list[dict[str, Any]]:
-    """Step ``env`` until env ``e`` has run ``per_env[e]``; one result row per episode, in finishing order."""
+def _rollout(collector: Any, per_env: Sequence[Sequence[Any]], bar: Any) -> list[dict[str, Any]]:
+    """Collect until env ``e`` has run ``per_env[e]``; one result row per episode, in finishing order.
+
+    The evaluator's loop (:func:`t3vf_rl.ttt.loop.run_ttt` over a TorchRL ``Collector``, as
+    :class:`~t3vf_rl.eval.method_run.MethodRun` drives it) without a trainer. An env past its
+    list keeps stepping; its replays are not counted.
+    """
+    from t3vf_rl.ttt.loop import run_ttt
+
     n = len(per_env)
     results: list[dict[str, Any]] = []
     counts = [0] * n
-    steps = [0] * n
-    td = env.reset()
-    while any(counts[e] < len(per_env[e]) for e in range(n)):
-        td = policy(td)
-        td, root = env.step_and_maybe_reset(td)
-        nxt = td["next"]
-        done = nxt["done"].reshape(n).tolist()
-        success = nxt["success"].reshape(n).tolist()
-        for e in range(n):
-            if counts[e] >= len(per_env[e]):
-                continue
-            steps[e] += 1
-            if done[e]:
-                spec = per_env[e][counts[e]]
-                results.append({"task": spec.task, "dimension": spec.dimension, "level": spec.level,
-                                "seed": spec.seed, "success": bool(success[e]), "length": steps[e]})
-                counts[e] += 1
-                steps[e] = 0
-                bar.update(1)
-                bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.2f}")
-        td = root
+    total = sum(len(lst) for lst in per_env)
+    for record in run_ttt(collector, None, num_envs=n):
+        e = record.env
+        if counts[e] >= len(per_env[e]):
+            continue
+        spec = per_env[e][counts[e]]
+        results.append({"task": spec.task, "dimension": spec.dimension, "level": spec.level,
+                        "seed": spec.seed, "success": record.success, "length": record.steps})
+        counts[e] += 1
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(r['success'] for r in results) / len(results):.2f}")
+        if len(results) == total:
+            break
     return results
 
 
