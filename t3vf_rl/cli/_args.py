@@ -16,7 +16,7 @@ import logging
 import os
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 # Re-exported for old imports (``from t3vf_rl.cli._args import ConfigError``); new code imports t3vf_rl.validation.
 from t3vf_rl.validation import (  # noqa: F401
@@ -36,6 +36,8 @@ from t3vf_rl.validation import (  # noqa: F401
     unwrap_optional,
 )
 
+T = TypeVar("T")
+
 __all__ = [
     "ConfigError",
     "UserError",
@@ -52,6 +54,7 @@ __all__ = [
     "check_memory",
     "configure_logging",
     "run_command",
+    "parse_or_code",
     "Parser",
 ]
 
@@ -121,6 +124,23 @@ class _MacroFileFilter(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()
         return "private macro file" not in message and "setup_macros.py" not in message
+
+
+def parse_or_code(prog: str, parse: Callable[[], T]) -> T | int:
+    """``parse()``'s config, or the exit code to return: 2 after a one-line ``ConfigError`` message
+    that points to ``--help``, 0 after ``--help`` itself.
+
+    Examples:
+        >>> parse_or_code("t3vf-rl x", lambda: 7)
+        7
+    """
+    try:
+        return parse()
+    except ConfigError as err:
+        print(f"{prog}: error: {err} (see '{prog} --help')", file=sys.stderr)
+        return 2
+    except SystemExit as exit_:  # --help
+        return int(exit_.code or 0)
 
 
 def run_command(prog: str, body: Callable[[], int]) -> int:

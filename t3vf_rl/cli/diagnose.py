@@ -12,9 +12,8 @@ from __future__ import annotations
 import sys
 import time
 
-from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.cli._args import configure_logging, parse_or_code, run_command
 from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
-from t3vf_rl.eval.config import ConfigError
 from t3vf_rl.eval.diagnose._config import EXCLUDED_OPTIONS, DiagnoseConfig
 
 PROG = "t3vf-rl diagnose"
@@ -27,13 +26,7 @@ def parser() -> ConfigParser:
 
 def parse(argv: list[str]) -> DiagnoseConfig | int:
     """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
-    try:
-        return build_config(DiagnoseConfig, parser().parse_args(argv))
-    except ConfigError as err:
-        print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
-        return 2
-    except SystemExit as exit_:  # --help
-        return int(exit_.code or 0)
+    return parse_or_code(PROG, lambda: build_config(DiagnoseConfig, parser().parse_args(argv)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,9 +13,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.cli._args import configure_logging, parse_or_code, run_command
 from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser, parse_config
-from t3vf_rl.eval.config import ConfigError, EvalConfig
+from t3vf_rl.eval.config import EvalConfig
 
 PROG = "t3vf-rl eval"
 
@@ -39,13 +39,7 @@ def config_from_args(argv: Sequence[str], cls: type = EvalConfig, **kwargs: Any)
 
 def parse(argv: list[str], prog: str = PROG) -> EvalConfig | int:
     """The validated config, or an exit code (0 after ``--help``, 2 after an error message)."""
-    try:
-        return build_config(EvalConfig, parser(prog).parse_args(argv))
-    except ConfigError as err:
-        print(f"{prog}: error: {err} (see '{prog} --help')", file=sys.stderr)
-        return 2
-    except SystemExit as exit_:  # --help
-        return int(exit_.code or 0)
+    return parse_or_code(prog, lambda: build_config(EvalConfig, parser(prog).parse_args(argv)))
 
 
 def main(argv: list[str] | None = None) -> int:

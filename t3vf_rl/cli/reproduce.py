@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from t3vf_rl._fields import choice_field
-from t3vf_rl.cli._args import configure_logging, run_command
+from t3vf_rl.cli._args import configure_logging, parse_or_code, run_command
 from t3vf_rl.cli._builder import ConfigParser, build_config, build_parser
 from t3vf_rl.eval.config import ConfigError, EvalConfig, check_choice
 
@@ -167,14 +167,15 @@ def parser() -> ConfigParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``t3vf-rl reproduce``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def parse() -> tuple[ReproduceConfig, dict[str, Any]]:
         config = build_config(ReproduceConfig, parser().parse_args(argv))
-        chosen = _apply_hparams(config)
-    except ConfigError as err:
-        print(f"{PROG}: error: {err} (see '{PROG} --help')", file=sys.stderr)
-        return 2
-    except SystemExit as exit_:
-        return int(exit_.code or 0)
+        return config, _apply_hparams(config)
+
+    parsed = parse_or_code(PROG, parse)
+    if isinstance(parsed, int):
+        return parsed
+    config, chosen = parsed
     configure_logging(config.verbose)
     return run_command(PROG, lambda: _reproduce(config, argv, chosen))
 
