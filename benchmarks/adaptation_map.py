@@ -155,6 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="--results: the run tags to draw, in order")
     p.add_argument("--out", default="", help="PNG of the map (and the table next to it as .md)")
     args = p.parse_args(argv)
+    if args.results and not Path(args.results).is_dir():
+        p.error(f"--results: got {args.results!r}; expected a folder of <dim>-<tag> run directories")
     if args.results:
         extra_cells, extra_oracles = results_cells(Path(args.results), args.regimes)
         args.cell += extra_cells

@@ -34,10 +34,13 @@ def test_results_folder_pairs_each_regime_with_the_base_of_the_never_run(tmp_pat
     assert rows[1].endswith("+2 / −1 (p=1) |")  # the oracle's star: base vs oracle of camera-oracle
 
 
-def test_no_cell_is_an_error(tmp_path, amap):
+def test_no_cell_or_no_folder_is_an_error(tmp_path, amap, capsys):
     with pytest.raises(SystemExit) as err:
         amap.main(["--results", str(tmp_path)])
-    assert err.value.code == 2
+    assert err.value.code == 2 and "no cell: give --cell or --results" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        amap.main(["--results", str(tmp_path / "missing")])
+    assert err.value.code == 2 and "--results: got" in capsys.readouterr().err
 
 
 def test_shipped_continual_results_hold_the_documented_numbers(amap, capsys):
