@@ -135,6 +135,8 @@ def results_cells(root: Path, tags: Sequence[str]) -> tuple[list[tuple[str, str,
     cells, oracles = [], []
     dims = sorted({d.name.rsplit("-", 1)[0] for d in root.iterdir() if (d / "episodes.jsonl").exists()})
     for dim in dims:
+        if not (root / f"{dim}-never" / "episodes.jsonl").exists():
+            raise SystemExit(f"--results: {root} has {dim}-* runs but no {dim}-never run (the base episodes)")
         for tag in tags:
             if (root / f"{dim}-{tag}" / "episodes.jsonl").exists():
                 cells.append((dim, REGIMES.get(tag, tag), str(root / f"{dim}-never"), str(root / f"{dim}-{tag}")))
@@ -155,9 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="--results: the run tags to draw, in order")
     p.add_argument("--out", default="", help="PNG of the map (and the table next to it as .md)")
     args = p.parse_args(argv)
-    if args.results and not Path(args.results).is_dir():
-        p.error(f"--results: got {args.results!r}; expected a folder of <dim>-<tag> run directories")
     if args.results:
+        if not Path(args.results).is_dir():
+            p.error(f"--results: got {args.results!r}; expected a folder of <dim>-<tag> run directories")
         extra_cells, extra_oracles = results_cells(Path(args.results), args.regimes)
         args.cell += extra_cells
         args.oracle += extra_oracles

@@ -5,9 +5,9 @@ packages whose submodules import torch (``t3vf_rl.ttt``, ``t3vf_rl.eval.diagnose
 the HF backbone of ``t3vf_rl.modules``) re-export their names lazily.
 
 Examples:
-    >>> __getattr__ = lazy_getattr("json", {"dumps": ""}, {})
-    >>> __getattr__("dumps")({"a": 1})
-    '{"a": 1}'
+    >>> __getattr__ = lazy_getattr("json", {"JSONDecoder": "decoder"}, {})
+    >>> __getattr__("JSONDecoder").__module__
+    'json.decoder'
     >>> __getattr__("nope")
     Traceback (most recent call last):
     ...
@@ -24,13 +24,12 @@ __all__ = ["lazy_getattr"]
 
 
 def lazy_getattr(package: str, exports: Mapping[str, str], namespace: dict[str, Any]) -> Callable[[str], Any]:
-    """The module ``__getattr__`` of ``package``: ``exports`` maps a public name to its submodule
-    (``""``: the package itself); the value found is cached in ``namespace`` (the package's ``globals()``)."""
+    """The module ``__getattr__`` of ``package``: ``exports`` maps a public name to its submodule; the
+    value found is cached in ``namespace`` (the package's ``globals()``), so each name is looked up once."""
 
     def __getattr__(name: str) -> Any:
         if name in exports:
-            where = f"{package}.{exports[name]}" if exports[name] else package
-            value = getattr(importlib.import_module(where), name)
+            value = getattr(importlib.import_module(f"{package}.{exports[name]}"), name)
             namespace[name] = value
             return value
         raise AttributeError(f"module {package!r} has no attribute {name!r}")

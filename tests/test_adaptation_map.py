@@ -41,6 +41,9 @@ def test_no_cell_or_no_folder_is_an_error(tmp_path, amap, capsys):
     with pytest.raises(SystemExit) as err:
         amap.main(["--results", str(tmp_path / "missing")])
     assert err.value.code == 2 and "--results: got" in capsys.readouterr().err
+    _run(tmp_path / "camera-d025", "t3vf", {"a": True})
+    with pytest.raises(SystemExit, match="has camera-\\* runs but no camera-never run"):
+        amap.main(["--results", str(tmp_path)])
 
 
 def test_shipped_continual_results_hold_the_documented_numbers(amap, capsys):

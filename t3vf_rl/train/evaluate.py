@@ -96,17 +96,21 @@ def evaluate_episodes(
     env = policy_envs(per_env, image_size=image_size, max_instruction_length=max_len)
     it = InteractionType.RANDOM if mode == "random" else InteractionType.DETERMINISTIC
     old_gen = getattr(backbone, "generator", None)
-    # the collector runs the policy once while it is built (to learn its output keys): seeded after it
-    collector = Collector(env, make_policy(backbone), frames_per_batch=n, total_frames=-1,
-                          auto_register_policy_transforms=False, exploration_type=it)
-    backbone.generator = torch.Generator().manual_seed(seed)  # one stream for every env's K samples
     bar = tqdm(total=len(episodes), desc=f"eval[{mode}]", disable=not progress, dynamic_ncols=True)
+    collector = None
     try:
+        # the collector runs the policy once while it is built (to learn its output keys): that draw comes
+        # from a throwaway stream (not the caller's), and the episodes' stream is seeded after it
+        backbone.generator = torch.Generator()
+        collector = Collector(env, make_policy(backbone), frames_per_batch=n, total_frames=-1,
+                              auto_register_policy_transforms=False, exploration_type=it)
+        backbone.generator = torch.Generator().manual_seed(seed)  # one stream for every env's K samples
         with set_interaction_type(it):
             results = _rollout(collector, per_env, bar)
     finally:
         bar.close()
-        collector.shutdown(close_env=False)
+        if collector is not None:
+            collector.shutdown(close_env=False)
         env.close()
         backbone.generator = old_gen
     out = summarize(results)
