@@ -9,6 +9,7 @@ See ``docs/envs.md``.
 # First: render sets MUJOCO_GL (EGL by default) before anything imports mujoco or dm_control.
 import t3vf_rl.envs.render  # noqa: F401, I001
 
+from t3vf_rl.envs.batched_env import BatchedTabletopEnv  # noqa: E402
 from t3vf_rl.envs.benchmark_sets import EPISODE_SET_NAMES, get_episode_set, select_episodes  # noqa: E402
 from t3vf_rl.envs.dynamics import DYNAMICS_DIMENSIONS, DynamicsShift  # noqa: E402
 from t3vf_rl.envs.experts import (  # noqa: E402
@@ -37,6 +38,7 @@ register_envs()
 
 __all__ = [
     "ALL_DIMENSIONS",
+    "BatchedTabletopEnv",
     "DIMENSIONS",
     "DYNAMICS_DIMENSIONS",
     "LEVELS",

@@ -195,13 +195,18 @@ def _looked_ahead(task, state, offset: np.ndarray):
 def find_sims(env) -> list[TabletopSim]:
     """The :class:`~t3vf_rl.envs.TabletopSim` of every sub-env of ``env``, in batch order.
 
-    Accepts a ``TabletopEnv``, a ``SerialEnv`` of them, and ``TransformedEnv``
-    wrappers around either. ``ParallelEnv`` workers live in other processes.
+    Accepts a ``TabletopEnv``, a ``BatchedTabletopEnv``, a ``SerialEnv`` of
+    either, and ``TransformedEnv`` wrappers around them. ``ParallelEnv`` workers live in other processes.
     """
+    # lazily, as torchrl itself: the experts also serve the gym env
     from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+
+    from t3vf_rl.envs.batched_env import BatchedTabletopEnv
 
     while isinstance(env, TransformedEnv):
         env = env.base_env
+    if isinstance(env, BatchedTabletopEnv):
+        return list(env.sims)
     sim = getattr(env, "sim", None)
     if sim is not None and not isinstance(env, SerialEnv):
         return [sim]
@@ -217,7 +222,8 @@ def find_sims(env) -> list[TabletopSim]:
         for sub in env._envs:
             sims.extend(find_sims(sub))
         return sims
-    raise TypeError(f"env must be a TabletopEnv or a SerialEnv of them, got {type(env).__name__}.")
+    raise TypeError(f"env must be a TabletopEnv, a BatchedTabletopEnv or a SerialEnv of them, "
+                    f"got {type(env).__name__}.")
 
 
 def expert_actions(env) -> torch.Tensor:
@@ -234,7 +240,8 @@ class ScriptedExpert(TensorDictModuleBase):
     (``noise_std``, clipped back to ``[-1, 1]``) diversifies demonstrations.
 
     Args:
-        env: a ``TabletopEnv``, ``SerialEnv`` of them, or a ``TransformedEnv`` around either.
+        env: a ``TabletopEnv``, ``BatchedTabletopEnv``, ``SerialEnv`` of them, or a ``TransformedEnv``
+            around any of these.
         noise_std: standard deviation of the added action noise.
         seed: seed of the noise generator.
         action_key: where to write the action.

@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from t3vf_rl.envs._gl import gl_context_error  # noqa: E402
 
-__all__ = ["MAX_GL_SIZE", "SharedContextRenderer", "ensure_gl_backend", "release_gl_context"]
+__all__ = ["MAX_GL_SIZE", "RendererCache", "SharedContextRenderer", "ensure_gl_backend", "release_gl_context"]
 
 
 def ensure_gl_backend() -> None:
@@ -105,16 +105,24 @@ class SharedContextRenderer:
             finally:
                 release_gl_context()
 
-    def update_scene(self, data: mujoco.MjData, camera: int = -1) -> None:
-        """The scene of ``data`` seen from fixed camera ``camera`` (-1: the free camera)."""
+    def update_scene(self, data: mujoco.MjData, camera: int = -1, model: mujoco.MjModel | None = None) -> None:
+        """The scene of ``data`` seen from fixed camera ``camera`` (-1: the free camera).
+
+        ``model``: the model of ``data`` when it is not the one this renderer was made for, but a
+        model compiled from the same scene (a :class:`RendererCache` renderer shared by several
+        simulations). The ``MjrContext`` holds only what the compile fixed (textures, meshes, the
+        materials' texture maps); what an episode edits (camera, lights, material colours, geom
+        materials) is read from ``model`` into the scene here.
+        """
+        model = self.model if model is None else model
         cam = self.camera
         if camera == -1:
             cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-            mujoco.mjv_defaultFreeCamera(self.model, cam)
+            mujoco.mjv_defaultFreeCamera(model, cam)
         else:
             cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
             cam.fixedcamid = int(camera)
-        mujoco.mjv_updateScene(self.model, data, self.option, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value,
+        mujoco.mjv_updateScene(model, data, self.option, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value,
                                self.scene)
 
     def render(self) -> np.ndarray:
@@ -140,6 +148,54 @@ class SharedContextRenderer:
             self.close()
         except Exception:  # interpreter shutdown: the GL context may be gone first
             pass
+
+
+class RendererCache:
+    """Renderers shared by several simulations, one per compiled scene (``key``), least recently used kept.
+
+    A renderer's ``MjrContext`` holds what the compile of its model fixed (textures, meshes, the
+    materials' texture maps, the offscreen buffer), so it draws any model compiled from the same
+    scene, given that model at :meth:`SharedContextRenderer.update_scene`. N simulations of one
+    batched env then make one renderer per scene structure instead of N (each ~0.05 s and its GPU
+    buffers). Models of different scenes (other distractor geoms) need their own.
+
+    Args:
+        height, width: image size of the renderers.
+        capacity: renderers kept; the least recently used beyond it is closed (a later ``get`` remakes it).
+
+    Examples:
+        >>> from t3vf_rl.envs import TabletopSim
+        >>> cache = RendererCache(64, 64)
+        >>> a, b = TabletopSim(renderers=cache), TabletopSim(renderers=cache)
+        >>> a.renderer is b.renderer, len(cache)
+        (True, 1)
+        >>> cache.close()
+    """
+
+    def __init__(self, height: int, width: int, capacity: int = 12) -> None:
+        self.height, self.width, self.capacity = int(height), int(width), int(capacity)
+        self._renderers: dict = {}  # insertion order = recency (moved to the end on use)
+        self.builds = 0
+
+    def __len__(self) -> int:
+        return len(self._renderers)
+
+    def get(self, key: object, model: mujoco.MjModel) -> SharedContextRenderer:
+        """The renderer of scene ``key``, made from ``model`` (any model of that scene) on first use."""
+        r = self._renderers.pop(key, None)
+        if r is None:
+            r = SharedContextRenderer(model, self.height, self.width)
+            self.builds += 1
+        self._renderers[key] = r
+        if len(self._renderers) > self.capacity:
+            old = next(iter(self._renderers))
+            self._renderers.pop(old).close()
+        return r
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
 
 
 def _gl_context_module():

@@ -37,7 +37,7 @@ from t3vf_rl.envs.perturbations import (
     apply_noise,
     sample_episode,
 )
-from t3vf_rl.envs.render import SharedContextRenderer, ensure_gl_backend
+from t3vf_rl.envs.render import RendererCache, SharedContextRenderer, ensure_gl_backend
 from t3vf_rl.envs.scene import (
     BLOCK_HALF,
     BLOCK_NAMES,
@@ -84,12 +84,20 @@ class _Structure:
         "body_pos",
     )
 
-    def __init__(self, shapes: tuple, image_size: int) -> None:
+    def __init__(self, shapes: tuple, image_size: int, renderers: RendererCache | None = None) -> None:
+        self.shapes = shapes
         self.model, self.h = build_scene(shapes, image_size=image_size)
         self.data = mujoco.MjData(self.model)
-        self.renderer = SharedContextRenderer(self.model, image_size, image_size)
+        # with a cache shared by several sims the renderer is looked up at each use (the cache may
+        # have closed and remade it meanwhile); else this structure owns one
+        self._cache = renderers
+        self._own = None if renderers is not None else SharedContextRenderer(self.model, image_size, image_size)
         self.defaults = {f: getattr(self.model, f).copy() for f in self._FIELDS}
         self.headlight_ambient = self.model.vis.headlight.ambient.copy()
+
+    @property
+    def renderer(self) -> SharedContextRenderer:
+        return self._own if self._cache is None else self._cache.get(self.shapes, self.model)
 
     def restore(self) -> None:
         for f, v in self.defaults.items():
@@ -97,7 +105,8 @@ class _Structure:
         self.model.vis.headlight.ambient[:] = self.headlight_ambient
 
     def close(self) -> None:
-        self.renderer.close()
+        if self._own is not None:  # a shared cache's renderers are closed by its owner
+            self._own.close()
 
 
 #: Largest image side: the offscreen GL buffer is allocated at this size (larger ones fail inside MuJoCo).
@@ -110,6 +119,9 @@ class TabletopSim:
     Args:
         image_size: side of the square RGB observation (default 64).
         pool: variation pool (``"train"`` or ``"eval"``) of episodes whose spec has ``pool=None``.
+        renderers: a :class:`~t3vf_rl.envs.render.RendererCache` shared with other sims of the same
+            image size (one renderer per scene structure for all of them); ``None``: this sim
+            makes its own renderer per structure.
 
     Examples:
         >>> sim = TabletopSim()
@@ -122,13 +134,17 @@ class TabletopSim:
 
     renders: int = 0
 
-    def __init__(self, image_size: int = 64, pool: str = "eval") -> None:
+    def __init__(self, image_size: int = 64, pool: str = "eval", renderers: RendererCache | None = None) -> None:
         if not isinstance(image_size, (int, np.integer)) or not 8 <= image_size <= MAX_IMAGE_SIZE:
             raise ValueError(f"image_size must be an int in 8..{MAX_IMAGE_SIZE}, got {image_size!r}.")
         if pool not in ("train", "eval"):
             raise ValueError(f"pool must be 'train' or 'eval', got {pool!r}.")
+        if renderers is not None and (renderers.height, renderers.width) != (image_size, image_size):
+            raise ValueError(f"renderers make {renderers.height}x{renderers.width} images, "
+                             f"this sim {image_size}x{image_size}.")
         ensure_gl_backend()
         self.image_size = int(image_size)
+        self._renderers = renderers
         self.pool = pool
         self._structures: OrderedDict[tuple, _Structure] = OrderedDict()
         self.builds = 0  # number of compiled models (renderers) so far
@@ -146,7 +162,7 @@ class TabletopSim:
     def _structure(self, shapes: tuple) -> _Structure:
         s = self._structures.get(shapes)
         if s is None:
-            s = _Structure(shapes, self.image_size)
+            s = _Structure(shapes, self.image_size, self._renderers)
             self.builds += 1
             logger.debug("compiled scene structure %s (build #%d)", shapes, self.builds)
             self._structures[shapes] = s
@@ -316,7 +332,7 @@ class TabletopSim:
     def render_clean(self) -> np.ndarray:
         """The ``[H, W, 3]`` uint8 frame of the main camera, before sensor noise."""
         r = self.renderer
-        r.update_scene(self.data, camera=self._s.h.camera)
+        r.update_scene(self.data, camera=self._s.h.camera, model=self.model)  # a shared renderer draws this model
         TabletopSim.renders += 1
         return r.render()  # releases the GL context: the env may step in another thread next
 

@@ -17,7 +17,7 @@ from t3vf_rl.envs.queue import EpisodeSchedule, QueueView
 from t3vf_rl.envs.tabletop import ACTION_DIM, STATE_DIM, TabletopSim
 from t3vf_rl.envs.tasks import TASKS, get_task
 
-__all__ = ["TabletopEnv"]
+__all__ = ["TabletopEnv", "checked_episodes", "free_spec", "tabletop_specs"]
 
 
 def _as_tuple(key) -> tuple[str, ...]:
@@ -27,6 +27,52 @@ def _as_tuple(key) -> tuple[str, ...]:
 def _check_spec(spec: object) -> None:
     if not isinstance(spec, EpisodeSpec):
         raise TypeError(f"the episode queue handed out a {type(spec).__name__}, expected an EpisodeSpec.")
+
+
+def tabletop_specs(image_size: int, device: torch.device | str | None
+                   ) -> tuple[Composite, Bounded, Unbounded, Composite]:
+    """Observation, action, reward and done specs of one tabletop env (``batch_size=[]``).
+
+    The batched env expands them to ``[N]`` (:class:`~t3vf_rl.envs.BatchedTabletopEnv`).
+    """
+    h = w = int(image_size)
+    obs = Composite(device=device)
+    obs[_as_tuple(keys.IMAGE_KEY)] = Bounded(0, 255, shape=(3, h, w), dtype=torch.uint8, device=device)
+    obs[_as_tuple(keys.STATE_KEY)] = Unbounded(shape=(STATE_DIM,), dtype=torch.float32, device=device)
+    obs[_as_tuple(keys.INSTRUCTION_KEY)] = NonTensor(
+        shape=(), example_data=next(iter(TASKS.values())).instruction, device=device
+    )
+    obs[_as_tuple(keys.SUCCESS_KEY)] = Categorical(2, shape=(1,), dtype=torch.bool, device=device)
+    obs[_as_tuple(keys.EPISODE_ID_KEY)] = Unbounded(shape=(1,), dtype=torch.int64, device=device)
+    action = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=device)
+    return obs, action, Unbounded(shape=(1,), dtype=torch.float32, device=device), done_spec(device)
+
+
+def free_spec(task: str | None, rng: np.random.Generator) -> EpisodeSpec:
+    """A clean episode of ``task`` (a random task when None) with a seed drawn from ``rng``."""
+    task = task if task is not None else list(TASKS)[int(rng.integers(len(TASKS)))]
+    return EpisodeSpec(task, "clean", 0, int(rng.integers(2**31)))
+
+
+def checked_episodes(episodes: Sequence[EpisodeSpec] | QueueView | str | None
+                     ) -> list[EpisodeSpec] | QueueView | None:
+    """What an env's :class:`~t3vf_rl.envs.queue.EpisodeSchedule` takes: a vetted list, a queue or ``None``.
+
+    A set name becomes its list; a queue's specs are checked as they are handed out.
+    """
+    if isinstance(episodes, QueueView) or episodes is None:
+        return episodes
+    if isinstance(episodes, str):
+        from t3vf_rl.envs.benchmark_sets import get_episode_set
+
+        episodes = get_episode_set(episodes)
+    episodes = list(episodes)
+    for i, e in enumerate(episodes):
+        if not isinstance(e, EpisodeSpec):
+            raise TypeError(f"episodes[{i}] must be an EpisodeSpec, got {type(e).__name__}.")
+    if not episodes:
+        raise ValueError("episodes must not be empty.")
+    return episodes
 
 
 class TabletopEnv(EnvBase):
@@ -104,45 +150,13 @@ class TabletopEnv(EnvBase):
         self._rng = np.random.default_rng(seed)
 
     def _make_specs(self) -> None:
-        h = w = self.image_size
-        dev = self.device
-        obs = Composite(device=dev)
-        obs[_as_tuple(keys.IMAGE_KEY)] = Bounded(
-            0, 255, shape=(3, h, w), dtype=torch.uint8, device=dev
-        )
-        obs[_as_tuple(keys.STATE_KEY)] = Unbounded(
-            shape=(STATE_DIM,), dtype=torch.float32, device=dev
-        )
-        obs[_as_tuple(keys.INSTRUCTION_KEY)] = NonTensor(
-            shape=(), example_data=next(iter(TASKS.values())).instruction, device=dev
-        )
-        obs[_as_tuple(keys.SUCCESS_KEY)] = Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
-        obs[_as_tuple(keys.EPISODE_ID_KEY)] = Unbounded(shape=(1,), dtype=torch.int64, device=dev)
-        self.observation_spec = obs
-        self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32, device=dev)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=dev)
-        self.done_spec = done_spec(dev)
+        (self.observation_spec, self.action_spec, self.reward_spec,
+         self.done_spec) = tabletop_specs(self.image_size, self.device)
 
     # ------------------------------------------------------------------ episodes
     def set_episodes(self, episodes: Sequence[EpisodeSpec] | QueueView | str | None) -> None:
         """Run ``episodes`` from the next reset on (``None`` returns to free-running)."""
-        if isinstance(episodes, QueueView):
-            self._schedule.set(episodes)
-            return
-        if isinstance(episodes, str):
-            from t3vf_rl.envs.benchmark_sets import get_episode_set
-
-            episodes = get_episode_set(episodes)
-        if episodes is not None:
-            episodes = list(episodes)
-            for i, e in enumerate(episodes):
-                if not isinstance(e, EpisodeSpec):
-                    raise TypeError(
-                        f"episodes[{i}] must be an EpisodeSpec, got {type(e).__name__}."
-                    )
-            if not episodes:
-                raise ValueError("episodes must not be empty.")
-        self._schedule.set(episodes)
+        self._schedule.set(checked_episodes(episodes))
 
     @property
     def episode_spec(self) -> EpisodeSpec | None:
@@ -154,10 +168,7 @@ class TabletopEnv(EnvBase):
 
     def _free_spec(self) -> EpisodeSpec:
         """A clean episode of ``task`` (a random task when None) with a random seed."""
-        task = (
-            self.task if self.task is not None else list(TASKS)[int(self._rng.integers(len(TASKS)))]
-        )
-        return EpisodeSpec(task, "clean", 0, int(self._rng.integers(2**31)))
+        return free_spec(self.task, self._rng)
 
     # ------------------------------------------------------------------ EnvBase
     def _output(self, obs: dict) -> TensorDict:
