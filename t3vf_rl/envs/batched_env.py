@@ -151,9 +151,11 @@ class BatchedTabletopEnv(EnvBase):
                 "done": torch.from_numpy(self._terminated | self._truncated).unsqueeze(-1),
             },
             batch_size=self.batch_size,
+            device=self.device,  # moves the tensors if it is not the CPU
         )
-        out.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(list(self._instructions)))
-        return out if self.device == torch.device("cpu") else out.to(self.device)
+        # with its device: a stack without one cannot be merged with the env's own (partial resets)
+        out.set(keys.INSTRUCTION_KEY, NonTensorStack.from_list(list(self._instructions)).to(self.device))
+        return out
 
     def _observe(self, i: int, obs: dict) -> None:
         self._image[i] = obs["image"]
@@ -184,7 +186,7 @@ class BatchedTabletopEnv(EnvBase):
             obs, reward[i], self._terminated[i], self._truncated[i] = self.sims[i].step(actions[i])
             self._observe(i, obs)
         out = self._output()
-        out.set("reward", torch.from_numpy(reward).unsqueeze(-1).to(out.device))
+        out.set("reward", torch.from_numpy(reward).unsqueeze(-1))
         return out
 
     def _seed_rngs(self, seed: int | None, static_seed: bool = False) -> int | None:

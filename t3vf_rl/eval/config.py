@@ -53,6 +53,9 @@ EVAL_METHODS: tuple[str, ...] = ("base", "ttt", "ttt-fixed", "t3vf", "oracle")
 GATE_MODES: tuple[str, ...] = ("rolling", "history")
 #: Where the episodes run (``--backend``): this process, or Ray actors (:mod:`t3vf_rl.eval.ray_backend`).
 BACKENDS: tuple[str, ...] = ("local", "ray")
+#: How the --num-envs envs of a run are stepped (``--env-backend``): a ``SerialEnv`` of one env per
+#: simulation, or one batched env (a suite's ``make_batched_env``, e.g. the tabletop's ``BatchedTabletopEnv``).
+ENV_BACKENDS: tuple[str, ...] = ("serial", "batched")
 #: How episodes reach the envs (``--assignment``): a queue shared by the envs, fixed per-env lists, or
 #: the queue whenever results cannot depend on it (``--reset-policy episode`` and a suite that supports it).
 ASSIGNMENTS: tuple[str, ...] = ("auto", "shared", "static")
@@ -110,6 +113,8 @@ class EvalConfig:
     """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
     env_processes: bool = False
     """Step the --num-envs envs of each run in worker processes (TorchRL ParallelEnv, forkserver start) instead of one SerialEnv in this process; episodes then go to fixed per-env lists."""
+    env_backend: str = choice_field(ENV_BACKENDS, "serial")
+    """How the --num-envs envs of a run are stepped in this process: serial (a TorchRL SerialEnv of one env per simulation) or batched (one env of batch size N holding the N simulations, sharing their renderers; the suite must offer it, the tabletop suite does). Same per-episode results."""
     assignment: str = choice_field(ASSIGNMENTS, "auto")
     """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
     backend: str = choice_field(BACKENDS, "local")
@@ -194,6 +199,10 @@ class EvalConfig:
         self._check_ttt_and_gate()
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
+        check_choice("--env-backend", self.env_backend, ENV_BACKENDS)
+        if self.env_processes and self.env_backend != "serial":
+            raise ConfigError(f"--env-backend: got {self.env_backend!r} with --env-processes; the worker "
+                              "processes step one env each: use --env-backend serial")
         if self.env_processes and self.assignment == "shared":
             raise ConfigError("--assignment: got 'shared' with --env-processes; the episode queue is shared "
                               "by the envs of one process only: use auto or static")
@@ -260,5 +269,5 @@ NON_RESULT_FIELDS: frozenset[str] = frozenset(
     {"num_envs", "output_dir", "chunk", "videos", "plots", "progress", "device", "episodes",
      "dimensions", "levels", "tasks", "methods", "threads", "split", "max_memory_gb", "verbose",
      "backend", "workers", "address", "gpus_per_worker", "overlap", "assignment",
-     "env_processes"}
+     "env_processes", "env_backend"}
 )

@@ -73,6 +73,15 @@ def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):
     return suite.make_env(episodes, image_size=image_size)
 
 
+def _make_batched_env(suite: Suite, image_size: int, env_episodes: Sequence[Any]):
+    """``suite.make_batched_env``: one env of batch size ``len(env_episodes)``, env ``i`` running ``env_episodes[i]``."""
+    make = getattr(suite, "make_batched_env", None)
+    if make is None:
+        raise ConfigError(f"--env-backend: got 'batched', but suite {getattr(suite, 'name', suite)!r} has no "
+                          "batched env (make_batched_env): use --env-backend serial")
+    return make(env_episodes, image_size=image_size)
+
+
 #: Modules the forkserver imports once, before it forks env workers: each worker then starts in
 #: ~0.5 s instead of importing torch itself (a spawned worker took ~7 s here, 29 s under load).
 #: Importing mujoco makes no EGL display (the first renderer does); one made before a fork would hang.
@@ -188,7 +197,9 @@ class MethodRun:
         env_kwargs = ([{"episodes": self.view}] * n if self.view is not None
                       else [{"episodes": lst} for lst in self.lists])
         make = functools.partial(_make_env, suite, image_size)
-        if config.env_processes:  # the envs step in worker processes, in parallel (TorchRL ParallelEnv)
+        if config.env_backend == "batched":  # one env of batch size n holding the n simulations
+            base_env = _make_batched_env(suite, image_size, [kw["episodes"] for kw in env_kwargs])
+        elif config.env_processes:  # the envs step in worker processes, in parallel (TorchRL ParallelEnv)
             base_env = ParallelEnv(n, make, create_env_kwargs=env_kwargs, mp_start_method=forkserver_start(),
                                    num_threads=torch.get_num_threads())
         else:

@@ -58,4 +58,9 @@ class Suite(Protocol):
         the envs of one run, ``EPISODE_ID_KEY`` = the index in the queue); the
         runner then hands episodes to whichever env resets next. Optional: a
         suite without the attribute gets fixed lists.
+
+        Optional too: ``make_batched_env(env_episodes, *, image_size)``, one env
+        of batch size ``len(env_episodes)`` whose env ``i`` runs
+        ``env_episodes[i]`` (a list, or the run's shared queue view) as
+        ``make_env`` would; ``--env-backend batched`` needs it.
         """

@@ -56,6 +56,18 @@ class TabletopSuite:
             return TabletopEnv(image_size=image_size, episodes=episodes.map(operator.attrgetter("spec")))
         return TabletopEnv(image_size=image_size, episodes=[e.spec for e in episodes])
 
+    def make_batched_env(self, env_episodes: Sequence[Sequence[EvalEpisode]], *, image_size: int):
+        """One :class:`~t3vf_rl.envs.BatchedTabletopEnv` whose env ``i`` runs ``env_episodes[i]`` as :meth:`make_env` would.
+
+        Optional part of a :class:`Suite` (``--env-backend batched``); an entry may be a shared
+        :class:`~t3vf_rl.envs.queue.QueueView` (the same one for every env).
+        """
+        from t3vf_rl.envs import BatchedTabletopEnv, QueueView
+
+        specs = [e.map(operator.attrgetter("spec")) if isinstance(e, QueueView) else [x.spec for x in e]
+                 for e in env_episodes]
+        return BatchedTabletopEnv(len(specs), image_size=image_size, env_episodes=specs)
+
     @property
     def dimensions(self) -> tuple[str, ...]:
         from t3vf_rl.envs import DIMENSIONS
