@@ -20,7 +20,7 @@ def _run(tmp_path, name, eps, **kw):
     return store.records
 
 
-@pytest.mark.parametrize("assignment", ["shared", "static"])
+@pytest.mark.parametrize("assignment", ["shared", pytest.param("static", marks=pytest.mark.slow)])
 def test_batched_env_gives_the_serial_envs_per_episode_results(tmp_path, assignment):
     # 4 short episodes (lift_red: horizon 40) over several perturbations, a layout one among them
     eps = [e for e in TabletopSuite().episodes("eval") if e.task == "lift_red"]
