@@ -147,7 +147,7 @@ class TabletopSim:
         self._renderers = renderers
         self.pool = pool
         self._structures: OrderedDict[tuple, _Structure] = OrderedDict()
-        self.builds = 0  # number of compiled models (renderers) so far
+        self.builds = 0  # number of compiled models so far (renderers too, unless a shared cache makes them)
         self._s: _Structure = self._structure(())
         self.config: EpisodeConfig | None = None
         self.task: TaskDef | None = None
