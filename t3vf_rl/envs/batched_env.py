@@ -167,15 +167,13 @@ class BatchedTabletopEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get("_reset", None)
         envs = (range(self.num_envs) if mask is None
                 else np.flatnonzero(mask.reshape(self.num_envs, -1).any(-1).cpu().numpy()))
-        for i in envs:  # only the per-simulation work loops; the bookkeeping is per array
-            spec, self._ids[i] = self._schedules[i].next(
-                lambda i=i: free_spec(self.task, self._rngs[i]), check=_check_spec
-            )
+        for i in envs:  # the per-simulation work: its episode, its MuJoCo reset and render
+            schedule = self._schedules[i]
+            spec, self._ids[i] = schedule.next(lambda i=i: free_spec(self.task, self._rngs[i]), check=_check_spec)
             self._observe(i, self.sims[i].reset(spec))
+            self._held[i] = self._ids[i] < 0 and schedule.scheduled  # nothing left to run: hold still
         envs = np.asarray(envs, dtype=np.int64)
         self._terminated[envs] = self._truncated[envs] = False
-        scheduled = np.array([s.scheduled for s in self._schedules])
-        self._held[envs] = (self._ids[envs] < 0) & scheduled[envs]
         return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -156,3 +156,25 @@ def test_free_running_seeds_follow_the_serial_env_seed_chain():
     finally:
         env.close()
         ref.close(raise_if_closed=False)
+
+
+def test_a_shared_renderer_draws_each_sims_own_model_even_after_eviction():
+    from t3vf_rl.envs import TabletopSim
+    from t3vf_rl.envs.render import RendererCache
+
+    cache = RendererCache(64, 64, capacity=1)  # two structures, one slot: each render may remake one
+    shared = [TabletopSim(renderers=cache) for _ in range(2)]
+    own = [TabletopSim() for _ in range(2)]
+    try:
+        for spec in (EPISODES[2], EPISODES[3], EPISODES[1]):  # light, then layout beside it, then noise
+            for a, b, s in zip(shared, own, (spec, EPISODES[0]), strict=True):
+                assert (a.reset(s)["image"] == b.reset(s)["image"]).all()
+            for a, b in zip(shared, own, strict=True):
+                assert (a.step([0.5, 0, -0.5, 1])[0]["image"] == b.step([0.5, 0, -0.5, 1])[0]["image"]).all()
+        assert len(cache) == 1 and cache.builds > 2
+        with pytest.raises(ValueError, match="renderers make 64x64 images, this sim 32x32"):
+            TabletopSim(image_size=32, renderers=cache)
+    finally:
+        for s in shared + own:
+            s.close()
+        cache.close()
