@@ -1,9 +1,9 @@
 """``--env-backend batched``: one ``BatchedTabletopEnv`` gives the per-episode results of the ``SerialEnv``."""
 
 import pytest
+from mocks import TinyBackbone
 
 from eval.fakes import FakeSuite, tiny_backbone
-from mocks import TinyBackbone
 from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.eval.config import ConfigError, EvalConfig
 from t3vf_rl.eval.runner import RecordStore, TabletopSuite, evaluate
