@@ -101,7 +101,7 @@ class ProcessEnv(EnvBase):
         >>> import functools
         >>> from t3vf_rl.envs import BatchedTabletopEnv, get_episode_set
         >>> eps = get_episode_set("eval")[:2]
-        >>> env = ProcessEnv(functools.partial(BatchedTabletopEnv, 2, episodes=eps), start_method="spawn")
+        >>> env = ProcessEnv(functools.partial(BatchedTabletopEnv, 2, episodes=eps), start_method="forkserver")
         >>> td = env.rollout(3)
         >>> td["next", "observation", "image"].shape
         torch.Size([2, 3, 3, 64, 64])

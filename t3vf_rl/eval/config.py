@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,8 +55,9 @@ GATE_MODES: tuple[str, ...] = ("rolling", "history")
 #: Where the episodes run (``--backend``): this process, or Ray actors (:mod:`t3vf_rl.eval.ray_backend`).
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: How the --num-envs envs of a run are stepped (``--env-backend``): a ``SerialEnv`` of one env per
-#: simulation, or one batched env (a suite's ``make_batched_env``, e.g. the tabletop's ``BatchedTabletopEnv``).
-ENV_BACKENDS: tuple[str, ...] = ("serial", "batched")
+#: simulation, one batched env (a suite's ``make_batched_env``, e.g. the tabletop's ``BatchedTabletopEnv``),
+#: or that batched env in one worker process per env group (``process``, :mod:`t3vf_rl.eval.overlap`).
+ENV_BACKENDS: tuple[str, ...] = ("serial", "batched", "process")
 #: How episodes reach the envs (``--assignment``): a queue shared by the envs, fixed per-env lists, or
 #: the queue whenever results cannot depend on it (``--reset-policy episode`` and a suite that supports it).
 ASSIGNMENTS: tuple[str, ...] = ("auto", "shared", "static")
@@ -72,6 +74,14 @@ _TTT, _GATE = TTTConfig(), GateConfig()
 #: Choices of ``--optimizer`` / ``--reset-policy``: the trainer's own (:mod:`t3vf_rl.ttt.config`).
 OPTIMIZER_CHOICES: tuple[str, ...] = OPTIMIZERS
 RESET_CHOICES: tuple[str, ...] = RESET_POLICIES
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one, else the CPU count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity call (macOS, Windows)
+        return os.cpu_count() or 1
 
 
 def effective_rho(rho: float | None, gate_mode: str) -> float:
@@ -110,11 +120,11 @@ class EvalConfig:
     num_envs: int = 8
     """Envs stepped together in one SerialEnv (one adaptation slot each)."""
     overlap: int = 0
-    """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off; >= 2 splits --num-envs into that many groups)."""
+    """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off, or with --env-backend process one group per usable CPU core; >= 2 splits --num-envs into that many groups)."""
     env_processes: bool = False
     """Step the --num-envs envs of each run in worker processes (TorchRL ParallelEnv, forkserver start) instead of one SerialEnv in this process; episodes then go to fixed per-env lists."""
     env_backend: str = choice_field(ENV_BACKENDS, "serial")
-    """How the --num-envs envs of a run are stepped in this process: serial (a TorchRL SerialEnv of one env per simulation) or batched (one env of batch size N holding the N simulations, sharing their renderers; the suite must offer it, the tabletop suite does). Same per-episode results."""
+    """How the --num-envs envs of a run are stepped: serial (a TorchRL SerialEnv of one env per simulation, in this process), batched (one env of batch size N holding the N simulations, sharing their renderers; the suite must offer it, the tabletop suite does), or process (the envs in --overlap groups, each group's simulations in one batched env in its own worker process, stepped while another group's forward runs here; --overlap 0 picks one group per usable CPU core, at most --num-envs; fixed per-env episode lists). Same per-episode results."""
     assignment: str = choice_field(ASSIGNMENTS, "auto")
     """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
     backend: str = choice_field(BACKENDS, "local")
@@ -202,10 +212,16 @@ class EvalConfig:
         check_choice("--env-backend", self.env_backend, ENV_BACKENDS)
         if self.env_processes and self.env_backend != "serial":
             raise ConfigError(f"--env-backend: got {self.env_backend!r} with --env-processes; the worker "
-                              "processes step one env each: use --env-backend serial")
-        if self.env_processes and self.assignment == "shared":
-            raise ConfigError("--assignment: got 'shared' with --env-processes; the episode queue is shared "
-                              "by the envs of one process only: use auto or static")
+                              "processes step one env each: use --env-backend serial (or --env-backend process "
+                              "without --env-processes: one worker process per env group)")
+        for flag, on in (("--env-processes", self.env_processes),
+                         ("--env-backend process", self.env_backend == "process")):
+            if on and self.assignment == "shared":
+                raise ConfigError(f"--assignment: got 'shared' with {flag}; the episode queue is shared "
+                                  "by the envs of one process only: use auto or static")
+        if self.env_backend == "process" and "oracle" in self.methods:
+            raise ConfigError("--env-backend: got 'process' with --methods oracle; the oracle reads the "
+                              "simulations in this process: use --env-backend serial or batched")
         if self.assignment == "shared" and self.reset_policy in CONTINUAL_POLICIES:
             raise ConfigError(f"--assignment: got 'shared' with --reset-policy {self.reset_policy}; q carried from episode "
                               "to episode makes results depend on which env ran what before: use static or auto")
@@ -244,6 +260,26 @@ class EvalConfig:
         if self.output_dir:
             check_output_dir("--output-dir", self.output_dir)
         return self
+
+    def env_groups(self, cores: int | None = None) -> int:
+        """Env groups of a run (:mod:`t3vf_rl.eval.overlap`): ``--overlap``, or its automatic value.
+
+        With ``--env-backend process`` and ``--overlap 0``: one group (one worker
+        process) per usable CPU core (``cores``, default the cores this process may
+        run on), at least 2 so that one group's env steps overlap another's forward,
+        at most ``--num-envs``.
+
+        Examples:
+            >>> EvalConfig(num_envs=8, overlap=2).env_groups(), EvalConfig(num_envs=8).env_groups()
+            (2, 0)
+            >>> [EvalConfig(num_envs=n, env_backend="process").env_groups(cores=4) for n in (1, 3, 8)]
+            [1, 3, 4]
+        """
+        if self.overlap or self.env_backend != "process":
+            return self.overlap
+        if cores is None:
+            cores = usable_cores()
+        return max(1, min(self.num_envs, max(2, cores)))
 
     def _check_ttt_and_gate(self) -> None:
         """The test-time settings' own checks (:mod:`t3vf_rl.ttt.config`); an unset (None) one is not checked.

@@ -73,13 +73,29 @@ def _make_env(suite: Suite, image_size: int, episodes: Sequence[EvalEpisode]):
     return suite.make_env(episodes, image_size=image_size)
 
 
+def _check_batched(suite: Suite, backend: str) -> None:
+    if getattr(suite, "make_batched_env", None) is None:
+        raise ConfigError(f"--env-backend: got {backend!r}, but suite {getattr(suite, 'name', suite)!r} has no "
+                          "batched env (make_batched_env): use --env-backend serial")
+
+
 def _make_batched_env(suite: Suite, image_size: int, env_episodes: Sequence[Any]):
     """``suite.make_batched_env``: one env of batch size ``len(env_episodes)``, env ``i`` running ``env_episodes[i]``."""
-    make = getattr(suite, "make_batched_env", None)
-    if make is None:
-        raise ConfigError(f"--env-backend: got 'batched', but suite {getattr(suite, 'name', suite)!r} has no "
-                          "batched env (make_batched_env): use --env-backend serial")
-    return make(env_episodes, image_size=image_size)
+    _check_batched(suite, "batched")
+    return suite.make_batched_env(env_episodes, image_size=image_size)
+
+
+def _make_process_env(suite: Suite, image_size: int, env_lists: Sequence[Sequence[EvalEpisode]]):
+    """The batched env of :func:`_make_batched_env` built and stepped in one worker process (``--env-backend process``).
+
+    The suite and the episode lists are pickled to the worker, which builds the
+    env there (its renderers and EGL context never exist in this process).
+    """
+    from t3vf_rl.envs.process_env import ProcessEnv
+
+    _check_batched(suite, "process")  # here, before a worker starts
+    make = functools.partial(_make_batched_env, suite, image_size, [list(lst) for lst in env_lists])
+    return ProcessEnv(make, start_method=forkserver_start())
 
 
 #: Modules the forkserver imports once, before it forks env workers: each worker then starts in
@@ -199,6 +215,11 @@ class MethodRun:
         make = functools.partial(_make_env, suite, image_size)
         if config.env_backend == "batched":  # one env of batch size n holding the n simulations
             base_env = _make_batched_env(suite, image_size, [kw["episodes"] for kw in env_kwargs])
+        elif config.env_backend == "process":  # that env in one worker process (fixed lists: no queue here)
+            if self.view is not None:
+                raise ConfigError("--env-backend: got 'process' with a shared episode queue; the queue lives "
+                                  "in this process: use --assignment static or auto")
+            base_env = _make_process_env(suite, image_size, self.lists)
         elif config.env_processes:  # the envs step in worker processes, in parallel (TorchRL ParallelEnv)
             base_env = ParallelEnv(n, make, create_env_kwargs=env_kwargs, mp_start_method=forkserver_start(),
                                    num_threads=torch.get_num_threads())

@@ -85,7 +85,7 @@ class OverlappedRun:
         self.runs: list[MethodRun] = []
         self.env_index: list[list[int]] = []  # group -> local env -> global env
         try:
-            for envs in split_groups(len(lists), max(1, config.overlap)):
+            for envs in split_groups(len(lists), max(1, config.env_groups())):
                 if envs:
                     self.runs.append(MethodRun(name, method, [lists[i] for i in envs], backbone, suite, config,
                                                video_targets=video_targets, **kwargs))

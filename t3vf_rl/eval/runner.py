@@ -92,7 +92,9 @@ def shares_episodes(config: EvalConfig, suite: Suite) -> bool:
         >>> shares_episodes(EvalConfig(), TabletopSuite()), shares_episodes(EvalConfig(reset_policy="never"), TabletopSuite())
         (True, False)
     """
-    able = bool(getattr(suite, "shares_episodes", False)) and not config.env_processes
+    # worker-process envs cannot take from a queue that lives in this process
+    able = (bool(getattr(suite, "shares_episodes", False)) and not config.env_processes
+            and config.env_backend != "process")
     if config.assignment == "shared" and not able:
         raise ConfigError(f"--assignment: got 'shared' but suite {getattr(suite, 'name', suite)!r} has no "
                           "shares_episodes (its make_env takes fixed lists only): use static or auto")
@@ -149,7 +151,7 @@ def iter_records(
 
                 check_oracle(suite, backbone)
                 wrap = oracle_wrapper(suite, config, lists)
-            elif config.overlap:  # env groups stepped concurrently (env steps beside the forwards)
+            elif config.env_groups() >= 2:  # env groups stepped concurrently (env steps beside the forwards)
                 from t3vf_rl.eval.overlap import OverlappedRun as run_cls
             kwargs = {"wrap_policy": wrap} if wrap is not None else {}
             runs.append(run_cls(name, method_for(name, config, fixed_threshold), lists, backbone, suite,
