@@ -10,7 +10,8 @@ Two measurements, both through the real evaluation pipeline (``run_evaluation``)
    (default 8) envs (with fixed per-env lists, ``--assignment static``, and
    with the default shared episode queue), in ``ParallelEnv`` worker
    processes (``--env-processes``), overlapped (``--overlap`` groups of those envs stepped
-   concurrently), and on Ray with ``--ray-workers`` (default 1 and 2) workers
+   concurrently), each group's simulations in one worker process (``--env-backend process``), in one
+   batched env (``--env-backend batched``), and on Ray with ``--ray-workers`` (default 1 and 2) workers
    of ``--batch-envs`` envs each: episodes/hour, the ratio to 1 env, and
    whether every episode's result (success, steps, updates, accept rate) is
    identical to the 1-env run. Goals (issue 12): best configuration >= 3x one
@@ -62,7 +63,15 @@ def _scale_configs(args) -> list[tuple[str, dict]]:
                (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap}),
                (f"{n} envs in worker processes", {"num_envs": n, "env_processes": True}),
                (f"overlapped, {n} envs in worker processes ({args.overlap} groups)",
-                {"num_envs": n, "env_processes": True, "overlap": args.overlap})]
+                {"num_envs": n, "env_processes": True, "overlap": args.overlap}),
+               # each group's simulations in one worker process, pipelined with the other groups' forward
+               (f"{n} envs in {args.overlap} group worker processes",
+                {"num_envs": n, "env_backend": "process", "overlap": args.overlap}),
+               (f"{n} envs in group worker processes (groups from the cores)",
+                {"num_envs": n, "env_backend": "process"})]
+    configs += [(f"in-process, {n} envs, batched env", {"num_envs": n, "env_backend": "batched"})]
+    if args.only:
+        configs = [configs[0], *[c for c in configs[1:] if any(s in c[0] for s in args.only)]]
     for w in args.ray_workers:
         configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w}))
     return configs
@@ -140,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overhead-episodes", type=int, default=16)
     p.add_argument("--overhead-envs", type=int, default=8)
     p.add_argument("--skip", nargs="*", default=[], choices=["overhead", "batching"])
+    p.add_argument("--only", nargs="*", default=[],
+                   help="scaling configurations to run besides 1 env: those whose name contains one of these")
     p.add_argument("--out", default="", help="also write the markdown report here")
     p.add_argument("--json", default="", help="also write the raw numbers here")
     args = p.parse_args(argv)

@@ -5,7 +5,7 @@ simulations in one process (one :class:`~t3vf_rl.envs.BatchedTabletopEnv` of
 batch ``[N]``) without reshaping ``ParallelEnv``'s ``[1, N]`` batch,
 ``ProcessEnv`` is a small EnvBase whose ``_reset`` / ``_step`` send their inputs
 (the ``"_reset"`` mask, the action and state keys) to the worker over a pipe
-and return the worker env's output. The specs are the worker env's, so the
+and return the worker env's output, both as numpy arrays and lists. The specs are the worker env's, so the
 EnvBase wrappers of this process (done handling, partial resets, transforms)
 see the same env as in-process.
 
@@ -25,7 +25,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase, is_non_tensor
 from torchrl.envs import EnvBase
 
 __all__ = ["ProcessEnv", "WorkerError"]
@@ -40,8 +40,47 @@ class WorkerError(RuntimeError):
 
 def _send(conn: Connection, obj: Any) -> None:
     # plain pickle, not the multiprocessing pickler: the latter moves every tensor to shared memory
-    # (a new segment per tensor per step), slower than copying a few small tensors
+    # (a new segment per tensor per step), slower than copying a few small arrays
     conn.send_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _pack(td: TensorDictBase | None) -> Any:
+    """``td`` as numpy arrays and lists (pickled as raw buffers: a pickled tensor costs ~0.3 ms to load).
+
+    Examples:
+        >>> from tensordict import NonTensorStack, TensorDict
+        >>> td = TensorDict({"a": torch.ones(2, 3), ("n", "b"): torch.zeros(2, 1, dtype=torch.bool)}, [2])
+        >>> td.set("s", NonTensorStack.from_list(["x", "y"]))
+        >>> out = _unpack(pickle.loads(pickle.dumps(_pack(td))))
+        >>> sorted(out.keys(True, True)), out["s"].tolist(), out.batch_size
+        (['a', ('n', 'b')], ['x', 'y'], torch.Size([2]))
+    """
+    if td is None:
+        return None
+    leaves: list[tuple[Any, str, Any]] = []
+    for key in td.keys(include_nested=True):
+        value = td.get(key)
+        if is_non_tensor(value):
+            leaves.append((key, "list", value.tolist()))
+        elif isinstance(value, torch.Tensor):
+            try:
+                leaves.append((key, "numpy", value.detach().cpu().numpy()))
+            except (TypeError, RuntimeError):  # no numpy dtype (bfloat16): the tensor itself
+                leaves.append((key, "tensor", value))
+    return tuple(td.batch_size), td.device, leaves
+
+
+def _unpack(packed: Any) -> TensorDictBase | None:
+    if packed is None:
+        return None
+    batch_size, device, leaves = packed
+    out = TensorDict({}, batch_size=batch_size, device=device)
+    for key, kind, value in leaves:
+        if kind == "list":
+            out.set(key, NonTensorStack.from_list(value).to(device) if batch_size else NonTensorData(value))
+        else:
+            out.set(key, torch.from_numpy(value) if kind == "numpy" else value)
+    return out
 
 
 def _worker(conn: Connection, make: Callable[[], EnvBase]) -> None:
@@ -60,9 +99,9 @@ def _worker(conn: Connection, make: Callable[[], EnvBase]) -> None:
                 if cmd == "close":
                     break
                 if cmd == "reset":
-                    out: Any = env._reset(arg)
+                    out: Any = _pack(env._reset(_unpack(arg)))
                 elif cmd == "step":
-                    out = env._step(arg)
+                    out = _pack(env._step(_unpack(arg)))
                 elif cmd == "seed":
                     out = env.set_seed(*arg)
                 else:
@@ -150,13 +189,13 @@ class ProcessEnv(EnvBase):
         if tensordict is None:
             return None
         keys = [*extra, *self.full_state_spec.keys(True, True)]
-        return tensordict.select(*keys, strict=False).copy()
+        return _pack(tensordict.select(*keys, strict=False))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        return self._call(("reset", self._inputs(tensordict, "_reset")))
+        return _unpack(self._call(("reset", self._inputs(tensordict, "_reset"))))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(("step", self._inputs(tensordict, *self.full_action_spec.keys(True, True))))
+        return _unpack(self._call(("step", self._inputs(tensordict, *self.full_action_spec.keys(True, True)))))
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         return self._call(("seed", (seed, static_seed)))
