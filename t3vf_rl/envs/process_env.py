@@ -50,10 +50,10 @@ def _pack(td: TensorDictBase | None) -> Any:
     Examples:
         >>> from tensordict import NonTensorStack, TensorDict
         >>> td = TensorDict({"a": torch.ones(2, 3), ("n", "b"): torch.zeros(2, 1, dtype=torch.bool)}, [2])
-        >>> td.set("s", NonTensorStack.from_list(["x", "y"]))
+        >>> _ = td.set("s", NonTensorStack.from_list(["x", "y"]))
         >>> out = _unpack(pickle.loads(pickle.dumps(_pack(td))))
-        >>> sorted(out.keys(True, True)), out["s"].tolist(), out.batch_size
-        (['a', ('n', 'b')], ['x', 'y'], torch.Size([2]))
+        >>> list(out.keys(True, True)), out["s"].tolist(), out.batch_size, (out == td).all()
+        (['a', ('n', 'b')], ['x', 'y'], torch.Size([2]), True)
     """
     if td is None:
         return None
