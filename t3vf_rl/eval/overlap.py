@@ -17,7 +17,14 @@ keyed by the episode and q is reset per episode; only which episodes share a
 batched forward changes, which moves the TTT loss by float rounding only
 (tested in ``tests/eval/test_overlap.py``).
 
-Departure from the issue's suggestion: the envs step in threads of this
+With ``--env-backend process`` each group's simulations live in one worker
+process instead (one :class:`~t3vf_rl.envs.process_env.ProcessEnv` holding
+the group's batched env): a group's thread then waits on its pipe with the GIL
+released while the simulations step there, render included, so one group's
+env steps truly run beside another group's forward. ``--overlap 0`` then
+picks the groups from the cores (:meth:`~t3vf_rl.eval.config.EvalConfig.env_groups`).
+
+Threads alone (the default backends): the envs step in threads of this
 process, not in TorchRL ``ParallelEnv`` worker processes. On the 2-core
 machine this was built on, a forked ``ParallelEnv`` of tabletop envs hangs
 (an EGL display inherited across ``fork``) and a spawned one took minutes to
