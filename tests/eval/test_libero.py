@@ -2,7 +2,8 @@
 
 Run with ``python -m pytest -m slow tests/eval/test_libero.py`` in a venv with
 ``pip install torch==2.13.0 -e ".[dev,libero,video,plots]"`` (see docs/libero.md). The plans of the light,
-background and layout dimensions, the scene editor on a plain MuJoCo model and the logging filter run without LIBERO.
+background and layout dimensions (the distractors' choices and placement rule included), the scene editor and the
+distractor pool on a plain MuJoCo model and the logging filter run without LIBERO.
 """
 
 import json
@@ -141,6 +142,110 @@ def test_scene_editor_applies_and_restores_on_a_plain_mujoco_model():
     assert tex.shape == (16, 16, 3) and len({tuple(p) for p in tex.reshape(-1, 3)}) == 2
 
 
+def test_distractor_choices_grow_with_the_level_and_keep_the_lower_levels():
+    from t3vf_rl.eval.suites._libero_distractors import DISTRACTOR_POOL, choose_distractors
+
+    choices = [choose_distractors(lv, LiberoEpisode("libero_spatial", 0, 0, "layout", lv, 3).choice_rng("d"))
+               for lv in range(1, 6)]
+    assert [len(c) for c in choices] == [0, 1, 2, 2, 3]
+    assert all(a == b[:len(a)] for a, b in zip(choices, choices[1:], strict=False))  # the same objects, more
+    assert len({i for i, _ in choices[-1]}) == 3 and all(0 <= i < len(DISTRACTOR_POOL) for i, _ in choices[-1])
+    other = choose_distractors(5, LiberoEpisode("libero_spatial", 0, 0, "layout", 5, 4).choice_rng("d"))
+    assert other != choices[-1]  # another seed, other choices
+
+
+def test_distractor_placement_clears_obstacles_and_the_task_path():
+    from t3vf_rl.eval.suites._libero_distractors import DISTRACTOR_POOL, place_distractors
+
+    lo, hi = np.array([-0.25, -0.25]), np.array([0.25, 0.25])
+    obstacles = np.array([[0.0, 0.0, 0.05, 0.05], [0.15, 0.15, 0.03, 0.03]])  # (x, y, half x, half y)
+    path = [(np.array([-0.2, -0.2]), np.array([0.0, 0.0]), 0.06)]
+    calls = []
+
+    def table(xy, radius):  # a flat table at 0.9 with its edge at x = 0.2
+        calls.append(radius)
+        return 0.9 if xy[0] + radius < 0.2 else None
+
+    shapes = DISTRACTOR_POOL[:3]
+    poses = place_distractors(shapes, [np.random.default_rng(i) for i in range(3)], lo, hi, obstacles, table,
+                              path=path)
+    assert all(p is not None for p in poses)
+    for k, (shape, (x, y, z, _)) in enumerate(zip(shapes, poses, strict=True)):
+        assert lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and x + shape.radius < 0.2
+        assert z == pytest.approx(0.9 + shape.half_height)
+        for ox, oy, hx, hy in obstacles:
+            gap = np.hypot(max(abs(x - ox) - hx, 0), max(abs(y - oy) - hy, 0))
+            assert gap >= shape.radius + 0.02  # the margin
+        t = np.clip(np.array([x + 0.2, y + 0.2]) @ np.array([0.2, 0.2]) / 0.08, 0, 1)
+        assert np.hypot(x + 0.2 - 0.2 * t, y + 0.2 - 0.2 * t) >= shape.radius + 0.06  # off the path
+        for x2, y2, _, _ in poses[:k]:
+            assert np.hypot(x - x2, y - y2) >= shape.radius + 0.02  # clear of the ones placed before
+    again = place_distractors(shapes, [np.random.default_rng(i) for i in range(3)], lo, hi, obstacles, table,
+                              path=path)
+    assert again == poses  # deterministic
+    full = np.array([[0.0, 0.0, 0.3, 0.3]])
+    assert place_distractors(shapes[:1], [np.random.default_rng(0)], lo, hi, full, table) == [None]
+
+
+def _spread_scene():
+    """_SCENE with a third cube, so that a layout has room around its objects."""
+    third = '<body name="cube_c" pos="0 .25 .528"><freejoint/><geom type="box" size=".03 .03 .03"/></body>'
+    return _SCENE.replace("</worldbody>", third + "</worldbody>")
+
+
+def test_distractor_pool_leaves_the_state_layout_and_the_clean_physics_unchanged():
+    import mujoco
+
+    from t3vf_rl.eval.suites._libero_distractors import with_distractors
+    from t3vf_rl.eval.suites._libero_mujoco import HIDDEN_GROUP, SceneEditor
+
+    base = mujoco.MjModel.from_xml_string(_spread_scene())
+    model = mujoco.MjModel.from_xml_string(with_distractors(_spread_scene()))
+    assert (model.nq, model.nv, model.nbody) == (base.nq, base.nv, base.nbody + 7)
+    assert np.array_equal(model.jnt_qposadr, base.jnt_qposadr) and np.array_equal(model.jnt_dofadr, base.jnt_dofadr)
+    names = [mujoco.mj_id2name(base, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(base.nbody)]
+    assert names == [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(base.nbody)]
+    data, ref = mujoco.MjData(model), mujoco.MjData(base)
+    scene = SceneEditor(model, data)
+    assert len(scene.distractor_bodies) == 7
+    pool = sorted(scene.distractor_bodies)
+    geoms = [int(model.body_geomadr[b]) for b in pool]
+    assert all(model.geom_group[g] == HIDDEN_GROUP and model.geom_contype[g] == 0 for g in geoms)  # parked
+    for d, m in ((data, model), (ref, base)):  # the same flattened state loads into both; cube_a dropped 5 cm
+        d.qpos[:] = m.qpos0
+        d.qpos[2] += 0.05
+    for _ in range(200):
+        mujoco.mj_step(model, data)
+        mujoco.mj_step(base, ref)
+    assert np.array_equal(data.qpos, ref.qpos) and np.array_equal(data.qvel, ref.qvel)  # bit-identical
+
+    ids = [model.body(n).id for n in ("cube_a", "cube_b", "cube_c")]
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+
+    def place(level):
+        return scene.distractors(level, np.random.default_rng(3), lambda k: np.random.default_rng(100 + k),
+                                 interest=ids[:2], gripper=np.array([0.1, -0.2]))
+
+    assert place(1) == []
+    placed = place(5)
+    assert len(placed) == 3 and len(set(placed)) == 3
+    shown = [b for b, g in zip(pool, geoms, strict=True) if model.geom_group[g] == 1]
+    assert len(shown) == 3
+    for b in shown:
+        g = int(model.body_geomadr[b])
+        assert model.geom_contype[g] == 1 and model.body_contype[b] == 1  # they collide
+        bottom = data.geom_xpos[g, 2] - np.abs(data.geom_xmat[g].reshape(3, 3))[2] @ model.geom_aabb[g, 3:]
+        assert bottom == pytest.approx(0.5, abs=1e-6)  # standing on the table top
+        assert min(np.linalg.norm(data.xpos[b, :2] - data.xpos[i, :2]) for i in ids) > 0.06
+    mine = [c for c in data.contact[:data.ncon] if {int(c.geom[0]), int(c.geom[1])} & set(geoms)]
+    assert all(c.dist >= 0 for c in mine)  # no distractor penetrates anything (the cubes sink 2 mm into the table)
+    assert place(5) == placed  # deterministic
+    scene.restore()
+    assert all(model.geom_group[g] == HIDDEN_GROUP and model.geom_contype[g] == 0 for g in geoms)
+    assert np.allclose(model.body_pos[pool, 2], -1.0)  # back under the floor
+
+
 def test_robosuite_macro_file_warnings_only_with_verbose(caplog):
     from t3vf_rl.cli._args import configure_logging
 
@@ -257,3 +362,53 @@ def test_light_background_layout_on_a_libero_scene_and_restored_after():
     # lights, materials and textures restored for the next episode: what remains is the renderer's own
     # episode-to-episode difference (llvmpipe: two clean episodes in a row differ by ~1.6-2.5 at 64 px)
     assert diff(again, clean) < 4
+
+
+@pytest.mark.slow
+@needs_libero
+def test_layout_distractors_on_a_libero_scene_keep_the_initial_states_and_the_clean_episode(monkeypatch):
+    from t3vf_rl.eval.suites.libero import LiberoEnv
+
+    torch.set_num_threads(1)
+    eps = [LiberoEpisode("libero_spatial", 0, 0), LiberoEpisode("libero_spatial", 0, 0, "layout", 1, 0),
+           LiberoEpisode("libero_spatial", 0, 0, "layout", 5, 0), LiberoEpisode("libero_spatial", 0, 0)]
+    env = LiberoEnv("libero_spatial", episodes=eps, image_size=64, settle_steps=2)
+    outs, shown, qpos = [], [], []
+    for e in eps:
+        outs.append(env.reset())
+        scene, model, data = env._scene, env._sim.sim.model._model, env._sim.sim.data._data
+        qpos.append(np.array(data.qpos))
+        shown.append(sorted(b for b in scene.distractor_bodies if model.geom_group[model.body_geomadr[b]] == 1))
+        if e.level == 5:  # three distractors standing on the table, clear of the objects, the task unsolved
+            for b in shown[-1]:
+                g = int(model.body_geomadr[b])
+                bottom = data.geom_xpos[g, 2] - np.abs(data.geom_xmat[g].reshape(3, 3))[2] @ model.geom_aabb[g, 3:]
+                assert bottom == pytest.approx(0.9, abs=2e-3)  # the table top (LIBERO's table: z 0.875 + 0.025)
+                assert min(np.linalg.norm(data.xpos[b, :2] - data.xpos[o, :2]) for _, _, o in scene.objects) > 0.05
+            td = outs[-1]
+            for _ in range(3):
+                td = env.step(td.set(K.ACTION_KEY, torch.zeros(7)))["next"]
+            geoms = {int(model.body_geomadr[b]) for b in shown[-1]}
+            assert not [c for c in data.contact[:data.ncon]
+                        if {int(c.geom[0]), int(c.geom[1])} & geoms and c.dist < -1e-3]
+            assert td[K.IMAGE_KEY].shape == (3, 64, 64) and td[K.STATE_KEY].shape == (8,)
+            assert not td[K.SUCCESS_KEY].item() and not env._sim.check_success()  # LIBERO's predicate runs
+    # no joint added: LIBERO's flattened [time, qpos, qvel] states fit the model as they are
+    nq, nv, nbody = model.nq, model.nv, model.nbody
+    assert len(env._init_states[0]) == 1 + nq + nv
+    env.close()
+    clean, level1, level5, again = outs
+    assert [len(s) for s in shown] == [0, 0, 3, 0]  # L1 none, L5 three, parked again for the next clean episode
+
+    def diff(a, b):
+        return (a[K.IMAGE_KEY].float() - b[K.IMAGE_KEY].float()).abs().mean().item()
+
+    assert diff(level5, level1) > 0.5 and diff(again, clean) < 4
+    # the clean episode on the scene compiled without the pool: the same physics, the same frame
+    monkeypatch.setattr(LiberoEnv, "_add_distractor_pool", lambda self: None)
+    plain = LiberoEnv("libero_spatial", episodes=eps[:1], image_size=64, settle_steps=2)
+    ref = plain.reset()
+    assert plain._sim.sim.model.nbody == nbody - 7
+    assert np.array_equal(np.array(plain._sim.sim.data.qpos), qpos[0])
+    plain.close()
+    assert diff(ref, clean) < 1

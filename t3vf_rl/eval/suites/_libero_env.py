@@ -20,6 +20,7 @@ from t3vf_rl import keys
 from t3vf_rl.envs._specs import done_spec
 from t3vf_rl.envs.perturbations import apply_noise, axis_quat, quat_mul, random_sign
 from t3vf_rl.envs.queue import EpisodeSchedule, QueueView
+from t3vf_rl.eval.suites._libero_distractors import with_distractors
 from t3vf_rl.eval.suites._libero_episode import (
     _NOISE_KINDS,
     ACTION_DIM,
@@ -196,6 +197,7 @@ class LiberoEnv(EnvBase):
         # the fixed initial state then overwrites the whole simulator state anyway.
         self._sim = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=self.image_size,
                                        camera_widths=self.image_size, camera_names=cams, hard_reset=False)
+        self._add_distractor_pool()
         self._sim_task = task_id
         self._task_language = task.language
         with contextlib.redirect_stdout(io.StringIO()):
@@ -212,6 +214,38 @@ class LiberoEnv(EnvBase):
         self._scene = SceneEditor(model._model, self._sim.sim.data._data, self._upload_texture)
         logger.info("LIBERO %s task %d built (%s)", self.suite, task_id, task.name)
 
+    def _add_distractor_pool(self) -> None:
+        """Recompile the scene with the layout dimension's distractor pool (:mod:`._libero_distractors`).
+
+        Static bodies appended last: ``nq`` / ``nv`` and every existing index are unchanged, so the
+        fixed initial states load as they are. The model's statistics (``stat``: the renderer's clip
+        planes and shadow frustum scale with its extent) are put back to the scene's own, so a clean
+        episode renders and steps as on the scene without the pool.
+        """
+        env = self._sim.env
+        old = env.sim.model._model.stat
+        stat = {f: np.array(getattr(old, f)) for f in ("center", "extent", "meaninertia", "meanmass", "meansize")}
+        # robosuite's own reload from XML: a new MjSim, robots and references re-bound, render context rebuilt
+        env.reset_from_xml_string(with_distractors(env.model.get_xml()))
+        new = env.sim.model._model.stat
+        for f, v in stat.items():
+            if v.ndim:
+                getattr(new, f)[:] = v
+            else:
+                setattr(new, f, float(v))
+
+    def _interest(self) -> list[int]:
+        """Bodies of the task's objects (LIBERO's ``obj_of_interest``): the layout keeps distractors off their path.
+
+        A region of interest (``wooden_cabinet_1_middle_region``) stands for the object it belongs to."""
+        ids = self._sim.env.obj_body_id
+        out = []
+        for name in getattr(self._sim.env, "obj_of_interest", ()):
+            owner = name if name in ids else max((k for k in ids if name.startswith(f"{k}_")), key=len, default=None)
+            if owner is not None and ids[owner] not in out:
+                out.append(ids[owner])
+        return out
+
     def _perturb_camera(self, ep: LiberoEpisode) -> None:
         sim = self._sim.sim
         pos0, quat0 = self._nominal_camera
@@ -223,7 +257,8 @@ class LiberoEnv(EnvBase):
         rng, m = ep.rng("camera"), ep.magnitude()
         xpos = np.array(sim.data.cam_xpos[self._cam_id])
         forward = -np.array(sim.data.cam_xmat[self._cam_id]).reshape(3, 3)[:, 2]
-        objects = [b for b in range(sim.model.nbody) if sim.model.body_parentid[b] == 0 and b > 0]
+        objects = [b for b in range(sim.model.nbody) if sim.model.body_parentid[b] == 0 and b > 0
+                   and b not in self._scene.distractor_bodies]  # the parked pool is no part of the scene
         z = float(np.median(sim.data.xpos[objects, 2])) if objects else 0.9
         t = (z - xpos[2]) / forward[2] if abs(forward[2]) > 1e-6 else 1.0
         pivot = xpos + max(t, 0.1) * forward  # the point of the scene the camera looks at
@@ -319,7 +354,12 @@ class LiberoEnv(EnvBase):
         self._perturb_robot(ep)
         if ep.dimension == "layout":  # objects move within the workspace, each in its own level-free direction
             moved = self._scene.layout(ep.magnitude(), lambda name: ep.choice_rng(f"layout/{name}"))
-            logger.info("LIBERO layout L%d: moved %s", ep.level, moved)
+            # then distractors, clear of the moved objects and off the task's path (level-free choices)
+            placed = self._scene.distractors(ep.level, ep.choice_rng("layout/distractors"),
+                                             lambda k: ep.choice_rng(f"layout/distractor{k}"),
+                                             interest=self._interest(), gripper=obs["robot0_eef_pos"][:2],
+                                             camera=self._cam_id)
+            logger.info("LIBERO layout L%d: moved %s, distractors %s", ep.level, moved, placed)
         for _ in range(self.settle_steps):
             obs, _, _, _ = self._sim.step(SETTLE_ACTION)
         self._instruction = self._task_language
