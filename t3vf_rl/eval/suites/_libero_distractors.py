@@ -47,8 +47,8 @@ __all__ = [
 #: Names of the pool's bodies, geoms, materials and textures start with this (no LIBERO name does).
 DISTRACTOR_PREFIX = "t3vf_distractor"
 #: Distractors placed at layout level L (index L; index 0 is clean). L1 stays the move-only level; L5's three
-#: roughly double the clutter of a LIBERO spatial scene's free space (more often do not fit beside its
-#: 5-6 objects and fixtures with the margins below; the tabletop suite, on an empty table, places L).
+#: add about half again to a LIBERO scene's 4-7 objects and fixtures (more often find no room with the
+#: margins below; the tabletop suite, on an empty table, places L).
 DISTRACTORS_PER_LEVEL: tuple[int, ...] = (0, 0, 1, 2, 2, 3)
 #: Distractor colours (RGBA); a textured distractor's texture is tinted by its colour.
 DISTRACTOR_COLOURS: tuple[tuple[float, float, float, float], ...] = (

@@ -219,7 +219,7 @@ class SceneEditor:
             reach = [float(np.linalg.norm(data.geom_xpos[g, :2] - data.xpos[body, :2]) + model.geom_rbound[g])
                      for g in range(model.ngeom) if self._root(g) == body and model.geom_contype[g]]
             radii[i] = max(reach, default=0.03)
-        lo, hi = xy.min(0) - 0.15, xy.max(0) + 0.15  # the workspace: the objects' box, widened by an L5 shift
+        lo, hi = xy.min(0) - 0.06, xy.max(0) + 0.06  # the workspace: the objects' box, widened by an L5 shift
         shifted = layout_shifts(xy[movable], radii[movable], m, [rngs(self.objects[i][0]) for i in movable], lo, hi)
         moved = []
         for i, cand in zip(movable, shifted, strict=True):

@@ -37,15 +37,16 @@ light      the scene's lights: intensity, tint, direction 9 deg*m; shadows
            flip from L3 (:mod:`._libero_scene`)
 background wall, then floor, then table tinted, then given a procedural
            texture from MuJoCo's built-in generators
-layout     objects on the table moved 1.2 cm*m, clear of each other
+layout     objects on the table moved 1.2 cm*m, clear of each other, and
+           0/1/2/2/3 distractor primitives (L1..L5) added on the table
 ========== ================================================================
 
 Departures: LIBERO-Plus' language variants are LLM rewrites and its noise
 severities are calibrated per kind on 128x128 or 224x224 frames; ours are
 rules and the tabletop suite's severities. LIBERO-Plus' light, background and
 layout come from assets that are only on the model hub: ours are approximations
-made with MuJoCo's own lights and texture generators, and layout adds no
-distractor objects (``docs/libero.md``).
+made with MuJoCo's own lights and texture generators, and layout's distractors
+are static MuJoCo primitives rather than movable asset meshes (``docs/libero.md``).
 """
 
 from __future__ import annotations
