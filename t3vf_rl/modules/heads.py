@@ -21,29 +21,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from t3vf_rl.modules._kernels import (
+    ONEDNN_LINEAR,
+    ONEDNN_LINEAR_ADD,
+    fast_linear,
+    onednn_usable,
+    packed_weight,
+)
+
 __all__ = ["ForesightImageHead", "FlowMatchingActionHead", "low_res_context", "fast_linear"]
-
-def fast_linear(x: torch.Tensor, lin: nn.Linear, rows: slice | None = None) -> torch.Tensor:
-    """``lin(x)`` for no-grad act-time paths, as ``addmm`` with a cached ``weight.t()`` (same result).
-
-    Why: on CPU ``addmm`` with a row-major ``[in, out]`` operand is up to 1.8x faster
-    than ``F.linear``'s transposed view at the small row counts of the act-time
-    forward, bit-identical. The transposed copy lives on ``lin`` and is rebuilt when
-    the weight's identity, storage or version changes (an optimizer step,
-    ``load_state_dict``). ``rows``: only output features ``rows`` (e.g. the K/V part
-    of a fused QKV layer).
-    """
-    w = lin.weight
-    key = (id(w), w.data_ptr(), w._version)
-    hit = lin.__dict__.get("_wt_cache")
-    if hit is None or hit[0] != key:
-        hit = lin.__dict__["_wt_cache"] = (key, w.detach().t().contiguous())
-    wt, bias = hit[1], lin.bias
-    if rows is not None:
-        wt, bias = wt[:, rows], bias[rows]
-    out = torch.addmm(bias, x.reshape(-1, x.shape[-1]), wt)
-    return out.view(*x.shape[:-1], out.shape[-1])
-
 
 def low_res_context(image: torch.Tensor, size: int) -> torch.Tensor:
     """Average-pool a float image ``[B, 3, H, W]`` in [0, 1] down to ``[B, 3, size, size]``."""
@@ -273,6 +259,40 @@ class FlowMatchingActionHead(nn.Module):
             x = x + dt * fast_linear(r, lin_out)
         return x
 
+    def _fused_euler(self, x: torch.Tensor, c: torch.Tensor, dt: float) -> torch.Tensor:
+        """:meth:`_fast_euler` on oneDNN's packed kernels (the ``"fused"`` act-time path; same result to rounding).
+
+        Why: the matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
+        with the GELU and the residual add fused in; every weight and norm parameter is
+        looked up once per call, not once per step (a module attribute costs about a
+        microsecond, the loop makes ~80 calls); the per-step ``time + condition`` rows are
+        the fused add of the first matmul; the Euler update is one ``add(alpha=dt)``.
+        """
+        b, k, flat = x.shape
+        hidden = c.shape[-1]
+        terms = self._time_terms(x)
+        x = x.reshape(b * k, flat)
+        lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
+        w_in, b_in = packed_weight(self.inp)
+        blocks = []
+        for blk in self.blocks:
+            ln, fc1, fc2 = blk.net[0], blk.net[1], blk.net[3]
+            blocks.append(((ln.weight, ln.bias, ln.eps), packed_weight(fc1), packed_weight(fc2)))
+        ln_out, lin_out = self.out
+        norm_out = (ln_out.weight, ln_out.bias, ln_out.eps)
+        w_out, b_out = packed_weight(lin_out)
+        shape = (hidden,)
+        for i in range(self.num_steps):
+            tc = (terms[i] + c[:, None]).expand(b, k, hidden).reshape(b * k, hidden)
+            h = add(x, tc, w_in, b_in, "add")
+            for (ln_w, ln_b, eps), (w1, b1), (w2, b2) in blocks:
+                r = F.layer_norm(h, shape, ln_w, ln_b, eps)
+                r = lin(r, w1, b1, "gelu", [], "none")
+                h = add(r, h, w2, b2, "add")  # x + net(x)
+            r = F.layer_norm(h, shape, norm_out[0], norm_out[1], norm_out[2])
+            x = torch.add(x, lin(r, w_out, b_out, "none", [], ""), alpha=dt)
+        return x
+
     def loss(
         self, cond: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
@@ -304,11 +324,14 @@ class FlowMatchingActionHead(nn.Module):
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
         cache_time: bool = False,
+        packed: bool = False,
     ) -> torch.Tensor:
         """``num_samples`` action chunks per conditioning, ``[B, K, chunk, A]`` clipped to [-1, 1].
 
         ``cache_time``: reuse the embedded Euler times across calls (:meth:`_time_terms`;
-        only without autograd, same result).
+        only without autograd, same result). ``packed``: with ``cache_time``, the oneDNN
+        kernels of the ``"fused"`` act-time path (:meth:`_fused_euler`, where
+        :func:`~t3vf_rl.modules._kernels.onednn_usable`; same result to float rounding).
         """
         b = cond.shape[0]
         flat = self.chunk_size * self.action_dim
@@ -323,7 +346,11 @@ class FlowMatchingActionHead(nn.Module):
             )
         dt = 1.0 / self.num_steps
         if cache_time and not torch.is_grad_enabled():
-            x = self._fast_euler(x, c[:, 0], dt).reshape(b, num_samples, flat)
+            if packed and onednn_usable(x):
+                x = self._fused_euler(x, c[:, 0], dt)
+            else:
+                x = self._fast_euler(x, c[:, 0], dt)
+            x = x.reshape(b, num_samples, flat)
         else:
             for i in range(self.num_steps):
                 t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast

@@ -138,6 +138,12 @@ class ForesightVLABase(
         #: identity ``encoder_norm`` / ``query_lora`` adapters skipped. False: the plain path
         #: (``benchmarks/bench_modules.py`` times both).
         self.act_time_caches: bool = True
+        #: Kernels of the act-time shortcuts (:data:`~t3vf_rl.modules.reference._cache.ACT_TIME_PATHS`):
+        #: ``"fused"`` (default) oneDNN matmuls / convs on packed weights with the GELU and the
+        #: residual adds fused in (same result to float rounding, ~1e-6); ``"prev"`` the act-time
+        #: path as it was before them (``addmm`` on cached transposes), kept to time and check
+        #: the fused one against (``forward_prev_ms`` of the benchmark).
+        self.act_time_path: str = "fused"
 
     # ------------------------------------------------------------------ subclass hooks
     @abc.abstractmethod
@@ -276,6 +282,7 @@ class ForesightVLABase(
             generator=self.generator,
             noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
             cache_time=self._shortcuts(),
+            packed=self._packed_kernels(states),
         )
         check_forward(tensordict, {K.IMAGE_KEY: inp["image"], K.STATE_KEY: inp["state"]},
                       {K.ACTION_SAMPLES_KEY: samples}, n=samples.shape[0], who=who)  # NaN/inf: refused

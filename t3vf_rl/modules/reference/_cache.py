@@ -26,9 +26,13 @@ from torch import nn
 from torchrl.data import TensorSpec, Unbounded
 
 from t3vf_rl import keys as K
+from t3vf_rl.modules._kernels import onednn_usable
 from t3vf_rl.modules.reference._layers import SlotChannelAffine
 
-__all__ = ["Prefix", "PrefixCache"]
+__all__ = ["Prefix", "PrefixCache", "ACT_TIME_PATHS"]
+
+#: Values of ``act_time_path``: the act-time kernels (see ``ForesightVLABase.__init__``).
+ACT_TIME_PATHS = ("fused", "prev")
 
 
 class Prefix(NamedTuple):
@@ -79,6 +83,15 @@ class PrefixCache:
     def _shortcuts(self) -> bool:
         """The act-time shortcuts apply: enabled, and no autograd graph is being recorded."""
         return self.act_time_caches and not torch.is_grad_enabled()
+
+    def _packed_kernels(self, like: torch.Tensor) -> bool:
+        """The shortcuts run oneDNN's packed kernels: ``act_time_path == "fused"`` and
+        :func:`~t3vf_rl.modules._kernels.onednn_usable` for ``like`` (an input) and the weights."""
+        if self.act_time_path not in ACT_TIME_PATHS:
+            raise ValueError(f"act_time_path={self.act_time_path!r}; expected one of {ACT_TIME_PATHS}")
+        if self.act_time_path != "fused" or not self._shortcuts():
+            return False
+        return onednn_usable(like) and onednn_usable(self.gap_token)
 
     def _instruction_modules(self) -> list[nn.Module]:
         """Modules whose parameters the instruction embedding reads (its cache key); default: all."""

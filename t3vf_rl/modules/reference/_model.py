@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.heads import fast_linear, low_res_context
+from t3vf_rl.modules._kernels import packed_linear
+from t3vf_rl.modules.heads import low_res_context
 from t3vf_rl.modules.reference._base import ForesightVLABase
 from t3vf_rl.modules.reference._cache import Prefix
 from t3vf_rl.modules.reference._config import TINY_SHARED, ForesightVLAConfig
@@ -120,26 +121,34 @@ class _Block(nn.Module):
         return x, (k, v)
 
     def fast_forward(
-        self, x: torch.Tensor, bias: torch.Tensor, rows_from: int = 0, adapter: _Adapter | None = None
+        self,
+        x: torch.Tensor,
+        bias: torch.Tensor,
+        rows_from: int = 0,
+        adapter: _Adapter | None = None,
+        packed: bool = False,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
         """The act-time :meth:`forward` of a whole sequence (no past) under an additive mask ``bias``.
 
         Only rows ``rows_from:`` get attention, projection and MLP (their states are
         returned); every row gets its K/V. Why: in the last layer only the K/V of the
-        prefix and the states of the action queries are ever read.
+        prefix and the states of the action queries are ever read. ``packed`` (the
+        ``"fused"`` act-time path): oneDNN matmuls on packed weights, the MLP's GELU and
+        both residual adds fused into them (:func:`~t3vf_rl.modules._kernels.packed_linear`);
+        ``False``: ``addmm`` on cached transposes (the ``"prev"`` path, bit for bit).
         """
         b, t, d = x.shape
         hd = d // self.heads
         h = F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
         if rows_from == 0:
-            qkv = fast_linear(h, self.qkv)
+            qkv = packed_linear(h, self.qkv, packed=packed)
             if adapter is not None:
                 qkv = adapter(0, h, qkv)
             # why: one copy to head-major [3, B, H, T, hd] (not one per q / k / v in _attend)
             q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
         else:  # why: queries only for the rows that attend; keys/values for all
-            kv = fast_linear(h, self.qkv, slice(d, None))
-            q = fast_linear(h[:, rows_from:], self.qkv, slice(0, d))
+            kv = packed_linear(h, self.qkv, slice(d, None), packed=packed)
+            q = packed_linear(h[:, rows_from:], self.qkv, slice(0, d), packed=packed)
             if adapter is not None:  # the adapted rows start:, a superset of the rows that attend
                 start = adapter.start
                 assert rows_from >= start, (rows_from, start)
@@ -150,13 +159,15 @@ class _Block(nn.Module):
             q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
             x = x[:, rows_from:]
         a = _attend(q, k, v, bias[rows_from:])
-        out = fast_linear(a, self.proj)
-        if adapter is not None:
+        if adapter is None:  # x + proj(a), the residual add fused into the matmul when packed
+            x = packed_linear(a, self.proj, add=x, packed=packed)
+        else:
+            out = packed_linear(a, self.proj, packed=packed)
             out = _Adapter(adapter.lora, adapter.layer, adapter.slot, max(adapter.start - rows_from, 0))(1, a, out)
-        x = x + out
+            x = x + out
         fc1, fc2 = self.mlp[0], self.mlp[2]
         m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
-        x = x + fast_linear(F.gelu(fast_linear(m, fc1)), fc2)
+        x = packed_linear(packed_linear(m, fc1, act="gelu", packed=packed), fc2, add=x, packed=packed)
         return x, (k, v)
 
 
@@ -290,11 +301,13 @@ class ReferenceVF(ForesightVLABase):
         )
         bias = self._mask_bias(x)
         lora = self._lora_slot(slot)
+        packed = self._packed_kernels(x)
         kv = []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             adapter = None if lora is None else _Adapter(self.query_lora, i, lora, tp)
-            x, (k, v) = block.fast_forward(x, bias, rows_from=tp + out_from if i == last else 0, adapter=adapter)
+            rows_from = tp + out_from if i == last else 0
+            x, (k, v) = block.fast_forward(x, bias, rows_from=rows_from, adapter=adapter, packed=packed)
             kv.append((k[:, :, :tp], v[:, :, :tp]))
         if image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
             context = low_res_context(image.float(), c.context_size) / 255.0

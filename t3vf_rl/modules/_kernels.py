@@ -1,0 +1,176 @@
+"""Act-time CPU kernels: ``addmm`` with cached transposed weights, oneDNN linears and convs on packed weights.
+
+Two kernel sets back the no-grad act-time forward (``act_time_path``):
+
+* ``"prev"``: :func:`fast_linear` (``addmm`` on a cached ``weight.t()``, MKL's sgemm) and
+  the plain ``conv2d``: the act-time path as it was before the fused kernels;
+* ``"fused"``: :func:`packed_linear` / :func:`packed_conv2d`, oneDNN's inner-product and
+  convolution primitives on weights reordered once into oneDNN's blocked layout, with
+  the GELU or the residual add fused into the matmul. Why: at the act-time shapes
+  (40 to 304 rows, widths 128 to 1024) one thread of oneDNN's JIT kernels runs the
+  matmuls 1.4-2x faster than MKL's sgemm on an AVX-512 CPU (MKL keeps to AVX2 kernels
+  on AMD CPUs), and a fused GELU / add saves a pass over the activations. Results
+  differ from ``addmm`` by float rounding only (a few 1e-7 relative; a different
+  summation order).
+
+The packed weights are cached on the module, keyed like :func:`fast_linear` by the
+weight's identity, storage and version (an optimizer step or ``load_state_dict``
+rebuilds them), in a holder that ``copy.deepcopy`` and pickling drop (oneDNN's
+opaque tensors have no storage to copy). Without oneDNN (``torch.backends.mkldnn``
+unavailable or disabled), off the CPU or for other dtypes they fall back to the
+``"prev"`` kernels.
+
+>>> lin = torch.nn.Linear(8, 4)
+>>> x = torch.randn(3, 8)
+>>> bool((packed_linear(x, lin, act="gelu") - torch.nn.functional.gelu(lin(x))).abs().max() < 1e-5)
+True
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "fast_linear",
+    "packed_linear",
+    "packed_weight",
+    "packed_conv2d",
+    "onednn_usable",
+    "PackedCache",
+    "ONEDNN_LINEAR",
+    "ONEDNN_LINEAR_ADD",
+]
+
+
+def fast_linear(x: torch.Tensor, lin: nn.Linear, rows: slice | None = None) -> torch.Tensor:
+    """``lin(x)`` for no-grad act-time paths, as ``addmm`` with a cached ``weight.t()`` (same result).
+
+    Why: on CPU ``addmm`` with a row-major ``[in, out]`` operand is up to 1.8x faster
+    than ``F.linear``'s transposed view at the small row counts of the act-time
+    forward, bit-identical. The transposed copy lives on ``lin`` and is rebuilt when
+    the weight's identity, storage or version changes (an optimizer step,
+    ``load_state_dict``). ``rows``: only output features ``rows`` (e.g. the K/V part
+    of a fused QKV layer).
+    """
+    w = lin.weight
+    key = (id(w), w.data_ptr(), w._version)
+    hit = lin.__dict__.get("_wt_cache")
+    if hit is None or hit[0] != key:
+        hit = lin.__dict__["_wt_cache"] = (key, w.detach().t().contiguous())
+    wt, bias = hit[1], lin.bias
+    if rows is not None:
+        wt, bias = wt[:, rows], bias[rows]
+    out = torch.addmm(bias, x.reshape(-1, x.shape[-1]), wt)
+    return out.view(*x.shape[:-1], out.shape[-1])
+
+
+class PackedCache(dict):
+    """A per-module dict of packed weights that ``copy.deepcopy`` and pickling leave behind (empty).
+
+    oneDNN's packed tensors are opaque (no storage), so they cannot be copied; a copied
+    module packs its own weights on its first act-time call.
+    """
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> PackedCache:
+        return PackedCache()
+
+    def __reduce__(self) -> tuple[type, tuple]:
+        return PackedCache, ()
+
+
+try:  # resolved overloads: less dispatch per call
+    ONEDNN_LINEAR = torch.ops.mkldnn._linear_pointwise.default
+    ONEDNN_LINEAR_ADD = torch.ops.mkldnn._linear_pointwise.binary
+    ONEDNN_CONV = torch.ops.mkldnn._convolution_pointwise.default
+except (AttributeError, RuntimeError):  # a build without oneDNN's fused ops: the "prev" kernels only
+    ONEDNN_LINEAR = ONEDNN_LINEAR_ADD = ONEDNN_CONV = None  # type: ignore[assignment]
+
+
+def onednn_usable(x: torch.Tensor) -> bool:
+    """oneDNN kernels apply to ``x``: a float32 CPU tensor, oneDNN built in and enabled, no autograd.
+
+    Checked once per forward by the callers (not per matmul: a few microseconds each).
+    """
+    return (
+        ONEDNN_LINEAR is not None
+        and x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and not torch.is_grad_enabled()
+        and torch.backends.mkldnn.is_available()
+        and torch.backends.mkldnn.enabled
+    )
+
+
+def _cache_of(module: nn.Module) -> PackedCache:
+    cache = module.__dict__.get("_packed_cache")
+    if not isinstance(cache, PackedCache):
+        cache = module.__dict__["_packed_cache"] = PackedCache()
+    return cache
+
+
+def packed_weight(lin: nn.Linear, rows: slice | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(oneDNN-packed weight, bias) of ``lin`` [output features ``rows``], cached on ``lin``.
+
+    Rebuilt when the weight or bias object, the weight's storage or its version changes
+    (an optimizer step, ``load_state_dict``); the bias is kept as a view, so in-place
+    updates of it are seen at once. Read through ``_parameters`` (no ``Module.__getattr__``:
+    this runs once per matmul).
+    """
+    params = lin._parameters
+    w, b = params["weight"], params["bias"]
+    cache = _cache_of(lin)
+    name = None if rows is None else (rows.start, rows.stop)
+    hit = cache.get(name)
+    if hit is None or hit[0] is not w or hit[1] is not b or hit[2] != (w.data_ptr(), w._version):
+        sub = w.detach() if rows is None else w.detach()[rows]
+        bias = None if b is None else (b.detach() if rows is None else b.detach()[rows])
+        packed = torch.ops.mkldnn._reorder_linear_weight(sub.contiguous())
+        hit = cache[name] = (w, b, (w.data_ptr(), w._version), packed, bias)
+    return hit[3], hit[4]
+
+
+def packed_linear(
+    x: torch.Tensor,
+    lin: nn.Linear,
+    rows: slice | None = None,
+    act: str = "none",
+    add: torch.Tensor | None = None,
+    packed: bool = True,
+) -> torch.Tensor:
+    """``act(lin(x))`` (``act``: ``"none"`` or ``"gelu"``, exact erf GELU), plus ``add`` if given.
+
+    ``packed``: oneDNN's inner product on the packed weight (:func:`packed_weight`), the
+    GELU or the add (``add`` shaped like the output, e.g. the residual stream) fused
+    into it; the caller has checked :func:`onednn_usable`. ``rows``: only output
+    features ``rows``. ``packed=False``: :func:`fast_linear`, then ``F.gelu`` and the
+    add (the ``"prev"`` kernels, bit for bit). Same result either way to float rounding.
+    """
+    if not packed:
+        out = fast_linear(x, lin, rows)
+        if act == "gelu":
+            out = F.gelu(out)
+        return out if add is None else out.add_(add)
+    w, b = packed_weight(lin, rows)
+    if add is not None:
+        if act != "none":
+            raise ValueError(f"act={act!r} with add: only a plain linear takes a fused add")
+        return ONEDNN_LINEAR_ADD(x, add, w, b, "add")
+    return ONEDNN_LINEAR(x, w, b, act, [], "none" if act == "gelu" else "")
+
+
+def packed_conv2d(x: torch.Tensor, conv: nn.Conv2d, packed: bool = True) -> torch.Tensor:
+    """``conv(x)`` with oneDNN's convolution on the weight packed once (``packed=False``: ``conv(x)``)."""
+    if not packed or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+        return conv(x)
+    w, b = conv._parameters["weight"], conv._parameters["bias"]
+    pad, stride, dil = list(conv.padding), list(conv.stride), list(conv.dilation)
+    cache = _cache_of(conv)
+    hit = cache.get(None)
+    if hit is None or hit[0] is not w or hit[1] != (w.data_ptr(), w._version):
+        packed_w = torch.ops.mkldnn._reorder_convolution_weight(w.detach().contiguous(), pad, stride, dil, conv.groups)
+        hit = cache[None] = (w, (w.data_ptr(), w._version), packed_w)
+    return ONEDNN_CONV(x, hit[2], None if b is None else b.detach(), pad, stride, dil, conv.groups, "none", [], "")
