@@ -28,6 +28,7 @@ True
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -38,6 +39,7 @@ __all__ = [
     "fast_linear",
     "packed_linear",
     "packed_weight",
+    "packed_matrix",
     "packed_conv2d",
     "onednn_usable",
     "PackedCache",
@@ -131,6 +133,19 @@ def packed_weight(lin: nn.Linear, rows: slice | None = None) -> tuple[torch.Tens
         packed = torch.ops.mkldnn._reorder_linear_weight(sub.contiguous())
         hit = cache[name] = (w, b, (w.data_ptr(), w._version), packed, bias)
     return hit[3], hit[4]
+
+
+def packed_matrix(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """oneDNN-packed ``make()``, an ``[out, in]`` matrix derived from the parameter ``source``
+    (e.g. a conv weight in another order), cached on ``owner`` under ``tag`` while
+    ``source``'s identity, storage and version are unchanged."""
+    cache = _cache_of(owner)
+    hit = cache.get(tag)
+    key = (source.data_ptr(), source._version)
+    if hit is None or hit[0] is not source or hit[1] != key:
+        with torch.no_grad():
+            hit = cache[tag] = (source, key, torch.ops.mkldnn._reorder_linear_weight(make().contiguous()))
+    return hit[2]
 
 
 def packed_linear(

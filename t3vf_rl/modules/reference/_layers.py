@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from t3vf_rl.modules._kernels import ONEDNN_LINEAR, packed_conv2d, packed_linear, packed_matrix
 from t3vf_rl.modules.queries import replicate_first_slot
 
 __all__ = [
@@ -126,15 +127,19 @@ class ImageTokenizer(nn.Module):
         norm: SlotChannelAffine | None = None,
         slot: torch.Tensor | None = None,
         fast: bool = False,
+        packed: bool = False,
     ) -> torch.Tensor:
         """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``.
 
         ``norm``/``slot``: a per-slot affine applied after each GroupNorm of the
         stem (the ``"encoder_norm"`` adapted group); identity at its init.
         ``fast``: the act-time path (no autograd only; same result to float rounding),
-        see :meth:`_fast_forward`.
+        see :meth:`_fast_forward`; with ``packed`` on oneDNN's kernels (:meth:`_fused_forward`,
+        the caller has checked :func:`~t3vf_rl.modules._kernels.onednn_usable`).
         """
         if fast and not torch.is_grad_enabled():
+            if packed:
+                return self._fused_forward(image, norm, slot)
             return self._fast_forward(image, norm, slot)
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image
         b, _, h, w = x.shape
@@ -216,6 +221,50 @@ class ImageTokenizer(nn.Module):
             kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
             tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)
         return self.norm(tokens)
+
+    def _fused_forward(
+        self, image: torch.Tensor, norm: SlotChannelAffine | None, slot: torch.Tensor | None
+    ) -> torch.Tensor:
+        """:meth:`_fast_forward` in channels-last on oneDNN's kernels (same result to float rounding).
+
+        Why each step: the folded first layer (:meth:`_folded`) is one stride-4 conv on the
+        channels-last image (no space-to-depth copy); the 3x3 convs run on weights packed
+        once, channels-last in and out (oneDNN's fastest layout here: GroupNorm and GELU
+        lose less on it than the convs gain); the patch conv and the 1x1 heat-map conv are
+        packed matmuls on the ``[B, h, w, C]`` rows the channels-last map already is.
+        """
+        b, _, hh, ww = image.shape
+        h, w = hh // 4, ww // 4
+        w_img, bias, _ = self._folded(image)
+        x = image.float() if image.dtype == torch.uint8 else image
+        x = x.contiguous(memory_format=torch.channels_last)
+        f = F.conv2d(x, w_img.view(-1, 3, 4, 4), None, stride=4).add_(bias.view(1, -1, h, w))
+        i = 0
+        for m in list(self.stem)[2:]:
+            for leaf in m if isinstance(m, nn.Sequential) else [m]:
+                f = packed_conv2d(f, leaf) if isinstance(leaf, nn.Conv2d) else leaf(f)
+                if isinstance(leaf, nn.GroupNorm):
+                    if norm is not None:
+                        f = norm(i, f, slot)
+                    i += 1
+        rows = f.permute(0, 2, 3, 1)  # [B, h, w, C]: a plain view of the channels-last map
+        c3, p, pw = f.shape[1], self.patch.kernel_size[0], self.patch.weight
+        patches = rows.reshape(b, h // p, p, w // p, p, c3).permute(0, 1, 3, 2, 4, 5)
+        patches = patches.reshape(b * self.num_patches, p * p * c3)
+        w_patch = packed_matrix(self, "patch", pw, lambda: pw.permute(0, 2, 3, 1).reshape(pw.shape[0], -1))
+        tokens = ONEDNN_LINEAR(patches, w_patch, self.patch.bias, "none", [], "").view(b, self.num_patches, -1)
+        tokens = tokens.add_(self.patch_pos)
+        if self.num_keypoints:
+            hw_ = self.heat.weight
+            w_heat = packed_matrix(self, "heat", hw_, lambda: hw_.view(hw_.shape[0], -1))
+            heat = ONEDNN_LINEAR(rows.reshape(b * h * w, c3), w_heat, self.heat.bias, "none", [], "")
+            prob = (heat.view(b, h * w, -1) * self.log_temp.exp()).softmax(1)  # [B, h*w, K]
+            coords = coord_channels(1, h, w, f).flatten(2)[0]  # [2, h*w]
+            kp = (coords @ prob).transpose(1, 2)  # [B, K, 2]
+            kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
+            tokens = torch.cat([tokens, packed_linear(kp, self.kp_embed).add_(self.kp_id)], dim=1)
+        n = self.norm
+        return F.layer_norm(tokens, n.normalized_shape, n.weight, n.bias, n.eps)
 
 
 class InstructionPooler(nn.Module):

@@ -287,13 +287,14 @@ class ReferenceVF(ForesightVLABase):
             return None
         c = self.config
         b, tp = image.shape[0], self.prefix_length
+        packed = self._packed_kernels(state)
         inst, _ = self._instruction(tokens)
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state, fast=True),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image, self._encoder_norm(), slot, fast=True),
+                self.image_tokens(image, self._encoder_norm(), slot, fast=True, packed=packed),
                 self.image_queries(slot),
                 self.action_queries(slot),
             ],
@@ -301,7 +302,6 @@ class ReferenceVF(ForesightVLABase):
         )
         bias = self._mask_bias(x)
         lora = self._lora_slot(slot)
-        packed = self._packed_kernels(x)
         kv = []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
