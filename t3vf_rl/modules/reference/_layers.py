@@ -236,13 +236,21 @@ class ImageTokenizer(nn.Module):
         b, _, hh, ww = image.shape
         h, w = hh // 4, ww // 4
         w_img, bias, _ = self._folded(image)
+        hit = self.__dict__.get("_fold_cl")
+        if hit is None or hit[0] is not bias:  # the bias map channels-last, as the conv's output
+            hit = self.__dict__["_fold_cl"] = (bias, bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2))
         x = image.float() if image.dtype == torch.uint8 else image
         x = x.contiguous(memory_format=torch.channels_last)
-        f = F.conv2d(x, w_img.view(-1, 3, 4, 4), None, stride=4).add_(bias.view(1, -1, h, w))
+        f = F.conv2d(x, w_img.view(-1, 3, 4, 4), None, stride=4).add_(hit[1])
         i = 0
         for m in list(self.stem)[2:]:
             for leaf in m if isinstance(m, nn.Sequential) else [m]:
-                f = packed_conv2d(f, leaf) if isinstance(leaf, nn.Conv2d) else leaf(f)
+                if isinstance(leaf, nn.Conv2d):
+                    f = packed_conv2d(f, leaf)
+                elif isinstance(leaf, nn.GELU):  # why: on the [B, h, w, C] view, aten's contiguous kernel
+                    f = F.gelu(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+                else:
+                    f = leaf(f)
                 if isinstance(leaf, nn.GroupNorm):
                     if norm is not None:
                         f = norm(i, f, slot)
