@@ -26,6 +26,7 @@ from t3vf_rl.modules._kernels import (
     ONEDNN_LINEAR_ADD,
     fast_linear,
     onednn_usable,
+    packed_matrix,
     packed_weight,
 )
 
@@ -259,20 +260,25 @@ class FlowMatchingActionHead(nn.Module):
             x = x + dt * fast_linear(r, lin_out)
         return x
 
-    def _fused_euler(self, x: torch.Tensor, c: torch.Tensor, dt: float) -> torch.Tensor:
-        """:meth:`_fast_euler` on oneDNN's packed kernels (the ``"fused"`` act-time path; same result to rounding).
+    def _fused_euler(self, x: torch.Tensor, cond: torch.Tensor, dt: float) -> torch.Tensor:
+        """The condition embedding and :meth:`_fast_euler` on oneDNN's packed kernels (same result to rounding).
 
-        Why: the matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
+        The ``"fused"`` act-time path, ``cond [B, Qa, D]`` the action-query states. Why:
+        the matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
         with the GELU and the residual add fused in; every weight and norm parameter is
         looked up once per call, not once per step (a module attribute costs about a
-        microsecond, the loop makes ~80 calls); the per-step ``time + condition`` rows are
-        the fused add of the first matmul; the Euler update is one ``add(alpha=dt)``.
+        microsecond, the loop makes ~80 calls); the ``time_i + condition`` rows of all
+        steps are built in one op and enter as the fused add of each step's first
+        matmul; ``dt`` is folded into the last layer, whose fused add is the Euler update.
         """
         b, k, flat = x.shape
-        hidden = c.shape[-1]
-        terms = self._time_terms(x)
-        x = x.reshape(b * k, flat)
         lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
+        ln_c, lin_c = self.cond
+        c = F.layer_norm(cond.flatten(-2), ln_c.normalized_shape, ln_c.weight, ln_c.bias, ln_c.eps)
+        c = lin(c, *packed_weight(lin_c), "none", [], "")  # [B, hidden]
+        hidden = c.shape[-1]
+        terms = torch.cat(self._time_terms(x)).view(self.num_steps, 1, 1, hidden)
+        tc = (terms + c[None, :, None]).expand(-1, -1, k, -1).reshape(self.num_steps, b * k, hidden)
         w_in, b_in = packed_weight(self.inp)
         blocks = []
         for blk in self.blocks:
@@ -280,17 +286,19 @@ class FlowMatchingActionHead(nn.Module):
             blocks.append(((ln.weight, ln.bias, ln.eps), packed_weight(fc1), packed_weight(fc2)))
         ln_out, lin_out = self.out
         norm_out = (ln_out.weight, ln_out.bias, ln_out.eps)
-        w_out, b_out = packed_weight(lin_out)
+        w = lin_out.weight
+        w_out = packed_matrix(lin_out, f"dt={dt!r}", w, lambda: w * dt)
+        b_out = None if lin_out.bias is None else lin_out.bias * dt
         shape = (hidden,)
+        x = x.reshape(b * k, flat)
         for i in range(self.num_steps):
-            tc = (terms[i] + c[:, None]).expand(b, k, hidden).reshape(b * k, hidden)
-            h = add(x, tc, w_in, b_in, "add")
+            h = add(x, tc[i], w_in, b_in, "add")
             for (ln_w, ln_b, eps), (w1, b1), (w2, b2) in blocks:
                 r = F.layer_norm(h, shape, ln_w, ln_b, eps)
                 r = lin(r, w1, b1, "gelu", [], "none")
                 h = add(r, h, w2, b2, "add")  # x + net(x)
             r = F.layer_norm(h, shape, norm_out[0], norm_out[1], norm_out[2])
-            x = torch.add(x, lin(r, w_out, b_out, "none", [], ""), alpha=dt)
+            x = add(r, x, w_out, b_out, "add")  # x + dt * velocity
         return x
 
     def loss(
@@ -335,7 +343,9 @@ class FlowMatchingActionHead(nn.Module):
         """
         b = cond.shape[0]
         flat = self.chunk_size * self.action_dim
-        c = self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
+        fast = cache_time and not torch.is_grad_enabled()
+        fused = fast and packed and onednn_usable(cond)
+        c = None if fused else self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
         if noise is not None:
             x = noise.reshape(b, num_samples, flat).to(cond)
         elif deterministic:
@@ -345,12 +355,10 @@ class FlowMatchingActionHead(nn.Module):
                 b, num_samples, flat, generator=generator, device=cond.device, dtype=cond.dtype
             )
         dt = 1.0 / self.num_steps
-        if cache_time and not torch.is_grad_enabled():
-            if packed and onednn_usable(x):
-                x = self._fused_euler(x, c[:, 0], dt)
-            else:
-                x = self._fast_euler(x, c[:, 0], dt)
-            x = x.reshape(b, num_samples, flat)
+        if fused:
+            x = self._fused_euler(x, cond, dt).reshape(b, num_samples, flat)
+        elif fast:
+            x = self._fast_euler(x, c[:, 0], dt).reshape(b, num_samples, flat)
         else:
             for i in range(self.num_steps):
                 t = x.new_full((1, 1), i * dt)  # one time for all samples: embedded once, broadcast

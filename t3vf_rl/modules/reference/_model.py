@@ -289,14 +289,18 @@ class ReferenceVF(ForesightVLABase):
         b, tp = image.shape[0], self.prefix_length
         packed = self._packed_kernels(state)
         inst, _ = self._instruction(tokens)
+        norm = self._encoder_norm()
+        if packed:  # the slot range is checked by _read_inputs: the tables are indexed directly
+            queries = [self.image_queries.weight[slot], self.action_queries.weight[slot]]
+        else:
+            queries = [self.image_queries(slot), self.action_queries(slot)]
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state, fast=True),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image, self._encoder_norm(), slot, fast=True, packed=packed),
-                self.image_queries(slot),
-                self.action_queries(slot),
+                self.image_tokens(image, norm, slot, fast=True, packed=packed),
+                *queries,
             ],
             dim=1,
         )
@@ -314,6 +318,10 @@ class ReferenceVF(ForesightVLABase):
         else:
             context = low_res_context(image.float(), c.context_size)
         prefix = Prefix(kv, None, context)
+        if packed:  # the per-slot affine of the final norm as one addcmul
+            n, qn = self.final_norm, self.query_norm
+            h = F.layer_norm(x, n.normalized_shape, n.weight, n.bias, n.eps)
+            return prefix, torch.addcmul(qn.bias[slot], h, qn.weight[slot])
         return prefix, self.query_norm(self.final_norm(x), slot)
 
     def _mask_bias(self, like: torch.Tensor) -> torch.Tensor:
