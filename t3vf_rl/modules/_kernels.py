@@ -40,6 +40,8 @@ __all__ = [
     "packed_linear",
     "packed_weight",
     "packed_matrix",
+    "derived",
+    "SMALL_MACS",
     "packed_conv2d",
     "onednn_usable",
     "PackedCache",
@@ -135,17 +137,29 @@ def packed_weight(lin: nn.Linear, rows: slice | None = None) -> tuple[torch.Tens
     return hit[3], hit[4]
 
 
-def packed_matrix(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
-    """oneDNN-packed ``make()``, an ``[out, in]`` matrix derived from the parameter ``source``
-    (e.g. a conv weight in another order), cached on ``owner`` under ``tag`` while
-    ``source``'s identity, storage and version are unchanged."""
+def derived(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """``make()``, a tensor derived from the parameter ``source`` (a reordered, scaled or packed
+    copy), cached on ``owner`` under ``tag`` while ``source``'s identity, storage and version
+    are unchanged."""
     cache = _cache_of(owner)
     hit = cache.get(tag)
     key = (source.data_ptr(), source._version)
     if hit is None or hit[0] is not source or hit[1] != key:
         with torch.no_grad():
-            hit = cache[tag] = (source, key, torch.ops.mkldnn._reorder_linear_weight(make().contiguous()))
+            hit = cache[tag] = (source, key, make())
     return hit[2]
+
+
+def packed_matrix(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """oneDNN-packed ``make()``, an ``[out, in]`` matrix derived from the parameter ``source``
+    (e.g. a conv weight in another order), cached like :func:`derived`."""
+    return derived(owner, tag, source, lambda: torch.ops.mkldnn._reorder_linear_weight(make().contiguous()))
+
+
+#: Below this many multiply-adds a oneDNN call costs more than it saves: its fixed cost
+#: (~15 us a call, primitive lookup and tensor wrapping) exceeds ``addmm``'s (~4 us), and
+#: the matmul itself is a few microseconds either way (measured at the act-time shapes).
+SMALL_MACS = 768 * 1024
 
 
 def packed_linear(
@@ -161,14 +175,18 @@ def packed_linear(
     ``packed``: oneDNN's inner product on the packed weight (:func:`packed_weight`), the
     GELU or the add (``add`` shaped like the output, e.g. the residual stream) fused
     into it; the caller has checked :func:`onednn_usable`. ``rows``: only output
-    features ``rows``. ``packed=False``: :func:`fast_linear`, then ``F.gelu`` and the
-    add (the ``"prev"`` kernels, bit for bit). Same result either way to float rounding.
+    features ``rows``. ``packed=False``, and matmuls under :data:`SMALL_MACS`:
+    :func:`fast_linear`, then ``F.gelu`` and the add (the ``"prev"`` kernels, bit for bit).
+    Same result either way to float rounding.
     """
     if not packed:
         out = fast_linear(x, lin, rows)
         if act == "gelu":
             out = F.gelu(out)
         return out if add is None else out.add_(add)
+    out_features = lin.out_features if rows is None else len(range(lin.out_features)[rows])
+    if x.numel() * out_features < SMALL_MACS:  # a small matmul: addmm's lower fixed cost wins
+        return packed_linear(x, lin, rows, act, add, packed=False)
     w, b = packed_weight(lin, rows)
     if add is not None:
         if act != "none":

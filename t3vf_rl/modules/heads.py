@@ -24,9 +24,9 @@ from torch import nn
 from t3vf_rl.modules._kernels import (
     ONEDNN_LINEAR,
     ONEDNN_LINEAR_ADD,
+    derived,
     fast_linear,
     onednn_usable,
-    packed_matrix,
     packed_weight,
 )
 
@@ -264,12 +264,14 @@ class FlowMatchingActionHead(nn.Module):
         """The condition embedding and :meth:`_fast_euler` on oneDNN's packed kernels (same result to rounding).
 
         The ``"fused"`` act-time path, ``cond [B, Qa, D]`` the action-query states. Why:
-        the matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
-        with the GELU and the residual add fused in; every weight and norm parameter is
-        looked up once per call, not once per step (a module attribute costs about a
-        microsecond, the loop makes ~80 calls); the ``time_i + condition`` rows of all
-        steps are built in one op and enter as the fused add of each step's first
-        matmul; ``dt`` is folded into the last layer, whose fused add is the Euler update.
+        the 256-wide matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
+        with the GELU and the residual add fused in; the two 16-wide ones (in and out,
+        a few microseconds of arithmetic) stay ``addmm``, whose fixed cost is a quarter of
+        oneDNN's; every weight and norm parameter is looked up once per call, not once per
+        step (a module attribute costs about a microsecond, the loop makes ~60 calls); the
+        ``time_i + condition + bias`` rows of all steps are built in one op and are the
+        ``addmm`` input of each step's first layer; ``dt`` is folded into the last layer's
+        weight, so its ``addmm`` onto ``x`` is the Euler update.
         """
         b, k, flat = x.shape
         lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
@@ -277,28 +279,35 @@ class FlowMatchingActionHead(nn.Module):
         c = F.layer_norm(cond.flatten(-2), ln_c.normalized_shape, ln_c.weight, ln_c.bias, ln_c.eps)
         c = lin(c, *packed_weight(lin_c), "none", [], "")  # [B, hidden]
         hidden = c.shape[-1]
+        w_in = self.inp.weight
+        wt_in = derived(self.inp, "t", w_in, lambda: w_in.t().contiguous())
         terms = torch.cat(self._time_terms(x)).view(self.num_steps, 1, 1, hidden)
-        tc = (terms + c[None, :, None]).expand(-1, -1, k, -1).reshape(self.num_steps, b * k, hidden)
-        w_in, b_in = packed_weight(self.inp)
+        tcb = terms + c[None, :, None]
+        if self.inp.bias is not None:
+            tcb = tcb + self.inp.bias
+        tcb = tcb.expand(-1, -1, k, -1)
+        tcb = tcb.reshape(self.num_steps, b * k, hidden)
         blocks = []
         for blk in self.blocks:
             ln, fc1, fc2 = blk.net[0], blk.net[1], blk.net[3]
             blocks.append(((ln.weight, ln.bias, ln.eps), packed_weight(fc1), packed_weight(fc2)))
         ln_out, lin_out = self.out
         norm_out = (ln_out.weight, ln_out.bias, ln_out.eps)
-        w = lin_out.weight
-        w_out = packed_matrix(lin_out, f"dt={dt!r}", w, lambda: w * dt)
+        w_out = lin_out.weight
+        wt_out = derived(lin_out, f"t*{dt!r}", w_out, lambda: (w_out * dt).t().contiguous())
         b_out = None if lin_out.bias is None else lin_out.bias * dt
         shape = (hidden,)
         x = x.reshape(b * k, flat)
         for i in range(self.num_steps):
-            h = add(x, tc[i], w_in, b_in, "add")
+            h = torch.addmm(tcb[i], x, wt_in)
             for (ln_w, ln_b, eps), (w1, b1), (w2, b2) in blocks:
                 r = F.layer_norm(h, shape, ln_w, ln_b, eps)
                 r = lin(r, w1, b1, "gelu", [], "none")
                 h = add(r, h, w2, b2, "add")  # x + net(x)
             r = F.layer_norm(h, shape, norm_out[0], norm_out[1], norm_out[2])
-            x = add(r, x, w_out, b_out, "add")  # x + dt * velocity
+            x = torch.addmm(x, r, wt_out)  # x + dt * velocity
+            if b_out is not None:
+                x = x.add_(b_out)
         return x
 
     def loss(
