@@ -41,6 +41,8 @@ class Prefix(NamedTuple):
     kv: list[tuple[torch.Tensor, torch.Tensor]]
     valid: torch.Tensor | None  # [B, Tp] bool, None = all valid
     context: torch.Tensor  # [B, 3, g, g] in [0, 1]
+    #: the same K/V as one ``[2, B, H, Tp, hd]`` view per layer (the fused act-time path), or None
+    kv_stacked: list[torch.Tensor] | None = None
 
 
 class PrefixCache:
@@ -150,6 +152,8 @@ class PrefixCache:
 
     # ------------------------------------------------------------------ pack / unpack
     def _pack(self, prefix: Prefix) -> torch.Tensor:
+        if prefix.kv_stacked is not None and prefix.valid is None and not torch.is_grad_enabled():
+            return self._pack_stacked(prefix)
         b = prefix.context.shape[0]
         valid = (
             prefix.valid
@@ -166,6 +170,23 @@ class PrefixCache:
             n = t[0].numel()
             out[:, i : i + n].view(t.shape).copy_(t)
             i += n
+        return out
+
+    def _pack_stacked(self, prefix: Prefix) -> torch.Tensor:
+        """:meth:`_pack` from the per-layer ``[2, B, H, Tp, hd]`` K/V (the same flat layout, the same values).
+
+        Why: one ``stack`` writes every layer's K and V into the cache (its ``out`` a view
+        of it) instead of a slice-view-copy per tensor (~3x fewer calls).
+        """
+        assert prefix.kv_stacked is not None
+        b, tp = prefix.context.shape[0], self.prefix_length
+        layers, heads, hd = self._kv_shape()
+        n = 2 * layers * heads * tp * hd
+        out = prefix.context.new_empty(b, self.cache_size)
+        dest = out[:, :n].view(b, layers, 2, heads, tp, hd)
+        torch.stack([t.transpose(0, 1) for t in prefix.kv_stacked], dim=1, out=dest)
+        out[:, n : n + tp].fill_(1.0)  # every key valid
+        out[:, n + tp :].view(prefix.context.shape).copy_(prefix.context)
         return out
 
     def _unpack(self, flat: torch.Tensor) -> Prefix:

@@ -127,9 +127,10 @@ class _Block(nn.Module):
         rows_from: int = 0,
         adapter: _Adapter | None = None,
         packed: bool = False,
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The act-time :meth:`forward` of a whole sequence (no past) under an additive mask ``bias``.
 
+        Returns the states and the K/V as one ``[2, B, H, T, hd]`` tensor (``k, v = kv``).
         Only rows ``rows_from:`` get attention, projection and MLP (their states are
         returned); every row gets its K/V. Why: in the last layer only the K/V of the
         prefix and the states of the action queries are ever read. ``packed`` (the
@@ -145,7 +146,9 @@ class _Block(nn.Module):
             if adapter is not None:
                 qkv = adapter(0, h, qkv)
             # why: one copy to head-major [3, B, H, T, hd] (not one per q / k / v in _attend)
-            q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            qkv = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            q, k, v = qkv
+            kv = qkv[1:]
         else:  # why: queries only for the rows that attend; keys/values for all
             kv = packed_linear(h, self.qkv, slice(d, None), packed=packed)
             q = packed_linear(h[:, rows_from:], self.qkv, slice(0, d), packed=packed)
@@ -155,7 +158,8 @@ class _Block(nn.Module):
                 delta = adapter.lora.delta(2 * adapter.layer, h[:, start:], adapter.slot)
                 kv = torch.cat([kv[:, :start], kv[:, start:] + delta[..., d:]], dim=1)
                 q = q + delta[:, rows_from - start :, :d]
-            k, v = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            kv = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            k, v = kv
             q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
             x = x[:, rows_from:]
         a = _attend(q, k, v, bias[rows_from:])
@@ -168,7 +172,7 @@ class _Block(nn.Module):
         fc1, fc2 = self.mlp[0], self.mlp[2]
         m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
         x = packed_linear(packed_linear(m, fc1, act="gelu", packed=packed), fc2, add=x, packed=packed)
-        return x, (k, v)
+        return x, kv
 
 
 class ReferenceVF(ForesightVLABase):
@@ -306,18 +310,24 @@ class ReferenceVF(ForesightVLABase):
         )
         bias = self._mask_bias(x)
         lora = self._lora_slot(slot)
-        kv = []
+        kv, stacked = [], []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             adapter = None if lora is None else _Adapter(self.query_lora, i, lora, tp)
             rows_from = tp + out_from if i == last else 0
-            x, (k, v) = block.fast_forward(x, bias, rows_from=rows_from, adapter=adapter, packed=packed)
-            kv.append((k[:, :, :tp], v[:, :, :tp]))
+            x, layer_kv = block.fast_forward(x, bias, rows_from=rows_from, adapter=adapter, packed=packed)
+            if packed:  # the prefix K/V as one [2, B, H, Tp, hd] view per layer (one copy each in _pack)
+                layer_kv = layer_kv[:, :, :, :tp]
+                stacked.append(layer_kv)
+                kv.append((layer_kv[0], layer_kv[1]))
+            else:
+                k, v = layer_kv
+                kv.append((k[:, :, :tp], v[:, :, :tp]))
         if image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
             context = low_res_context(image.float(), c.context_size) / 255.0
         else:
             context = low_res_context(image.float(), c.context_size)
-        prefix = Prefix(kv, None, context)
+        prefix = Prefix(kv, None, context, stacked if packed else None)
         if packed:  # the per-slot affine of the final norm as one addcmul
             n, qn = self.final_norm, self.query_norm
             h = F.layer_norm(x, n.normalized_shape, n.weight, n.bias, n.eps)
