@@ -7,16 +7,27 @@ Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
   act-time shortcuts (``act_time_caches``: the instruction pooled once per
   episode, the Euler-time embeddings once, identity adapters skipped; for the
   reference model also prefix and queries in one joint pass with the last layer
-  only for the rows that are read, explicit-math attention, ``addmm`` with cached
-  transposed weights, the image encoder's input scaling and CoordConv channels
-  folded into its first layer, the patch conv as a matmul, a functional Euler
-  loop in the action head); ``forward_old_ms`` the same forward without them
-  (the plain path), timed alternately in the same run (``forward_speedup`` =
-  old / new CPU time); ``forward_new_instruction_ms`` with a new instruction at
-  every call (the first step of new episodes);
-* ``stage_*_ms`` (``--stages 1``): thread-CPU split of the new forward: image
-  encoder, trunk (all blocks), action head, prefix-cache packing, the rest
-  (inputs, instruction, state, tensordict);
+  only for the rows that are read, explicit-math attention, the image encoder's
+  input scaling and CoordConv channels folded into its first layer, a functional
+  Euler loop in the action head) on the ``"fused"`` kernels (``act_time_path``,
+  the default: oneDNN matmuls and convs on weights packed once, GELU and residual
+  adds fused into them, the image encoder channels-last, small matmuls as
+  ``addmm``; see ``t3vf_rl/modules/_kernels.py``);
+* ``forward_prev_ms``: the same forward on the ``"prev"`` kernels (``addmm`` with
+  cached transposed weights: the act-time path before the fused kernels), and
+  ``forward_old_ms`` without any shortcut (the plain path); the three alternate
+  in rounds in the same run (``forward_speedup_vs_prev`` = prev / new CPU time,
+  ``forward_speedup`` = old / new); ``forward_max_abs_diff_vs_prev``: the largest
+  difference between the new and the prev path over the action samples (the same
+  injected noise), the predicted image (``write_foresight`` on for the check) and
+  the prefix cache; ``forward_new_instruction_ms`` with a new instruction at every
+  call (the first step of new episodes);
+* ``stage_*_ms`` (``--stages 1``): thread-CPU split of the new forward (and
+  ``stage_prev_*_ms`` of the prev one): image encoder, trunk (all blocks), action
+  head, prefix-cache packing, input checks (``_read_inputs``), the instruction
+  cache, the ``encoder_norm`` / ``query_lora`` identity checks, the state encoder,
+  the rest (token concatenation, low-res context, final norm, NaN check,
+  tensordict);
 * ``update_cached_ms`` / ``update_full_ms``: one TTT update on ``--pairs`` pairs,
   i.e. ``image_loss`` + ``autograd.grad`` w.r.t. the image queries, from the
   stored prefix cache or recomputing the prefix from the raw inputs, and their ratio;
@@ -28,6 +39,10 @@ the cached/full ratio uses it). Run::
 
     python benchmarks/bench_modules.py                 # reference model
     python benchmarks/bench_modules.py --backbone hf   # Qwen2 backbone (needs the hf extra)
+    python benchmarks/bench_modules.py --checkpoint tabletop-perturbed --envs 8 --samples 5
+
+The last, 2026-12-25 on this 2-core AVX-512 machine shared with other jobs (load
+average ~4; medians of thread-CPU time): FIGURES_PLACEHOLDER
 """
 
 from __future__ import annotations
@@ -113,6 +128,11 @@ def stage_split(model, forward: Callable[[], object], repeats: int) -> dict[str,
         wrap("trunk", model, "_trunk")
     wrap("action_head", model.action_head, "sample")
     wrap("pack", model, "_pack")
+    wrap("read_inputs", model, "_read_inputs")
+    wrap("instruction", model, "_instruction")
+    wrap("adapter_checks", model, "_encoder_norm")
+    wrap("adapter_checks", model, "_lora_slot")
+    wrap("state", model.state_encoder, "forward")
     rows: dict[str, list[float]] = defaultdict(list)
     try:
         for i in range(repeats + 5):
@@ -125,10 +145,40 @@ def stage_split(model, forward: Callable[[], object], repeats: int) -> dict[str,
                     rows[name].append(v)
                 rows["rest"].append(total - sum(acc.values()))
     finally:
-        for obj in [model, model.image_tokens, model.action_head, *getattr(model, "blocks", [])]:
-            for meth in ("forward", "fast_forward", "_trunk", "sample", "_pack"):
+        for obj in [model, model.image_tokens, model.action_head, model.state_encoder,
+                    *getattr(model, "blocks", [])]:
+            for meth in ("forward", "fast_forward", "_trunk", "sample", "_pack", "_read_inputs",
+                         "_instruction", "_encoder_norm", "_lora_slot"):
                 obj.__dict__.pop(meth, None)
     return {f"stage_{k}_ms": 1e3 * statistics.median(v) for k, v in rows.items()}
+
+
+def max_abs_diff_vs_prev(model, td: TensorDict) -> float:
+    """Largest |new - prev| over the action samples (the same injected noise), the predicted
+    image (``write_foresight`` switched on for the check) and the prefix cache."""
+    c = model.config
+    batch = td.clone()
+    g = torch.Generator().manual_seed(1)
+    batch[K.ACTION_NOISE_KEY] = torch.randn(
+        batch.shape[0], model.num_samples, c.chunk_size * c.action_dim, generator=g
+    )
+    keys = [K.ACTION_SAMPLES_KEY, K.PREFIX_CACHE_KEY, K.FORESIGHT_KEY]
+    foresight = c.write_foresight
+    outs = {}
+    try:
+        c.write_foresight = True
+        model.act_time_caches = True
+        for path in ("prev", "fused"):
+            model.act_time_path = path
+            with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
+                outs[path] = model(batch.clone())
+    finally:
+        c.write_foresight = foresight
+        model.act_time_path = "fused"
+    return max(
+        (outs["fused"][k] - outs["prev"][k]).abs().max().item()
+        for k in keys if k in outs["prev"].keys(True)
+    )
 
 
 def make_backbone(name: str, samples: int):
@@ -172,19 +222,28 @@ def run(args: Args) -> dict[str, float]:
     td = make_inputs(model, args.envs)
     out: dict[str, float] = {"params_M": sum(p.numel() for p in model.parameters()) / 1e6}
 
-    def forward(fast: bool = True, batch: TensorDict = td) -> None:
+    has_paths = hasattr(model, "act_time_path")
+
+    def forward(fast: bool = True, batch: TensorDict = td, path: str = "fused") -> None:
         model.act_time_caches = fast
+        if has_paths:
+            model.act_time_path = path
         with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
             model(batch.clone(False))
 
-    # new and old alternate in rounds so that a slow phase of a shared machine hits both alike
-    rounds = [(_median_ms(lambda: forward(False), max(3, args.repeats // 3)),
-               _median_ms(lambda: forward(True), max(3, args.repeats // 3))) for _ in range(3)]
-    out["forward_old_ms"] = statistics.median(r[0][0] for r in rounds)
-    out["forward_old_cpu_ms"] = statistics.median(r[0][1] for r in rounds)
-    out["forward_ms"] = statistics.median(r[1][0] for r in rounds)
-    out["forward_cpu_ms"] = statistics.median(r[1][1] for r in rounds)
+    # old, prev and new alternate in rounds so that a slow phase of a shared machine hits all alike
+    variants = {"forward_old": lambda: forward(False), "forward": lambda: forward(True)}
+    if has_paths:
+        variants["forward_prev"] = lambda: forward(True, path="prev")
+    rounds = [{k: _median_ms(f, max(3, args.repeats // 3)) for k, f in variants.items()} for _ in range(3)]
+    for k in variants:
+        out[f"{k}_ms"] = statistics.median(r[k][0] for r in rounds)
+        out[f"{k}_cpu_ms"] = statistics.median(r[k][1] for r in rounds)
     out["forward_speedup"] = out["forward_old_cpu_ms"] / out["forward_cpu_ms"]
+    if has_paths:
+        out["forward_speedup_vs_prev"] = out["forward_prev_cpu_ms"] / out["forward_cpu_ms"]
+        out["forward_max_abs_diff_vs_prev"] = max_abs_diff_vs_prev(model, td)
+        model.act_time_path = "fused"
     other = make_inputs(model, args.envs)
     other[K.INSTRUCTION_TOKENS_KEY] = ByteTokenizer(model.config.max_instruction_length)(
         ["push the blue block into the zone"] * args.envs
@@ -200,7 +259,12 @@ def run(args: Args) -> dict[str, float]:
     )
     if args.stages:
         out.update(stage_split(model, forward, args.repeats))
+        if has_paths:
+            prev = stage_split(model, lambda: forward(True, path="prev"), args.repeats)
+            out.update({k.replace("stage_", "stage_prev_"): v for k, v in prev.items()})
     model.act_time_caches = True
+    if has_paths:
+        model.act_time_path = "fused"
 
     with torch.no_grad():
         acted = model(td.clone())
@@ -255,7 +319,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = run(args)
     logger.info(
-        json.dumps({"args": vars(args), **{k: round(v, 3) for k, v in result.items()}}, indent=2)
+        json.dumps({"args": vars(args), **{k: float(f"{v:.4g}") if "diff" in k else round(v, 3) for k, v in result.items()}}, indent=2)
     )
 
 

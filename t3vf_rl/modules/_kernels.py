@@ -179,6 +179,8 @@ def packed_linear(
     :func:`fast_linear`, then ``F.gelu`` and the add (the ``"prev"`` kernels, bit for bit).
     Same result either way to float rounding.
     """
+    if add is not None and act != "none":
+        raise ValueError(f"act={act!r} with add: only a plain linear takes a fused add")
     if not packed:
         out = fast_linear(x, lin, rows)
         if act == "gelu":
@@ -189,8 +191,6 @@ def packed_linear(
         return packed_linear(x, lin, rows, act, add, packed=False)
     w, b = packed_weight(lin, rows)
     if add is not None:
-        if act != "none":
-            raise ValueError(f"act={act!r} with add: only a plain linear takes a fused add")
         return ONEDNN_LINEAR_ADD(x, add, w, b, "add")
     return ONEDNN_LINEAR(x, w, b, act, [], "none" if act == "gelu" else "")
 
