@@ -215,3 +215,27 @@ def test_packed_linear_matches_linear():
         assert torch.equal(small, _kernels.fast_linear(x[:1, :2], lin))
         with pytest.raises(ValueError, match="fused add"):
             _kernels.packed_linear(x, lin, act="gelu", add=other)
+
+
+def test_identity_adapters_agree_with_is_identity():
+    model = ReferenceVF(ReferenceVFConfig.tiny())
+    model.set_num_slots(3)
+
+    def check():
+        want = (model.encoder_norm.is_identity(), model.query_lora.is_identity())
+        assert model._identity_adapters() == want
+        return want
+
+    assert check() == (True, True)
+    tiny = torch.finfo(torch.float32).tiny / 4  # a denormal: not zero
+    for edit, expected in [
+        (lambda: model.encoder_norm.bias1.data.__setitem__((2, 0), -0.0), (True, True)),  # -0.0 == 0
+        (lambda: model.query_lora.b3.data.__setitem__((1, 0, 0), tiny), (True, False)),
+        (lambda: model.encoder_norm.weight0.data.__setitem__((0, 1), 1.0 + 2**-23), (False, False)),
+    ]:
+        edit()
+        assert check() == expected
+    model.encoder_norm.weight0.data.fill_(1.0)
+    model.query_lora.b3.data.zero_()
+    model.encoder_norm.bias2.data[1, 3] = float("nan")  # a NaN is not the identity
+    assert check() == (False, True)

@@ -270,8 +270,10 @@ class ForesightVLABase(
         if fast is None:
             prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
             states = self._query_states(prefix, inp["slot"])[:, out_from:]
+            packed = self._packed_kernels(states)
         else:
             prefix, states = fast
+            packed = prefix.stacked is not None  # the fused act-time path ran (its check, not again)
         qi -= out_from  # states holds query rows out_from:
         deterministic = self._deterministic()
         noise = None if deterministic else tensordict.get(K.ACTION_NOISE_KEY, None)
@@ -282,7 +284,7 @@ class ForesightVLABase(
             generator=self.generator,
             noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
             cache_time=self._shortcuts(),
-            packed=self._packed_kernels(states),
+            packed=packed,
         )
         check_forward(tensordict, {K.IMAGE_KEY: inp["image"], K.STATE_KEY: inp["state"]},
                       {K.ACTION_SAMPLES_KEY: samples}, n=samples.shape[0], who=who)  # NaN/inf: refused

@@ -29,10 +29,18 @@ from t3vf_rl import keys as K
 from t3vf_rl.modules._kernels import onednn_usable
 from t3vf_rl.modules.reference._layers import SlotChannelAffine
 
-__all__ = ["Prefix", "PrefixCache", "ACT_TIME_PATHS"]
+__all__ = ["Prefix", "PrefixCache", "StackedKV", "ACT_TIME_PATHS"]
 
 #: Values of ``act_time_path``: the act-time kernels (see ``ForesightVLABase.__init__``).
 ACT_TIME_PATHS = ("fused", "prev")
+
+
+class StackedKV(NamedTuple):
+    """The fused act-time path's cache in the making: the flat buffer (its context part
+    already written) and each layer's prefix K/V as one ``[2, B, H, Tp, hd]`` view."""
+
+    flat: torch.Tensor  # [B, cache_size]
+    kv: list[torch.Tensor]
 
 
 class Prefix(NamedTuple):
@@ -41,8 +49,7 @@ class Prefix(NamedTuple):
     kv: list[tuple[torch.Tensor, torch.Tensor]]
     valid: torch.Tensor | None  # [B, Tp] bool, None = all valid
     context: torch.Tensor  # [B, 3, g, g] in [0, 1]
-    #: the same K/V as one ``[2, B, H, Tp, hd]`` view per layer (the fused act-time path), or None
-    kv_stacked: list[torch.Tensor] | None = None
+    stacked: StackedKV | None = None  # the fused act-time path's (same values), else None
 
 
 class PrefixCache:
@@ -128,6 +135,26 @@ class PrefixCache:
             return None
         return self.encoder_norm
 
+    def _identity_adapters(self) -> tuple[bool, bool]:
+        """(``encoder_norm``, ``query_lora``) are exactly the identity: the answers of their
+        ``is_identity()``, from one ``cat`` and two reductions (the ``"fused"`` path).
+
+        Why: ``is_identity`` costs ~30 small ops per forward (one compare, reduction and
+        host read per tensor); here the weights minus 1 and the biases / ``B`` matrices
+        are read in one buffer (``w - 1 == 0`` exactly when ``w == 1``; a NaN is nonzero).
+        """
+        en, lo = self.encoder_norm._parameters, self.query_lora._parameters
+        n_layers, n_targets = self.encoder_norm.num_layers, self.query_lora.num_targets
+        ws = [en[f"weight{i}"] for i in range(n_layers)]
+        rest = [en[f"bias{i}"] for i in range(n_layers)] + [lo[f"b{j}"] for j in range(n_targets)]
+        if any(t.device.type != "cpu" for t in ws + rest):
+            return False, False  # as is_identity: no device sync off the CPU
+        flat = torch.cat([t.reshape(-1) for t in ws + rest])
+        n_w = sum(w.numel() for w in ws)
+        n_enc = n_w + sum(t.numel() for t in rest[:n_layers])
+        flat[:n_w].sub_(1.0)
+        return not bool(flat[:n_enc].any()), not bool(flat[n_enc:].any())
+
     def _lora_slot(self, slot: torch.Tensor | None) -> torch.Tensor | None:
         """``slot`` for the ``query_lora`` adapters, or None when they add nothing and may be skipped."""
         if slot is not None and self._shortcuts() and self.query_lora.is_identity():
@@ -152,8 +179,8 @@ class PrefixCache:
 
     # ------------------------------------------------------------------ pack / unpack
     def _pack(self, prefix: Prefix) -> torch.Tensor:
-        if prefix.kv_stacked is not None and prefix.valid is None and not torch.is_grad_enabled():
-            return self._pack_stacked(prefix)
+        if prefix.stacked is not None and prefix.valid is None and not torch.is_grad_enabled():
+            return self._pack_stacked(prefix.stacked)
         b = prefix.context.shape[0]
         valid = (
             prefix.valid
@@ -172,21 +199,19 @@ class PrefixCache:
             i += n
         return out
 
-    def _pack_stacked(self, prefix: Prefix) -> torch.Tensor:
-        """:meth:`_pack` from the per-layer ``[2, B, H, Tp, hd]`` K/V (the same flat layout, the same values).
+    def _pack_stacked(self, stacked: StackedKV) -> torch.Tensor:
+        """:meth:`_pack` into ``stacked.flat`` (the same flat layout, the same values).
 
         Why: one ``stack`` writes every layer's K and V into the cache (its ``out`` a view
-        of it) instead of a slice-view-copy per tensor (~3x fewer calls).
+        of it) instead of a slice-view-copy per tensor (~3x fewer calls); the context is
+        already in place (written there by the fused forward).
         """
-        assert prefix.kv_stacked is not None
-        b, tp = prefix.context.shape[0], self.prefix_length
+        out, tp = stacked.flat, self.prefix_length
         layers, heads, hd = self._kv_shape()
         n = 2 * layers * heads * tp * hd
-        out = prefix.context.new_empty(b, self.cache_size)
-        dest = out[:, :n].view(b, layers, 2, heads, tp, hd)
-        torch.stack([t.transpose(0, 1) for t in prefix.kv_stacked], dim=1, out=dest)
+        dest = out[:, :n].view(out.shape[0], layers, 2, heads, tp, hd)
+        torch.stack([t.transpose(0, 1) for t in stacked.kv], dim=1, out=dest)
         out[:, n : n + tp].fill_(1.0)  # every key valid
-        out[:, n + tp :].view(prefix.context.shape).copy_(prefix.context)
         return out
 
     def _unpack(self, flat: torch.Tensor) -> Prefix:

@@ -128,6 +128,7 @@ class ImageTokenizer(nn.Module):
         slot: torch.Tensor | None = None,
         fast: bool = False,
         packed: bool = False,
+        image_float: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``.
 
@@ -135,11 +136,12 @@ class ImageTokenizer(nn.Module):
         stem (the ``"encoder_norm"`` adapted group); identity at its init.
         ``fast``: the act-time path (no autograd only; same result to float rounding),
         see :meth:`_fast_forward`; with ``packed`` on oneDNN's kernels (:meth:`_fused_forward`,
-        the caller has checked :func:`~t3vf_rl.modules._kernels.onednn_usable`).
+        the caller has checked :func:`~t3vf_rl.modules._kernels.onednn_usable`); ``image_float``:
+        there, ``image.float()`` if the caller has it already (not rescaled).
         """
         if fast and not torch.is_grad_enabled():
             if packed:
-                return self._fused_forward(image, norm, slot)
+                return self._fused_forward(image, norm, slot, image_float)
             return self._fast_forward(image, norm, slot)
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image
         b, _, h, w = x.shape
@@ -223,7 +225,11 @@ class ImageTokenizer(nn.Module):
         return self.norm(tokens)
 
     def _fused_forward(
-        self, image: torch.Tensor, norm: SlotChannelAffine | None, slot: torch.Tensor | None
+        self,
+        image: torch.Tensor,
+        norm: SlotChannelAffine | None,
+        slot: torch.Tensor | None,
+        image_float: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """:meth:`_fast_forward` in channels-last on oneDNN's kernels (same result to float rounding).
 
@@ -239,7 +245,7 @@ class ImageTokenizer(nn.Module):
         hit = self.__dict__.get("_fold_cl")
         if hit is None or hit[0] is not bias:  # the bias map channels-last, as the conv's output
             hit = self.__dict__["_fold_cl"] = (bias, bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2))
-        x = image.float() if image.dtype == torch.uint8 else image
+        x = image_float if image_float is not None else image.float()
         x = x.contiguous(memory_format=torch.channels_last)
         f = F.conv2d(x, w_img.view(-1, 3, 4, 4), None, stride=4).add_(hit[1])
         i = 0

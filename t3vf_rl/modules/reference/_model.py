@@ -12,7 +12,7 @@ from torch import nn
 from t3vf_rl.modules._kernels import packed_linear
 from t3vf_rl.modules.heads import low_res_context
 from t3vf_rl.modules.reference._base import ForesightVLABase
-from t3vf_rl.modules.reference._cache import Prefix
+from t3vf_rl.modules.reference._cache import Prefix, StackedKV
 from t3vf_rl.modules.reference._config import TINY_SHARED, ForesightVLAConfig
 from t3vf_rl.modules.reference._layers import InstructionPooler, SlotLoRA
 from t3vf_rl.modules.tokenizer import ByteTokenizer
@@ -293,23 +293,28 @@ class ReferenceVF(ForesightVLABase):
         b, tp = image.shape[0], self.prefix_length
         packed = self._packed_kernels(state)
         inst, _ = self._instruction(tokens)
-        norm = self._encoder_norm()
+        image_float = image.float() if packed else None  # for the encoder and the context
         if packed:  # the slot range is checked by _read_inputs: the tables are indexed directly
+            enc_identity, lora_identity = self._identity_adapters()
+            norm = None if enc_identity else self.encoder_norm
+            lora = None if lora_identity else slot
             queries = [self.image_queries.weight[slot], self.action_queries.weight[slot]]
         else:
+            norm = self._encoder_norm()
             queries = [self.image_queries(slot), self.action_queries(slot)]
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state, fast=True),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image, norm, slot, fast=True, packed=packed),
+                self.image_tokens(image, norm, slot, fast=True, packed=packed, image_float=image_float),
                 *queries,
             ],
             dim=1,
         )
         bias = self._mask_bias(x)
-        lora = self._lora_slot(slot)
+        if not packed:
+            lora = self._lora_slot(slot)
         kv, stacked = [], []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
@@ -323,11 +328,20 @@ class ReferenceVF(ForesightVLABase):
             else:
                 k, v = layer_kv
                 kv.append((k[:, :, :tp], v[:, :, :tp]))
-        if image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
-            context = low_res_context(image.float(), c.context_size) / 255.0
+        if packed:  # the context straight into its part of the cache buffer, from the shared float image
+            flat = image_float.new_empty(b, self.cache_size)
+            g = c.context_size
+            context = flat[:, self.cache_size - 3 * g * g :].view(b, 3, g, g)
+            pooled = low_res_context(image_float, g)
+            if image.dtype == torch.uint8:
+                torch.div(pooled, 255.0, out=context)
+            else:
+                context.copy_(pooled)
+            prefix = Prefix(kv, None, context, StackedKV(flat, stacked))
+        elif image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
+            prefix = Prefix(kv, None, low_res_context(image.float(), c.context_size) / 255.0)
         else:
-            context = low_res_context(image.float(), c.context_size)
-        prefix = Prefix(kv, None, context, stacked if packed else None)
+            prefix = Prefix(kv, None, low_res_context(image.float(), c.context_size))
         if packed:  # the per-slot affine of the final norm as one addcmul
             n, qn = self.final_norm, self.query_norm
             h = F.layer_norm(x, n.normalized_shape, n.weight, n.bias, n.eps)
