@@ -16,7 +16,8 @@ Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
 * ``forward_prev_ms``: the same forward on the ``"prev"`` kernels (``addmm`` with
   cached transposed weights: the act-time path before the fused kernels), and
   ``forward_old_ms`` without any shortcut (the plain path); the three alternate
-  in rounds in the same run (``forward_speedup_vs_prev`` = prev / new CPU time,
+  in blocks of 10 calls (after 2 untimed) over ``max(9, --repeats // 3)`` rounds in
+  the same run, medians over all timed calls (``forward_speedup_vs_prev`` = prev / new CPU time,
   ``forward_speedup`` = old / new); ``forward_max_abs_diff_vs_prev``: the largest
   difference between the new and the prev path over the action samples (the same
   injected noise), the predicted image (``write_foresight`` on for the check) and
@@ -101,6 +102,30 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> tuple
         cpu.append(time.thread_time() - c)
         wall.append(time.perf_counter() - w)
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
+
+
+def _alternating_ms(
+    fns: dict[str, Callable[[], object]], rounds: int, block: int = 10, warmup: int = 2
+) -> dict[str, tuple[float, float]]:
+    """(wall, thread-CPU) medians in ms of each of ``fns``, timed in alternating blocks.
+
+    Every round runs each function ``warmup`` untimed then ``block`` timed calls, in turn:
+    a slow phase of a shared machine hits all of them alike, and each is timed with its
+    own weights and kernels warm in the caches, as in a rollout that runs only one of them
+    (call-by-call alternation evicts each path's working set with the others').
+    """
+    wall: dict[str, list[float]] = {k: [] for k in fns}
+    cpu: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            for _ in range(warmup):
+                fn()
+            for _ in range(block):
+                w, c = time.perf_counter(), time.thread_time()
+                fn()
+                cpu[k].append(time.thread_time() - c)
+                wall[k].append(time.perf_counter() - w)
+    return {k: (1e3 * statistics.median(wall[k]), 1e3 * statistics.median(cpu[k])) for k in fns}
 
 
 def stage_split(model, forward: Callable[[], object], repeats: int) -> dict[str, float]:
@@ -231,14 +256,12 @@ def run(args: Args) -> dict[str, float]:
         with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
             model(batch.clone(False))
 
-    # old, prev and new alternate in rounds so that a slow phase of a shared machine hits all alike
+    # old, prev and new alternate in blocks of 10 calls, --repeats // 3 rounds (at least 9)
     variants = {"forward_old": lambda: forward(False), "forward": lambda: forward(True)}
     if has_paths:
         variants["forward_prev"] = lambda: forward(True, path="prev")
-    rounds = [{k: _median_ms(f, max(3, args.repeats // 3)) for k, f in variants.items()} for _ in range(3)]
-    for k in variants:
-        out[f"{k}_ms"] = statistics.median(r[k][0] for r in rounds)
-        out[f"{k}_cpu_ms"] = statistics.median(r[k][1] for r in rounds)
+    for k, (wall, cpu) in _alternating_ms(variants, max(9, args.repeats // 3)).items():
+        out[f"{k}_ms"], out[f"{k}_cpu_ms"] = wall, cpu
     out["forward_speedup"] = out["forward_old_cpu_ms"] / out["forward_cpu_ms"]
     if has_paths:
         out["forward_speedup_vs_prev"] = out["forward_prev_cpu_ms"] / out["forward_cpu_ms"]

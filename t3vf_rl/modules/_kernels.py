@@ -47,6 +47,7 @@ __all__ = [
     "PackedCache",
     "ONEDNN_LINEAR",
     "ONEDNN_LINEAR_ADD",
+    "ONEDNN_CONV",
 ]
 
 

@@ -8,7 +8,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules._kernels import ONEDNN_LINEAR, packed_conv2d, packed_linear, packed_matrix
+from t3vf_rl.modules._kernels import (
+    ONEDNN_CONV,
+    ONEDNN_LINEAR,
+    derived,
+    packed_conv2d,
+    packed_linear,
+    packed_matrix,
+)
 from t3vf_rl.modules.queries import replicate_first_slot
 
 __all__ = [
@@ -28,6 +35,11 @@ def coord_channels(b: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
     xs = torch.linspace(-1, 1, w, device=like.device, dtype=like.dtype)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx, gy]).expand(b, -1, -1, -1)
+
+
+def _pack_conv(w: torch.Tensor, stride: int) -> torch.Tensor:
+    """A conv weight reordered once into oneDNN's layout (no padding, the given stride)."""
+    return torch.ops.mkldnn._reorder_convolution_weight(w.contiguous(), [0, 0], [stride, stride], [1, 1], 1)
 
 
 def _conv(c_in: int, c_out: int, stride: int) -> nn.Sequential:
@@ -245,9 +257,10 @@ class ImageTokenizer(nn.Module):
         hit = self.__dict__.get("_fold_cl")
         if hit is None or hit[0] is not bias:  # the bias map channels-last, as the conv's output
             hit = self.__dict__["_fold_cl"] = (bias, bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2))
-        x = image_float if image_float is not None else image.float()
-        x = x.contiguous(memory_format=torch.channels_last)
-        f = F.conv2d(x, w_img.view(-1, 3, 4, 4), None, stride=4).add_(hit[1])
+        x = (image_float if image_float is not None else image.float()).contiguous()
+        # the stride-4 conv packed once: NCHW in, channels-last out (oneDNN reorders the input)
+        w_first = derived(self, "first", w_img, lambda: _pack_conv(w_img.view(-1, 3, 4, 4), stride=4))
+        f = ONEDNN_CONV(x, w_first, None, [0, 0], [4, 4], [1, 1], 1, "none", [], "").add_(hit[1])
         i = 0
         for m in list(self.stem)[2:]:
             for leaf in m if isinstance(m, nn.Sequential) else [m]:
@@ -273,8 +286,11 @@ class ImageTokenizer(nn.Module):
             w_heat = packed_matrix(self, "heat", hw_, lambda: hw_.view(hw_.shape[0], -1))
             heat = ONEDNN_LINEAR(rows.reshape(b * h * w, c3), w_heat, self.heat.bias, "none", [], "")
             prob = (heat.view(b, h * w, -1) * self.log_temp.exp()).softmax(1)  # [B, h*w, K]
-            coords = coord_channels(1, h, w, f).flatten(2)[0]  # [2, h*w]
-            kp = (coords @ prob).transpose(1, 2)  # [B, K, 2]
+            key = (h, w, f.dtype, f.device)  # the constant coordinates, built once per grid
+            hit = self.__dict__.get("_coords_cache")
+            if hit is None or hit[0] != key:
+                hit = self.__dict__["_coords_cache"] = (key, coord_channels(1, h, w, f).flatten(2)[0])
+            kp = (hit[1] @ prob).transpose(1, 2)  # [2, h*w] @ [B, h*w, K] -> [B, K, 2]
             kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
             tokens = torch.cat([tokens, packed_linear(kp, self.kp_embed).add_(self.kp_id)], dim=1)
         n = self.norm
