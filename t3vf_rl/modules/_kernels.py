@@ -41,6 +41,8 @@ __all__ = [
     "packed_weight",
     "packed_matrix",
     "derived",
+    "cached_plan",
+    "Snapshot",
     "SMALL_MACS",
     "packed_conv2d",
     "onednn_usable",
@@ -155,6 +157,44 @@ def packed_matrix(owner: nn.Module, tag: str, source: torch.Tensor, make: Callab
     """oneDNN-packed ``make()``, an ``[out, in]`` matrix derived from the parameter ``source``
     (e.g. a conv weight in another order), cached like :func:`derived`."""
     return derived(owner, tag, source, lambda: torch.ops.mkldnn._reorder_linear_weight(make().contiguous()))
+
+
+class Snapshot:
+    """The structure and parameter versions of a module tree, to validate a cached plan cheaply.
+
+    Why: a fused loop looks up a few dozen weights per call; resolving them through
+    ``Module.__getattr__`` and the caches costs ~1 us each, validating a snapshot (one
+    identity check per submodule and parameter, one version read per parameter) a
+    tenth of that. A replaced submodule or parameter, or an in-place update (an optimizer
+    step, ``load_state_dict``), invalidates it.
+    """
+
+    def __init__(self, module: nn.Module):
+        self.links: list[tuple[dict, str, Any]] = []
+        self.versions: list[tuple[torch.Tensor, int, int]] = []
+        for mod in module.modules():
+            for name, child in mod._modules.items():
+                self.links.append((mod._modules, name, child))
+            for name, p in mod._parameters.items():
+                self.links.append((mod._parameters, name, p))
+                if p is not None:
+                    self.versions.append((p, p._version, p.data_ptr()))
+
+    def valid(self) -> bool:
+        return all(d.get(k) is o for d, k, o in self.links) and all(
+            p._version == v and p.data_ptr() == ptr for p, v, ptr in self.versions
+        )
+
+
+def cached_plan(owner: nn.Module, tag: Any, make: Callable[[], Any]) -> Any:
+    """``make()`` (values derived from ``owner``'s weights), cached on ``owner`` while a
+    :class:`Snapshot` of ``owner`` is valid and ``tag`` (e.g. dtype, step size) is unchanged."""
+    cache = _cache_of(owner)
+    hit = cache.get(("plan", tag))
+    if hit is None or not hit[0].valid():
+        with torch.no_grad():
+            hit = cache[("plan", tag)] = (Snapshot(owner), make())
+    return hit[1]
 
 
 #: Below this many multiply-adds a oneDNN call costs more than it saves: its fixed cost

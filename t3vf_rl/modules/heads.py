@@ -24,7 +24,7 @@ from torch import nn
 from t3vf_rl.modules._kernels import (
     ONEDNN_LINEAR,
     ONEDNN_LINEAR_ADD,
-    derived,
+    cached_plan,
     fast_linear,
     onednn_usable,
     packed_weight,
@@ -260,6 +260,31 @@ class FlowMatchingActionHead(nn.Module):
             x = x + dt * fast_linear(r, lin_out)
         return x
 
+    def _fused_plan(self, like: torch.Tensor, dt: float) -> tuple:
+        """Everything :meth:`_fused_euler` reads from the weights, resolved once per weights
+        (:func:`~t3vf_rl.modules._kernels.cached_plan`): packed / transposed matrices, norm
+        parameters, the embedded Euler times plus the first layer's bias, ``dt`` folded in."""
+
+        def make() -> tuple:
+            ln_c, lin_c = self.cond
+            hidden = lin_c.out_features
+            terms = torch.cat(self._time_terms(like)).view(self.num_steps, 1, 1, hidden)
+            if self.inp.bias is not None:
+                terms = terms + self.inp.bias
+            blocks = tuple(
+                ((blk.net[0].weight, blk.net[0].bias, blk.net[0].eps), packed_weight(blk.net[1]),
+                 packed_weight(blk.net[3]))
+                for blk in self.blocks
+            )
+            ln_out, lin_out = self.out
+            wt_out = (lin_out.weight * dt).t().contiguous()
+            b_out = None if lin_out.bias is None else lin_out.bias * dt
+            return ((ln_c.normalized_shape, ln_c.weight, ln_c.bias, ln_c.eps), packed_weight(lin_c),
+                    self.inp.weight.t().contiguous(), terms, blocks,
+                    (ln_out.weight, ln_out.bias, ln_out.eps), wt_out, b_out)
+
+        return cached_plan(self, (dt, self.num_steps, like.dtype, like.device), make)
+
     def _fused_euler(self, x: torch.Tensor, cond: torch.Tensor, dt: float) -> torch.Tensor:
         """The condition embedding and :meth:`_fast_euler` on oneDNN's packed kernels (same result to rounding).
 
@@ -267,35 +292,17 @@ class FlowMatchingActionHead(nn.Module):
         the 256-wide matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
         with the GELU and the residual add fused in; the two 16-wide ones (in and out,
         a few microseconds of arithmetic) stay ``addmm``, whose fixed cost is a quarter of
-        oneDNN's; every weight and norm parameter is looked up once per call, not once per
-        step (a module attribute costs about a microsecond, the loop makes ~60 calls); the
-        ``time_i + condition + bias`` rows of all steps are built in one op and are the
-        ``addmm`` input of each step's first layer; ``dt`` is folded into the last layer's
-        weight, so its ``addmm`` onto ``x`` is the Euler update.
+        oneDNN's; every weight is resolved once per weights, not per call or step
+        (:meth:`_fused_plan`); the ``time_i + condition + bias`` rows of all steps are built
+        in one op and are the ``addmm`` input of each step's first layer; ``dt`` is folded
+        into the last layer's weight, so its ``addmm`` onto ``x`` is the Euler update.
         """
         b, k, flat = x.shape
         lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
-        ln_c, lin_c = self.cond
-        c = F.layer_norm(cond.flatten(-2), ln_c.normalized_shape, ln_c.weight, ln_c.bias, ln_c.eps)
-        c = lin(c, *packed_weight(lin_c), "none", [], "")  # [B, hidden]
+        norm_c, (w_c, b_c), wt_in, terms, blocks, norm_out, wt_out, b_out = self._fused_plan(x, dt)
+        c = lin(F.layer_norm(cond.flatten(-2), *norm_c), w_c, b_c, "none", [], "")  # [B, hidden]
         hidden = c.shape[-1]
-        w_in = self.inp.weight
-        wt_in = derived(self.inp, "t", w_in, lambda: w_in.t().contiguous())
-        terms = torch.cat(self._time_terms(x)).view(self.num_steps, 1, 1, hidden)
-        tcb = terms + c[None, :, None]
-        if self.inp.bias is not None:
-            tcb = tcb + self.inp.bias
-        tcb = tcb.expand(-1, -1, k, -1)
-        tcb = tcb.reshape(self.num_steps, b * k, hidden)
-        blocks = []
-        for blk in self.blocks:
-            ln, fc1, fc2 = blk.net[0], blk.net[1], blk.net[3]
-            blocks.append(((ln.weight, ln.bias, ln.eps), packed_weight(fc1), packed_weight(fc2)))
-        ln_out, lin_out = self.out
-        norm_out = (ln_out.weight, ln_out.bias, ln_out.eps)
-        w_out = lin_out.weight
-        wt_out = derived(lin_out, f"t*{dt!r}", w_out, lambda: (w_out * dt).t().contiguous())
-        b_out = None if lin_out.bias is None else lin_out.bias * dt
+        tcb = (terms + c[None, :, None]).expand(-1, -1, k, -1).reshape(self.num_steps, b * k, hidden)
         shape = (hidden,)
         x = x.reshape(b * k, flat)
         for i in range(self.num_steps):
