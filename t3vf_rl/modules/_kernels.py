@@ -50,6 +50,7 @@ __all__ = [
     "ONEDNN_LINEAR",
     "ONEDNN_LINEAR_ADD",
     "ONEDNN_CONV",
+    "ONEDNN_REORDER",
 ]
 
 
@@ -93,8 +94,9 @@ try:  # resolved overloads: less dispatch per call
     ONEDNN_LINEAR = torch.ops.mkldnn._linear_pointwise.default
     ONEDNN_LINEAR_ADD = torch.ops.mkldnn._linear_pointwise.binary
     ONEDNN_CONV = torch.ops.mkldnn._convolution_pointwise.default
+    ONEDNN_REORDER = torch.ops.mkldnn._reorder_linear_weight.default  # [out, in] -> packed
 except (AttributeError, RuntimeError):  # a build without oneDNN's fused ops: the "prev" kernels only
-    ONEDNN_LINEAR = ONEDNN_LINEAR_ADD = ONEDNN_CONV = None  # type: ignore[assignment]
+    ONEDNN_LINEAR = ONEDNN_LINEAR_ADD = ONEDNN_CONV = ONEDNN_REORDER = None  # type: ignore[assignment]
 
 
 def onednn_usable(x: torch.Tensor) -> bool:

@@ -11,10 +11,8 @@ from torch import nn
 from t3vf_rl.modules._kernels import (
     ONEDNN_CONV,
     ONEDNN_LINEAR,
-    derived,
-    packed_conv2d,
-    packed_linear,
-    packed_matrix,
+    ONEDNN_REORDER,
+    cached_plan,
 )
 from t3vf_rl.modules.queries import replicate_first_slot
 
@@ -236,6 +234,46 @@ class ImageTokenizer(nn.Module):
             tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)
         return self.norm(tokens)
 
+    def _fused_plan(self, image: torch.Tensor) -> tuple:
+        """Everything :meth:`_fused_forward` reads from the weights, resolved once per weights
+        (:func:`~t3vf_rl.modules._kernels.cached_plan`): the folded first layer packed as a
+        stride-4 conv, its bias map channels-last, the stem's ops with their packed convs,
+        the patch / heat-map matmuls packed, the keypoint coordinates and the norms."""
+        h, w = image.shape[-2] // 4, image.shape[-1] // 4
+
+        def make() -> tuple:
+            w_img, bias, _ = self._folded(image)
+            first = _pack_conv(w_img.view(-1, 3, 4, 4), stride=4)
+            bias_cl = bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2)
+            stem = []
+            for m in list(self.stem)[2:]:
+                for leaf in m if isinstance(m, nn.Sequential) else [m]:
+                    plain = isinstance(leaf, nn.Conv2d) and leaf.padding_mode == "zeros"
+                    if plain and not isinstance(leaf.padding, str):
+                        args = [list(leaf.padding), list(leaf.stride), list(leaf.dilation), leaf.groups]
+                        packed = torch.ops.mkldnn._reorder_convolution_weight(leaf.weight.contiguous(), *args)
+                        stem.append(("conv", (packed, leaf.bias, *args)))
+                    elif isinstance(leaf, nn.GroupNorm):
+                        stem.append(("gn", (leaf.num_groups, leaf.weight, leaf.bias, leaf.eps)))
+                    elif isinstance(leaf, nn.GELU):
+                        stem.append(("gelu", None))
+                    else:
+                        stem.append(("module", leaf))
+            pw = self.patch.weight
+            patch = ONEDNN_REORDER(pw.permute(0, 2, 3, 1).reshape(pw.shape[0], -1).contiguous())
+            keypoints = None
+            if self.num_keypoints:
+                hw_ = self.heat.weight
+                heat = ONEDNN_REORDER(hw_.view(hw_.shape[0], -1).contiguous())
+                coords = coord_channels(1, h, w, bias)[0].flatten(1)  # [2, h*w]
+                keypoints = (heat, self.heat.bias, self.log_temp.exp(), coords,
+                             self.kp_embed.weight.t().contiguous(), self.kp_embed.bias, self.kp_id)
+            n = self.norm
+            return (first, bias_cl, stem, patch, self.patch.bias, self.patch_pos, keypoints,
+                    (n.normalized_shape, n.weight, n.bias, n.eps))
+
+        return cached_plan(self, ("fused", image.dtype, image.device, h, w), make)
+
     def _fused_forward(
         self,
         image: torch.Tensor,
@@ -245,56 +283,47 @@ class ImageTokenizer(nn.Module):
     ) -> torch.Tensor:
         """:meth:`_fast_forward` in channels-last on oneDNN's kernels (same result to float rounding).
 
-        Why each step: the folded first layer (:meth:`_folded`) is one stride-4 conv on the
-        channels-last image (no space-to-depth copy); the 3x3 convs run on weights packed
-        once, channels-last in and out (oneDNN's fastest layout here: GroupNorm and GELU
-        lose less on it than the convs gain); the patch conv and the 1x1 heat-map conv are
-        packed matmuls on the ``[B, h, w, C]`` rows the channels-last map already is.
+        Why each step: the folded first layer (:meth:`_folded`) is one stride-4 conv on a
+        packed weight (NCHW in, channels-last out: no space-to-depth copy); the 3x3 convs
+        run on weights packed once, channels-last in and out (oneDNN's fastest layout here:
+        GroupNorm loses less on it than the convs gain; GELU runs on the contiguous
+        ``[B, h, w, C]`` view); the patch conv and the 1x1 heat-map conv are packed matmuls
+        on the ``[B, h, w, C]`` rows the channels-last map already is; every weight is
+        resolved once per weights (:meth:`_fused_plan`).
         """
         b, _, hh, ww = image.shape
         h, w = hh // 4, ww // 4
-        w_img, bias, _ = self._folded(image)
-        hit = self.__dict__.get("_fold_cl")
-        if hit is None or hit[0] is not bias:  # the bias map channels-last, as the conv's output
-            hit = self.__dict__["_fold_cl"] = (bias, bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2))
+        first, bias_cl, stem, w_patch, b_patch, pos, keypoints, norm_out = self._fused_plan(image)
         x = (image_float if image_float is not None else image.float()).contiguous()
-        # the stride-4 conv packed once: NCHW in, channels-last out (oneDNN reorders the input)
-        w_first = derived(self, "first", w_img, lambda: _pack_conv(w_img.view(-1, 3, 4, 4), stride=4))
-        f = ONEDNN_CONV(x, w_first, None, [0, 0], [4, 4], [1, 1], 1, "none", [], "").add_(hit[1])
+        f = ONEDNN_CONV(x, first, None, [0, 0], [4, 4], [1, 1], 1, "none", [], "").add_(bias_cl)
         i = 0
-        for m in list(self.stem)[2:]:
-            for leaf in m if isinstance(m, nn.Sequential) else [m]:
-                if isinstance(leaf, nn.Conv2d):
-                    f = packed_conv2d(f, leaf)
-                elif isinstance(leaf, nn.GELU):  # why: on the [B, h, w, C] view, aten's contiguous kernel
-                    f = F.gelu(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
-                else:
-                    f = leaf(f)
-                if isinstance(leaf, nn.GroupNorm):
-                    if norm is not None:
-                        f = norm(i, f, slot)
-                    i += 1
+        for kind, arg in stem:
+            if kind == "conv":
+                f = ONEDNN_CONV(f, *arg, "none", [], "")
+            elif kind == "gn":
+                f = F.group_norm(f, *arg)
+                if norm is not None:
+                    f = norm(i, f, slot)
+                i += 1
+            elif kind == "gelu":  # why: on the [B, h, w, C] view, aten's contiguous kernel
+                f = F.gelu(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+            else:
+                f = arg(f)
         rows = f.permute(0, 2, 3, 1)  # [B, h, w, C]: a plain view of the channels-last map
-        c3, p, pw = f.shape[1], self.patch.kernel_size[0], self.patch.weight
+        c3, p = f.shape[1], self.patch.kernel_size[0]
         patches = rows.reshape(b, h // p, p, w // p, p, c3).permute(0, 1, 3, 2, 4, 5)
         patches = patches.reshape(b * self.num_patches, p * p * c3)
-        w_patch = packed_matrix(self, "patch", pw, lambda: pw.permute(0, 2, 3, 1).reshape(pw.shape[0], -1))
-        tokens = ONEDNN_LINEAR(patches, w_patch, self.patch.bias, "none", [], "").view(b, self.num_patches, -1)
-        tokens = tokens.add_(self.patch_pos)
-        if self.num_keypoints:
-            hw_ = self.heat.weight
-            w_heat = packed_matrix(self, "heat", hw_, lambda: hw_.view(hw_.shape[0], -1))
-            heat = ONEDNN_LINEAR(rows.reshape(b * h * w, c3), w_heat, self.heat.bias, "none", [], "")
-            prob = (heat.view(b, h * w, -1) * self.log_temp.exp()).softmax(1)  # [B, h*w, K]
-            key = (h, w, f.dtype, f.device)  # the constant coordinates, built once per grid
-            hit = self.__dict__.get("_coords_cache")
-            if hit is None or hit[0] != key:
-                hit = self.__dict__["_coords_cache"] = (key, coord_channels(1, h, w, f).flatten(2)[0])
-            kp = (hit[1] @ prob).transpose(1, 2)  # [2, h*w] @ [B, h*w, K] -> [B, K, 2]
-            kp = kp.reshape(b, self.num_kp_tokens, 2 * self.keypoints_per_token)
-            tokens = torch.cat([tokens, packed_linear(kp, self.kp_embed).add_(self.kp_id)], dim=1)
-        n = self.norm
-        return F.layer_norm(tokens, n.normalized_shape, n.weight, n.bias, n.eps)
+        tokens = ONEDNN_LINEAR(patches, w_patch, b_patch, "none", [], "").view(b, self.num_patches, -1)
+        tokens = tokens.add_(pos)
+        if keypoints is not None:
+            w_heat, b_heat, temp, coords, wt_kp, b_kp, kp_id = keypoints
+            heat = ONEDNN_LINEAR(rows.reshape(b * h * w, c3), w_heat, b_heat, "none", [], "")
+            prob = heat.view(b, h * w, -1).mul_(temp).softmax(1)  # [B, h*w, K]
+            kp = (coords @ prob).transpose(1, 2)  # [2, h*w] @ [B, h*w, K] -> [B, K, 2]
+            kp = kp.reshape(b * self.num_kp_tokens, 2 * self.keypoints_per_token)
+            kp = torch.addmm(b_kp, kp, wt_kp).view(b, self.num_kp_tokens, -1).add_(kp_id)
+            tokens = torch.cat([tokens, kp], dim=1)
+        return F.layer_norm(tokens, *norm_out)
 
 
 class InstructionPooler(nn.Module):
