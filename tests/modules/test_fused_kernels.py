@@ -144,7 +144,8 @@ def test_fused_uses_onednn_and_prev_never(monkeypatch):
         calls.append(1)
         return real(*a)
 
-    for mod in ("t3vf_rl.modules._kernels", "t3vf_rl.modules.heads", "t3vf_rl.modules.reference._layers"):
+    for mod in ("t3vf_rl.modules._kernels", "t3vf_rl.modules.heads", "t3vf_rl.modules.reference._layers",
+                "t3vf_rl.modules.reference._model"):
         monkeypatch.setattr(f"{mod}.ONEDNN_LINEAR", counting, raising=False)
     _act(model, td, "prev")
     assert not calls

@@ -9,7 +9,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules._kernels import packed_linear
+from t3vf_rl.modules._kernels import (
+    ONEDNN_LINEAR,
+    ONEDNN_LINEAR_ADD,
+    cached_plan,
+    packed_linear,
+    packed_weight,
+)
 from t3vf_rl.modules.heads import low_res_context
 from t3vf_rl.modules.reference._base import ForesightVLABase
 from t3vf_rl.modules.reference._cache import Prefix, StackedKV
@@ -138,6 +144,8 @@ class _Block(nn.Module):
         both residual adds fused into them (:func:`~t3vf_rl.modules._kernels.packed_linear`);
         ``False``: ``addmm`` on cached transposes (the ``"prev"`` path, bit for bit).
         """
+        if packed and adapter is None:
+            return self._fused_forward(x, bias, rows_from)
         b, t, d = x.shape
         hd = d // self.heads
         h = F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
@@ -172,6 +180,50 @@ class _Block(nn.Module):
         fc1, fc2 = self.mlp[0], self.mlp[2]
         m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
         x = packed_linear(packed_linear(m, fc1, act="gelu", packed=packed), fc2, add=x, packed=packed)
+        return x, kv
+
+
+    def _fused_plan(self) -> tuple:
+        """The weights :meth:`_fused_forward` reads, resolved once per weights (packed; the
+        fused QKV layer also as its query and key/value halves for the last layer)."""
+
+        def make() -> tuple:
+            d = self.qkv.in_features
+            n1, n2 = self.norm1, self.norm2
+            return ((n1.normalized_shape, n1.weight, n1.bias, n1.eps), packed_weight(self.qkv),
+                    packed_weight(self.qkv, slice(0, d)), packed_weight(self.qkv, slice(d, None)),
+                    packed_weight(self.proj), (n2.normalized_shape, n2.weight, n2.bias, n2.eps),
+                    packed_weight(self.mlp[0]), packed_weight(self.mlp[2]))
+
+        return cached_plan(self, "fused", make)
+
+    def _fused_forward(
+        self, x: torch.Tensor, bias: torch.Tensor, rows_from: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`fast_forward` with ``packed`` and no adapter: every matmul on oneDNN's packed
+        weights (resolved once per weights, :meth:`_fused_plan`), the GELU and both residual
+        adds fused in (same result to float rounding)."""
+        b, t, d = x.shape
+        hd = d // self.heads
+        norm1, (w_qkv, b_qkv), (w_q, b_q), (w_kv, b_kv), (w_p, b_p), norm2, (w1, b1), (w2, b2) = (
+            self._fused_plan()
+        )
+        lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
+        h = F.layer_norm(x, *norm1)
+        if rows_from == 0:  # one copy to head-major [3, B, H, T, hd]
+            qkv = lin(h, w_qkv, b_qkv, "none", [], "").view(b, t, 3, self.heads, hd)
+            qkv = qkv.permute(2, 0, 3, 1, 4).contiguous()
+            q, k, v = qkv
+            kv = qkv[1:]
+        else:  # queries only for the rows that attend; keys/values for all
+            kv = lin(h, w_kv, b_kv, "none", [], "").view(b, t, 2, self.heads, hd)
+            kv = kv.permute(2, 0, 3, 1, 4).contiguous()
+            k, v = kv
+            q = lin(h[:, rows_from:], w_q, b_q, "none", [], "").view(b, t - rows_from, self.heads, hd)
+            q = q.transpose(1, 2)
+            x = x[:, rows_from:]
+        x = add(_attend(q, k, v, bias[rows_from:]), x, w_p, b_p, "add")
+        x = add(lin(F.layer_norm(x, *norm2), w1, b1, "gelu", [], "none"), x, w2, b2, "add")
         return x, kv
 
 
