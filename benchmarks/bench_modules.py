@@ -16,8 +16,8 @@ Measures, with one thread (``torch.set_num_threads(1)``, as the collectors run):
 * ``forward_prev_ms``: the same forward on the ``"prev"`` kernels (``addmm`` with
   cached transposed weights: the act-time path before the fused kernels), and
   ``forward_old_ms`` without any shortcut (the plain path); the three alternate
-  in blocks of 10 calls (after 2 untimed) over ``max(9, --repeats // 3)`` rounds in
-  the same run, medians over all timed calls (``forward_speedup_vs_prev`` = prev / new CPU time,
+  in blocks of 5 calls (after 2 untimed) over ``max(9, --repeats)`` rounds in the
+  same run, medians over all timed calls (``forward_speedup_vs_prev`` = prev / new CPU time,
   ``forward_speedup`` = old / new); ``forward_max_abs_diff_vs_prev``: the largest
   difference between the new and the prev path over the action samples (the same
   injected noise), the predicted image (``write_foresight`` on for the check) and
@@ -105,7 +105,7 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> tuple
 
 
 def _alternating_ms(
-    fns: dict[str, Callable[[], object]], rounds: int, block: int = 10, warmup: int = 2
+    fns: dict[str, Callable[[], object]], rounds: int, block: int = 5, warmup: int = 2
 ) -> dict[str, tuple[float, float]]:
     """(wall, thread-CPU) medians in ms of each of ``fns``, timed in alternating blocks.
 
@@ -256,11 +256,11 @@ def run(args: Args) -> dict[str, float]:
         with torch.no_grad(), set_interaction_type(InteractionType.RANDOM):
             model(batch.clone(False))
 
-    # old, prev and new alternate in blocks of 10 calls, --repeats // 3 rounds (at least 9)
+    # old, prev and new alternate in blocks of 5 calls over --repeats rounds (at least 9)
     variants = {"forward_old": lambda: forward(False), "forward": lambda: forward(True)}
     if has_paths:
         variants["forward_prev"] = lambda: forward(True, path="prev")
-    for k, (wall, cpu) in _alternating_ms(variants, max(9, args.repeats // 3)).items():
+    for k, (wall, cpu) in _alternating_ms(variants, max(9, args.repeats)).items():
         out[f"{k}_ms"], out[f"{k}_cpu_ms"] = wall, cpu
     out["forward_speedup"] = out["forward_old_cpu_ms"] / out["forward_cpu_ms"]
     if has_paths:
