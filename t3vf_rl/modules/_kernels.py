@@ -1,24 +1,28 @@
-"""Act-time CPU kernels: ``addmm`` with cached transposed weights, oneDNN linears and convs on packed weights.
+"""Act-time CPU kernels: ``addmm`` on cached transposed weights, oneDNN matmuls / convs on packed weights.
 
 Two kernel sets back the no-grad act-time forward (``act_time_path``):
 
 * ``"prev"``: :func:`fast_linear` (``addmm`` on a cached ``weight.t()``, MKL's sgemm) and
   the plain ``conv2d``: the act-time path as it was before the fused kernels;
-* ``"fused"``: :func:`packed_linear` / :func:`packed_conv2d`, oneDNN's inner-product and
-  convolution primitives on weights reordered once into oneDNN's blocked layout, with
-  the GELU or the residual add fused into the matmul. Why: at the act-time shapes
-  (40 to 304 rows, widths 128 to 1024) one thread of oneDNN's JIT kernels runs the
-  matmuls 1.4-2x faster than MKL's sgemm on an AVX-512 CPU (MKL keeps to AVX2 kernels
-  on AMD CPUs), and a fused GELU / add saves a pass over the activations. Results
-  differ from ``addmm`` by float rounding only (a few 1e-7 relative; a different
-  summation order).
+* ``"fused"`` (default): oneDNN's inner-product and convolution primitives
+  (:data:`ONEDNN_LINEAR`, :data:`ONEDNN_LINEAR_ADD`, :data:`ONEDNN_CONV`) on weights
+  reordered once into oneDNN's blocked layout (:func:`packed_weight`), the GELU or the
+  residual add fused into the matmul (:func:`packed_linear`). Why: at the act-time
+  shapes (40 to 304 rows, widths 128 to 1024) one thread of oneDNN's JIT kernels runs
+  the matmuls 1.4-2x faster than MKL's sgemm on this AVX-512 CPU (an AMD EPYC, where
+  MKL keeps to its AVX2 kernels), and a fused GELU / add saves a pass over the
+  activations. A oneDNN call costs ~15 us of fixed overhead (primitive lookup, tensor
+  wrapping) against ~4 us for ``addmm``, so matmuls under :data:`SMALL_MACS` stay
+  ``addmm``. Results differ from ``addmm`` by float rounding only (a few 1e-7
+  relative; another summation order).
 
-The packed weights are cached on the module, keyed like :func:`fast_linear` by the
-weight's identity, storage and version (an optimizer step or ``load_state_dict``
-rebuilds them), in a holder that ``copy.deepcopy`` and pickling drop (oneDNN's
-opaque tensors have no storage to copy). Without oneDNN (``torch.backends.mkldnn``
-unavailable or disabled), off the CPU or for other dtypes they fall back to the
-``"prev"`` kernels.
+The fused loops resolve their weights once per weights (:func:`cached_plan`, checked
+against a :class:`Snapshot` of the module tree: a replaced submodule or parameter, an
+optimizer step or ``load_state_dict`` rebuilds the plan). Packed weights and plans live
+in a per-module :class:`PackedCache`, which ``copy.deepcopy`` and pickling drop (oneDNN's
+opaque tensors have no storage to copy; a copy packs its own). Without oneDNN
+(``torch.backends.mkldnn`` unavailable or disabled), off the CPU, for other dtypes or
+under autograd (:func:`onednn_usable`) the callers use the ``"prev"`` kernels.
 
 >>> lin = torch.nn.Linear(8, 4)
 >>> x = torch.randn(3, 8)
@@ -39,12 +43,9 @@ __all__ = [
     "fast_linear",
     "packed_linear",
     "packed_weight",
-    "packed_matrix",
-    "derived",
     "cached_plan",
     "Snapshot",
     "SMALL_MACS",
-    "packed_conv2d",
     "onednn_usable",
     "PackedCache",
     "ONEDNN_LINEAR",
@@ -142,25 +143,6 @@ def packed_weight(lin: nn.Linear, rows: slice | None = None) -> tuple[torch.Tens
     return hit[3], hit[4]
 
 
-def derived(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
-    """``make()``, a tensor derived from the parameter ``source`` (a reordered, scaled or packed
-    copy), cached on ``owner`` under ``tag`` while ``source``'s identity, storage and version
-    are unchanged."""
-    cache = _cache_of(owner)
-    hit = cache.get(tag)
-    key = (source.data_ptr(), source._version)
-    if hit is None or hit[0] is not source or hit[1] != key:
-        with torch.no_grad():
-            hit = cache[tag] = (source, key, make())
-    return hit[2]
-
-
-def packed_matrix(owner: nn.Module, tag: str, source: torch.Tensor, make: Callable[[], torch.Tensor]) -> torch.Tensor:
-    """oneDNN-packed ``make()``, an ``[out, in]`` matrix derived from the parameter ``source``
-    (e.g. a conv weight in another order), cached like :func:`derived`."""
-    return derived(owner, tag, source, lambda: torch.ops.mkldnn._reorder_linear_weight(make().contiguous()))
-
-
 class Snapshot:
     """The structure and parameter versions of a module tree, to validate a cached plan cheaply.
 
@@ -236,17 +218,3 @@ def packed_linear(
     if add is not None:
         return ONEDNN_LINEAR_ADD(x, add, w, b, "add")
     return ONEDNN_LINEAR(x, w, b, act, [], "none" if act == "gelu" else "")
-
-
-def packed_conv2d(x: torch.Tensor, conv: nn.Conv2d, packed: bool = True) -> torch.Tensor:
-    """``conv(x)`` with oneDNN's convolution on the weight packed once (``packed=False``: ``conv(x)``)."""
-    if not packed or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
-        return conv(x)
-    w, b = conv._parameters["weight"], conv._parameters["bias"]
-    pad, stride, dil = list(conv.padding), list(conv.stride), list(conv.dilation)
-    cache = _cache_of(conv)
-    hit = cache.get(None)
-    if hit is None or hit[0] is not w or hit[1] != (w.data_ptr(), w._version):
-        packed_w = torch.ops.mkldnn._reorder_convolution_weight(w.detach().contiguous(), pad, stride, dil, conv.groups)
-        hit = cache[None] = (w, (w.data_ptr(), w._version), packed_w)
-    return ONEDNN_CONV(x, hit[2], None if b is None else b.detach(), pad, stride, dil, conv.groups, "none", [], "")
