@@ -138,11 +138,13 @@ class ForesightVLABase(
         #: identity ``encoder_norm`` / ``query_lora`` adapters skipped. False: the plain path
         #: (``benchmarks/bench_modules.py`` times both).
         self.act_time_caches: bool = True
-        #: Kernels of the act-time shortcuts (:data:`~t3vf_rl.modules.reference._cache.ACT_TIME_PATHS`):
-        #: ``"fused"`` (default) oneDNN matmuls / convs on packed weights with the GELU and the
-        #: residual adds fused in (same result to float rounding, ~1e-6); ``"prev"`` the act-time
-        #: path as it was before them (``addmm`` on cached transposes), kept to time and check
-        #: the fused one against (``forward_prev_ms`` of the benchmark).
+        #: Kernels of the act-time shortcuts (:data:`~t3vf_rl.modules.reference._cache.ACT_TIME_PATHS`;
+        #: ``t3vf_rl.modules._kernels``): ``"fused"`` (default) oneDNN matmuls / convs on packed
+        #: weights with the GELU and residual adds fused in, the image encoder channels-last
+        #: (outputs within float rounding of ``"prev"``: <= 6e-6 on the shipped checkpoints);
+        #: ``"prev"`` the act-time path as it was before them (``addmm`` on cached transposes,
+        #: bit for bit), kept to time and check the fused one against (``forward_prev_ms`` of
+        #: ``benchmarks/bench_modules.py``). Off the CPU or without oneDNN ``"fused"`` runs ``"prev"``.
         self.act_time_path: str = "fused"
 
     # ------------------------------------------------------------------ subclass hooks
