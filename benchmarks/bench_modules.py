@@ -42,8 +42,15 @@ the cached/full ratio uses it). Run::
     python benchmarks/bench_modules.py --backbone hf   # Qwen2 backbone (needs the hf extra)
     python benchmarks/bench_modules.py --checkpoint tabletop-perturbed --envs 8 --samples 5
 
-The last, 2026-12-25 on this 2-core AVX-512 machine shared with other jobs (load
-average ~4; medians of thread-CPU time): FIGURES_PLACEHOLDER
+The last, 2026-12-25 on this 2-core AVX-512 machine (AMD EPYC) shared with other
+jobs (load average 2.2-2.5), thread-CPU medians, one run: forward **16.26 ms (prev)
+-> 11.16 ms (new), 1.46x, i.e. 0.69x** (old 20.64 ms, 1.85x; 12.83 ms with a new
+instruction at every call), ``forward_max_abs_diff_vs_prev`` 3.2e-6 (the prefix cache;
+actions <= 1e-6); stages new / prev: image encoder 2.95 / 4.17, trunk 4.11 / 7.56,
+action head 1.76 / 2.66, cache packing 0.14 / 0.26, input checks 0.12 / 0.12,
+instruction cache 0.09 / 0.09, state encoder 0.13 / 0.13, adapter identity checks
+(in "rest" for new) - / 0.28, rest 1.02 / 1.00 ms. Three more runs of the same
+command in the same hour: 1.59x, 1.49x, 1.43x (0.63-0.70x).
 """
 
 from __future__ import annotations
