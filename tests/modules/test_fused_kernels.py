@@ -127,6 +127,14 @@ def test_tiny_configs_and_in_place_weight_updates(overrides):
     model.blocks[0].proj.weight = torch.nn.Parameter(model.blocks[0].proj.weight.detach() * 1.3)
     third, _ = _assert_close(model, td)
     assert not torch.equal(second[K.ACTION_SAMPLES_KEY], third[K.ACTION_SAMPLES_KEY])
+    # a replaced submodule invalidates the cached plans (head, encoder, trunk block)
+    torch.manual_seed(1)
+    fc = model.action_head.blocks[0].net[1]
+    model.action_head.blocks[0].net[1] = torch.nn.Linear(fc.in_features, fc.out_features)
+    model.image_tokens.stem[4][0] = torch.nn.Conv2d(*model.image_tokens.stem[4][0].weight.shape[:2][::-1], 3, padding=1)
+    model.blocks[-1].mlp[2] = torch.nn.Linear(model.blocks[-1].mlp[2].in_features, model.blocks[-1].mlp[2].out_features)
+    fourth, _ = _assert_close(model, td)
+    assert not torch.equal(third[K.PREFIX_CACHE_KEY], fourth[K.PREFIX_CACHE_KEY])
     td_float = td.clone()  # float images in [0, 1]
     td_float[K.IMAGE_KEY] = td[K.IMAGE_KEY].float() / 255
     _assert_close(model, td_float)
