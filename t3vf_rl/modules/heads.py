@@ -21,29 +21,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from t3vf_rl.modules._kernels import (
+    ONEDNN_LINEAR,
+    ONEDNN_LINEAR_ADD,
+    cached_plan,
+    fast_linear,
+    onednn_usable,
+    packed_weight,
+)
+
 __all__ = ["ForesightImageHead", "FlowMatchingActionHead", "low_res_context", "fast_linear"]
-
-def fast_linear(x: torch.Tensor, lin: nn.Linear, rows: slice | None = None) -> torch.Tensor:
-    """``lin(x)`` for no-grad act-time paths, as ``addmm`` with a cached ``weight.t()`` (same result).
-
-    Why: on CPU ``addmm`` with a row-major ``[in, out]`` operand is up to 1.8x faster
-    than ``F.linear``'s transposed view at the small row counts of the act-time
-    forward, bit-identical. The transposed copy lives on ``lin`` and is rebuilt when
-    the weight's identity, storage or version changes (an optimizer step,
-    ``load_state_dict``). ``rows``: only output features ``rows`` (e.g. the K/V part
-    of a fused QKV layer).
-    """
-    w = lin.weight
-    key = (id(w), w.data_ptr(), w._version)
-    hit = lin.__dict__.get("_wt_cache")
-    if hit is None or hit[0] != key:
-        hit = lin.__dict__["_wt_cache"] = (key, w.detach().t().contiguous())
-    wt, bias = hit[1], lin.bias
-    if rows is not None:
-        wt, bias = wt[:, rows], bias[rows]
-    out = torch.addmm(bias, x.reshape(-1, x.shape[-1]), wt)
-    return out.view(*x.shape[:-1], out.shape[-1])
-
 
 def low_res_context(image: torch.Tensor, size: int) -> torch.Tensor:
     """Average-pool a float image ``[B, 3, H, W]`` in [0, 1] down to ``[B, 3, size, size]``."""
@@ -273,6 +260,63 @@ class FlowMatchingActionHead(nn.Module):
             x = x + dt * fast_linear(r, lin_out)
         return x
 
+    def _fused_plan(self, like: torch.Tensor, dt: float) -> tuple:
+        """Everything :meth:`_fused_euler` reads from the weights, resolved once per weights
+        (:func:`~t3vf_rl.modules._kernels.cached_plan`): packed / transposed matrices, norm
+        parameters, the embedded Euler times plus the first layer's bias, ``dt`` folded in."""
+
+        def make() -> tuple:
+            ln_c, lin_c = self.cond
+            hidden = lin_c.out_features
+            terms = torch.cat(self._time_terms(like)).view(self.num_steps, 1, 1, hidden)
+            if self.inp.bias is not None:
+                terms = terms + self.inp.bias
+            blocks = tuple(
+                ((blk.net[0].weight, blk.net[0].bias, blk.net[0].eps), packed_weight(blk.net[1]),
+                 packed_weight(blk.net[3]))
+                for blk in self.blocks
+            )
+            ln_out, lin_out = self.out
+            wt_out = (lin_out.weight * dt).t().contiguous()
+            b_out = None if lin_out.bias is None else lin_out.bias * dt
+            return ((ln_c.normalized_shape, ln_c.weight, ln_c.bias, ln_c.eps), packed_weight(lin_c),
+                    self.inp.weight.t().contiguous(), terms, blocks,
+                    (ln_out.weight, ln_out.bias, ln_out.eps), wt_out, b_out)
+
+        return cached_plan(self, (dt, self.num_steps, like.dtype, like.device), make)
+
+    def _fused_euler(self, x: torch.Tensor, cond: torch.Tensor, dt: float) -> torch.Tensor:
+        """The condition embedding and :meth:`_fast_euler` on oneDNN's packed kernels (same result to rounding).
+
+        The ``"fused"`` act-time path, ``cond [B, Qa, D]`` the action-query states. Why:
+        the 256-wide matmuls run on weights packed once (:func:`~t3vf_rl.modules._kernels.packed_weight`)
+        with the GELU and the residual add fused in; the two 16-wide ones (in and out,
+        a few microseconds of arithmetic) stay ``addmm``, whose fixed cost is a quarter of
+        oneDNN's; every weight is resolved once per weights, not per call or step
+        (:meth:`_fused_plan`); the ``time_i + condition + bias`` rows of all steps are built
+        in one op and are the ``addmm`` input of each step's first layer; ``dt`` is folded
+        into the last layer's weight, so its ``addmm`` onto ``x`` is the Euler update.
+        """
+        b, k, flat = x.shape
+        lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
+        norm_c, (w_c, b_c), wt_in, terms, blocks, norm_out, wt_out, b_out = self._fused_plan(x, dt)
+        c = lin(F.layer_norm(cond.flatten(-2), *norm_c), w_c, b_c, "none", [], "")  # [B, hidden]
+        hidden = c.shape[-1]
+        tcb = (terms + c[None, :, None]).expand(-1, -1, k, -1).reshape(self.num_steps, b * k, hidden)
+        shape = (hidden,)
+        x = x.reshape(b * k, flat)
+        for i in range(self.num_steps):
+            h = torch.addmm(tcb[i], x, wt_in)
+            for (ln_w, ln_b, eps), (w1, b1), (w2, b2) in blocks:
+                r = F.layer_norm(h, shape, ln_w, ln_b, eps)
+                r = lin(r, w1, b1, "gelu", [], "none")
+                h = add(r, h, w2, b2, "add")  # x + net(x)
+            r = F.layer_norm(h, shape, norm_out[0], norm_out[1], norm_out[2])
+            x = torch.addmm(x, r, wt_out)  # x + dt * velocity
+            if b_out is not None:
+                x = x.add_(b_out)
+        return x
+
     def loss(
         self, cond: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
@@ -304,15 +348,20 @@ class FlowMatchingActionHead(nn.Module):
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
         cache_time: bool = False,
+        packed: bool = False,
     ) -> torch.Tensor:
         """``num_samples`` action chunks per conditioning, ``[B, K, chunk, A]`` clipped to [-1, 1].
 
         ``cache_time``: reuse the embedded Euler times across calls (:meth:`_time_terms`;
-        only without autograd, same result).
+        only without autograd, same result). ``packed``: with ``cache_time``, the oneDNN
+        kernels of the ``"fused"`` act-time path (:meth:`_fused_euler`, where
+        :func:`~t3vf_rl.modules._kernels.onednn_usable`; same result to float rounding).
         """
         b = cond.shape[0]
         flat = self.chunk_size * self.action_dim
-        c = self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
+        fast = cache_time and not torch.is_grad_enabled()
+        fused = fast and packed and onednn_usable(cond)
+        c = None if fused else self._embed_cond(cond).unsqueeze(1).expand(-1, num_samples, -1)
         if noise is not None:
             x = noise.reshape(b, num_samples, flat).to(cond)
         elif deterministic:
@@ -322,7 +371,9 @@ class FlowMatchingActionHead(nn.Module):
                 b, num_samples, flat, generator=generator, device=cond.device, dtype=cond.dtype
             )
         dt = 1.0 / self.num_steps
-        if cache_time and not torch.is_grad_enabled():
+        if fused:
+            x = self._fused_euler(x, cond, dt).reshape(b, num_samples, flat)
+        elif fast:
             x = self._fast_euler(x, c[:, 0], dt).reshape(b, num_samples, flat)
         else:
             for i in range(self.num_steps):

@@ -138,6 +138,14 @@ class ForesightVLABase(
         #: identity ``encoder_norm`` / ``query_lora`` adapters skipped. False: the plain path
         #: (``benchmarks/bench_modules.py`` times both).
         self.act_time_caches: bool = True
+        #: Kernels of the act-time shortcuts (:data:`~t3vf_rl.modules.reference._cache.ACT_TIME_PATHS`;
+        #: ``t3vf_rl.modules._kernels``): ``"fused"`` (default) oneDNN matmuls / convs on packed
+        #: weights with the GELU and residual adds fused in, the image encoder channels-last
+        #: (outputs within float rounding of ``"prev"``: <= 6e-6 on the shipped checkpoints);
+        #: ``"prev"`` the act-time path as it was before them (``addmm`` on cached transposes,
+        #: bit for bit), kept to time and check the fused one against (``forward_prev_ms`` of
+        #: ``benchmarks/bench_modules.py``). Off the CPU or without oneDNN ``"fused"`` runs ``"prev"``.
+        self.act_time_path: str = "fused"
 
     # ------------------------------------------------------------------ subclass hooks
     @abc.abstractmethod
@@ -264,8 +272,10 @@ class ForesightVLABase(
         if fast is None:
             prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
             states = self._query_states(prefix, inp["slot"])[:, out_from:]
+            packed = self._packed_kernels(states)
         else:
             prefix, states = fast
+            packed = prefix.stacked is not None  # the fused act-time path ran (its check, not again)
         qi -= out_from  # states holds query rows out_from:
         deterministic = self._deterministic()
         noise = None if deterministic else tensordict.get(K.ACTION_NOISE_KEY, None)
@@ -276,6 +286,7 @@ class ForesightVLABase(
             generator=self.generator,
             noise=None if noise is None else noise.reshape(states.shape[0], c.num_samples, -1),
             cache_time=self._shortcuts(),
+            packed=packed,
         )
         check_forward(tensordict, {K.IMAGE_KEY: inp["image"], K.STATE_KEY: inp["state"]},
                       {K.ACTION_SAMPLES_KEY: samples}, n=samples.shape[0], who=who)  # NaN/inf: refused

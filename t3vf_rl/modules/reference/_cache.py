@@ -26,9 +26,21 @@ from torch import nn
 from torchrl.data import TensorSpec, Unbounded
 
 from t3vf_rl import keys as K
+from t3vf_rl.modules._kernels import onednn_usable
 from t3vf_rl.modules.reference._layers import SlotChannelAffine
 
-__all__ = ["Prefix", "PrefixCache"]
+__all__ = ["Prefix", "PrefixCache", "StackedKV", "ACT_TIME_PATHS"]
+
+#: Values of ``act_time_path``: the act-time kernels (see ``ForesightVLABase.__init__``).
+ACT_TIME_PATHS = ("fused", "prev")
+
+
+class StackedKV(NamedTuple):
+    """The fused act-time path's cache in the making: the flat buffer (its context part
+    already written) and each layer's prefix K/V as one ``[2, B, H, Tp, hd]`` view."""
+
+    flat: torch.Tensor  # [B, cache_size]
+    kv: list[torch.Tensor]
 
 
 class Prefix(NamedTuple):
@@ -37,6 +49,7 @@ class Prefix(NamedTuple):
     kv: list[tuple[torch.Tensor, torch.Tensor]]
     valid: torch.Tensor | None  # [B, Tp] bool, None = all valid
     context: torch.Tensor  # [B, 3, g, g] in [0, 1]
+    stacked: StackedKV | None = None  # the fused act-time path's (same values), else None
 
 
 class PrefixCache:
@@ -80,6 +93,15 @@ class PrefixCache:
         """The act-time shortcuts apply: enabled, and no autograd graph is being recorded."""
         return self.act_time_caches and not torch.is_grad_enabled()
 
+    def _packed_kernels(self, like: torch.Tensor) -> bool:
+        """The shortcuts run oneDNN's packed kernels: ``act_time_path == "fused"`` and
+        :func:`~t3vf_rl.modules._kernels.onednn_usable` for ``like`` (an input) and the weights."""
+        if self.act_time_path not in ACT_TIME_PATHS:
+            raise ValueError(f"act_time_path={self.act_time_path!r}; expected one of {ACT_TIME_PATHS}")
+        if self.act_time_path != "fused" or not self._shortcuts():
+            return False
+        return onednn_usable(like) and onednn_usable(self.gap_token)
+
     def _instruction_modules(self) -> list[nn.Module]:
         """Modules whose parameters the instruction embedding reads (its cache key); default: all."""
         return [self]
@@ -113,6 +135,26 @@ class PrefixCache:
             return None
         return self.encoder_norm
 
+    def _identity_adapters(self) -> tuple[bool, bool]:
+        """(``encoder_norm``, ``query_lora``) are exactly the identity: the answers of their
+        ``is_identity()``, from one ``cat`` and two reductions (the ``"fused"`` path).
+
+        Why: ``is_identity`` costs ~30 small ops per forward (one compare, reduction and
+        host read per tensor); here the weights minus 1 and the biases / ``B`` matrices
+        are read in one buffer (``w - 1 == 0`` exactly when ``w == 1``; a NaN is nonzero).
+        """
+        en, lo = self.encoder_norm._parameters, self.query_lora._parameters
+        n_layers, n_targets = self.encoder_norm.num_layers, self.query_lora.num_targets
+        ws = [en[f"weight{i}"] for i in range(n_layers)]
+        rest = [en[f"bias{i}"] for i in range(n_layers)] + [lo[f"b{j}"] for j in range(n_targets)]
+        if any(t.device.type != "cpu" for t in ws + rest):
+            return False, False  # as is_identity: no device sync off the CPU
+        flat = torch.cat([t.reshape(-1) for t in ws + rest])
+        n_w = sum(w.numel() for w in ws)
+        n_enc = n_w + sum(t.numel() for t in rest[:n_layers])
+        flat[:n_w].sub_(1.0)
+        return not bool(flat[:n_enc].any()), not bool(flat[n_enc:].any())
+
     def _lora_slot(self, slot: torch.Tensor | None) -> torch.Tensor | None:
         """``slot`` for the ``query_lora`` adapters, or None when they add nothing and may be skipped."""
         if slot is not None and self._shortcuts() and self.query_lora.is_identity():
@@ -137,6 +179,8 @@ class PrefixCache:
 
     # ------------------------------------------------------------------ pack / unpack
     def _pack(self, prefix: Prefix) -> torch.Tensor:
+        if prefix.stacked is not None and prefix.valid is None and not torch.is_grad_enabled():
+            return self._pack_stacked(prefix.stacked)
         b = prefix.context.shape[0]
         valid = (
             prefix.valid
@@ -153,6 +197,21 @@ class PrefixCache:
             n = t[0].numel()
             out[:, i : i + n].view(t.shape).copy_(t)
             i += n
+        return out
+
+    def _pack_stacked(self, stacked: StackedKV) -> torch.Tensor:
+        """:meth:`_pack` into ``stacked.flat`` (the same flat layout, the same values).
+
+        Why: one ``stack`` writes every layer's K and V into the cache (its ``out`` a view
+        of it) instead of a slice-view-copy per tensor (~3x fewer calls); the context is
+        already in place (written there by the fused forward).
+        """
+        out, tp = stacked.flat, self.prefix_length
+        layers, heads, hd = self._kv_shape()
+        n = 2 * layers * heads * tp * hd
+        dest = out[:, :n].view(out.shape[0], layers, 2, heads, tp, hd)
+        torch.stack([t.transpose(0, 1) for t in stacked.kv], dim=1, out=dest)
+        out[:, n : n + tp].fill_(1.0)  # every key valid
         return out
 
     def _unpack(self, flat: torch.Tensor) -> Prefix:

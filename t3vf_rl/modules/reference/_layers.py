@@ -1,4 +1,4 @@
-"""Input encoders shared by the backbones: image tokens, pooled instruction, state, per-slot affine."""
+"""Input encoders shared by the backbones: image tokens, pooled instruction, state (the per-slot adapters: ``_adapters``, re-exported here)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.queries import replicate_first_slot
+from t3vf_rl.modules._kernels import (
+    ONEDNN_CONV,
+    ONEDNN_LINEAR,
+    ONEDNN_REORDER,
+    cached_plan,
+)
+from t3vf_rl.modules.reference._adapters import SlotAffine, SlotChannelAffine, SlotLoRA
 
 __all__ = [
     "ImageTokenizer",
@@ -27,6 +33,11 @@ def coord_channels(b: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
     xs = torch.linspace(-1, 1, w, device=like.device, dtype=like.dtype)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx, gy]).expand(b, -1, -1, -1)
+
+
+def _pack_conv(w: torch.Tensor, stride: int) -> torch.Tensor:
+    """A conv weight reordered once into oneDNN's layout (no padding, the given stride)."""
+    return torch.ops.mkldnn._reorder_convolution_weight(w.contiguous(), [0, 0], [stride, stride], [1, 1], 1)
 
 
 def _conv(c_in: int, c_out: int, stride: int) -> nn.Sequential:
@@ -126,15 +137,21 @@ class ImageTokenizer(nn.Module):
         norm: SlotChannelAffine | None = None,
         slot: torch.Tensor | None = None,
         fast: bool = False,
+        packed: bool = False,
+        image_float: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``image [B, 3, H, W]`` -> tokens ``[B, num_tokens, dim]``.
 
         ``norm``/``slot``: a per-slot affine applied after each GroupNorm of the
         stem (the ``"encoder_norm"`` adapted group); identity at its init.
         ``fast``: the act-time path (no autograd only; same result to float rounding),
-        see :meth:`_fast_forward`.
+        see :meth:`_fast_forward`; with ``packed`` on oneDNN's kernels (:meth:`_fused_forward`,
+        the caller has checked :func:`~t3vf_rl.modules._kernels.onednn_usable`); ``image_float``:
+        there, ``image.float()`` if the caller has it already (not rescaled).
         """
         if fast and not torch.is_grad_enabled():
+            if packed:
+                return self._fused_forward(image, norm, slot, image_float)
             return self._fast_forward(image, norm, slot)
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image
         b, _, h, w = x.shape
@@ -217,6 +234,97 @@ class ImageTokenizer(nn.Module):
             tokens = torch.cat([tokens, self.kp_embed(kp) + self.kp_id], dim=1)
         return self.norm(tokens)
 
+    def _fused_plan(self, image: torch.Tensor) -> tuple:
+        """Everything :meth:`_fused_forward` reads from the weights, resolved once per weights
+        (:func:`~t3vf_rl.modules._kernels.cached_plan`): the folded first layer packed as a
+        stride-4 conv, its bias map channels-last, the stem's ops with their packed convs,
+        the patch / heat-map matmuls packed, the keypoint coordinates and the norms."""
+        h, w = image.shape[-2] // 4, image.shape[-1] // 4
+
+        def make() -> tuple:
+            w_img, bias, _ = self._folded(image)
+            first = _pack_conv(w_img.view(-1, 3, 4, 4), stride=4)
+            bias_cl = bias.t().contiguous().view(1, h, w, -1).permute(0, 3, 1, 2)
+            stem = []
+            for m in list(self.stem)[2:]:
+                for leaf in m if isinstance(m, nn.Sequential) else [m]:
+                    plain = isinstance(leaf, nn.Conv2d) and leaf.padding_mode == "zeros"
+                    if plain and not isinstance(leaf.padding, str):
+                        args = [list(leaf.padding), list(leaf.stride), list(leaf.dilation), leaf.groups]
+                        packed = torch.ops.mkldnn._reorder_convolution_weight(leaf.weight.contiguous(), *args)
+                        stem.append(("conv", (packed, leaf.bias, *args)))
+                    elif isinstance(leaf, nn.GroupNorm):
+                        stem.append(("gn", (leaf.num_groups, leaf.weight, leaf.bias, leaf.eps)))
+                    elif isinstance(leaf, nn.GELU):
+                        stem.append(("gelu", None))
+                    else:
+                        stem.append(("module", leaf))
+            pw = self.patch.weight
+            patch = ONEDNN_REORDER(pw.permute(0, 2, 3, 1).reshape(pw.shape[0], -1).contiguous())
+            keypoints = None
+            if self.num_keypoints:
+                hw_ = self.heat.weight
+                heat = ONEDNN_REORDER(hw_.view(hw_.shape[0], -1).contiguous())
+                coords = coord_channels(1, h, w, bias)[0].flatten(1)  # [2, h*w]
+                keypoints = (heat, self.heat.bias, self.log_temp.exp(), coords,
+                             self.kp_embed.weight.t().contiguous(), self.kp_embed.bias, self.kp_id)
+            n = self.norm
+            return (first, bias_cl, stem, patch, self.patch.bias, self.patch_pos, keypoints,
+                    (n.normalized_shape, n.weight, n.bias, n.eps))
+
+        return cached_plan(self, ("fused", image.dtype, image.device, h, w), make)
+
+    def _fused_forward(
+        self,
+        image: torch.Tensor,
+        norm: SlotChannelAffine | None,
+        slot: torch.Tensor | None,
+        image_float: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`_fast_forward` in channels-last on oneDNN's kernels (same result to float rounding).
+
+        Why each step: the folded first layer (:meth:`_folded`) is one stride-4 conv on a
+        packed weight (NCHW in, channels-last out: no space-to-depth copy); the 3x3 convs
+        run on weights packed once, channels-last in and out (oneDNN's fastest layout here:
+        GroupNorm loses less on it than the convs gain; GELU runs on the contiguous
+        ``[B, h, w, C]`` view); the patch conv and the 1x1 heat-map conv are packed matmuls
+        on the ``[B, h, w, C]`` rows the channels-last map already is; every weight is
+        resolved once per weights (:meth:`_fused_plan`).
+        """
+        b, _, hh, ww = image.shape
+        h, w = hh // 4, ww // 4
+        first, bias_cl, stem, w_patch, b_patch, pos, keypoints, norm_out = self._fused_plan(image)
+        x = (image_float if image_float is not None else image.float()).contiguous()
+        f = ONEDNN_CONV(x, first, None, [0, 0], [4, 4], [1, 1], 1, "none", [], "").add_(bias_cl)
+        i = 0
+        for kind, arg in stem:
+            if kind == "conv":
+                f = ONEDNN_CONV(f, *arg, "none", [], "")
+            elif kind == "gn":
+                f = F.group_norm(f, *arg)
+                if norm is not None:
+                    f = norm(i, f, slot)
+                i += 1
+            elif kind == "gelu":  # why: on the [B, h, w, C] view, aten's contiguous kernel
+                f = F.gelu(f.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+            else:
+                f = arg(f)
+        rows = f.permute(0, 2, 3, 1)  # [B, h, w, C]: a plain view of the channels-last map
+        c3, p = f.shape[1], self.patch.kernel_size[0]
+        patches = rows.reshape(b, h // p, p, w // p, p, c3).permute(0, 1, 3, 2, 4, 5)
+        patches = patches.reshape(b * self.num_patches, p * p * c3)
+        tokens = ONEDNN_LINEAR(patches, w_patch, b_patch, "none", [], "").view(b, self.num_patches, -1)
+        tokens = tokens.add_(pos)
+        if keypoints is not None:
+            w_heat, b_heat, temp, coords, wt_kp, b_kp, kp_id = keypoints
+            heat = ONEDNN_LINEAR(rows.reshape(b * h * w, c3), w_heat, b_heat, "none", [], "")
+            prob = heat.view(b, h * w, -1).mul_(temp).softmax(1)  # [B, h*w, K]
+            kp = (coords @ prob).transpose(1, 2)  # [2, h*w] @ [B, h*w, K] -> [B, K, 2]
+            kp = kp.reshape(b * self.num_kp_tokens, 2 * self.keypoints_per_token)
+            kp = torch.addmm(b_kp, kp, wt_kp).view(b, self.num_kp_tokens, -1).add_(kp_id)
+            tokens = torch.cat([tokens, kp], dim=1)
+        return F.layer_norm(tokens, *norm_out)
+
 
 class InstructionPooler(nn.Module):
     """Byte tokens ``[B, L]`` -> ``num_tokens`` instruction tokens.
@@ -269,132 +377,3 @@ class StateEncoder(nn.Module):
             h = F.linear(F.gelu(F.linear(state, fc1.weight, fc1.bias)), fc2.weight, fc2.bias)
             return F.layer_norm(h, ln.normalized_shape, ln.weight, ln.bias, ln.eps).unsqueeze(1)
         return self.net(state).unsqueeze(1)
-
-
-class SlotAffine(nn.Module):
-    """A per-slot elementwise affine ``x * weight[slot] + bias[slot]`` (identity at init).
-
-    The "query_norm" parameter group: a small alternative to the queries for
-    adaptation ablations. Its parameters have a leading slot dimension like
-    :class:`~t3vf_rl.modules.queries.SlotQueries`.
-    """
-
-    def __init__(self, dim: int, num_slots: int = 1):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(num_slots, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(num_slots, 1, dim))
-
-    @property
-    def num_slots(self) -> int:
-        return self.weight.shape[0]
-
-    def set_num_slots(self, num_slots: int) -> None:
-        self.weight = replicate_first_slot(self.weight, num_slots)
-        self.bias = replicate_first_slot(self.bias, num_slots)
-
-    def forward(self, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        return x * self.weight[slot] + self.bias[slot]
-
-
-class SlotChannelAffine(nn.Module):
-    """Per-slot channel affines ``x * w_i[slot] + b_i[slot]`` after the encoder's GroupNorms.
-
-    The ``"encoder_norm"`` adapted group: the normalisation affine parameters of
-    the image encoder, the group PAD / TENT-style adaptation updates, as a
-    per-slot *residual* on top of the trained GroupNorm affine (identity at init,
-    so a checkpoint without it loads unchanged). It sits in the prefix, so its
-    image loss recomputes the prefix from the raw inputs (never the detached cache).
-
-    Examples:
-        >>> a = SlotChannelAffine([8, 16], num_slots=2)
-        >>> x = torch.randn(3, 16, 4, 4)
-        >>> torch.equal(a(1, x, torch.tensor([0, 1, 1])), x)
-        True
-    """
-
-    def __init__(self, channels: Sequence[int], num_slots: int = 1):
-        super().__init__()
-        self.num_layers = len(channels)
-        for i, c in enumerate(channels):
-            self.register_parameter(f"weight{i}", nn.Parameter(torch.ones(num_slots, c)))
-            self.register_parameter(f"bias{i}", nn.Parameter(torch.zeros(num_slots, c)))
-
-    @property
-    def num_slots(self) -> int:
-        return self.weight0.shape[0]
-
-    def set_num_slots(self, num_slots: int) -> None:
-        for name, p in list(self.named_parameters()):
-            setattr(self, name, replicate_first_slot(p, num_slots))
-
-    def is_identity(self) -> bool:
-        """True when every slot is exactly the identity (weights 1, biases 0), checked by value on CPU.
-
-        Read by value, not cached: the per-slot optimizer writes through ``.data``,
-        which bumps no version counter. On an accelerator it returns False (the
-        check would be a device sync), so the affine always runs there.
-        """
-        params = [getattr(self, f"{n}{i}") for i in range(self.num_layers) for n in ("weight", "bias")]
-        if any(p.device.type != "cpu" for p in params):
-            return False
-        return all(bool((p == (1.0 if i % 2 == 0 else 0.0)).all()) for i, p in enumerate(params))
-
-    def forward(self, i: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        w = getattr(self, f"weight{i}")[slot][:, :, None, None]
-        b = getattr(self, f"bias{i}")[slot][:, :, None, None]
-        return x * w + b
-
-
-class SlotLoRA(nn.Module):
-    """Per-slot low-rank adapters ``y += x A[slot]^T B[slot]^T`` on a list of linear layers.
-
-    The ``"query_lora"`` adapted group (LoRA, Hu et al. 2022, per slot): target
-    ``j`` maps ``in_j -> out_j``; ``A_j [S, r, in_j]`` starts at a fixed seeded
-    random projection (the same on every load, so a checkpoint without the group
-    loads unchanged) and ``B_j [S, out_j, r]`` at zero, so the adapter is exactly
-    the identity until it is trained. The backbones apply it to the *query stage*
-    only (the query tokens' projections), so the prefix and its cache stay exact.
-
-    Examples:
-        >>> lora = SlotLoRA([(8, 24), (8, 8)], rank=2, num_slots=2)
-        >>> x = torch.randn(3, 5, 8)
-        >>> lora.delta(0, x, torch.tensor([0, 1, 1])).abs().max().item()
-        0.0
-    """
-
-    def __init__(self, shapes: Sequence[tuple[int, int]], rank: int = 4, num_slots: int = 1):
-        super().__init__()
-        if rank < 1:
-            raise ValueError(f"rank={rank} must be >= 1")
-        self.rank = rank
-        self.num_targets = len(shapes)
-        g = torch.Generator().manual_seed(0)
-        for j, (d_in, d_out) in enumerate(shapes):
-            a = torch.randn(1, rank, d_in, generator=g) / d_in**0.5
-            self.register_parameter(f"a{j}", nn.Parameter(a.expand(num_slots, -1, -1).clone()))
-            self.register_parameter(f"b{j}", nn.Parameter(torch.zeros(num_slots, d_out, rank)))
-
-    @property
-    def num_slots(self) -> int:
-        return self.a0.shape[0]
-
-    def set_num_slots(self, num_slots: int) -> None:
-        for name, p in list(self.named_parameters()):
-            setattr(self, name, replicate_first_slot(p, num_slots))
-
-    def is_identity(self) -> bool:
-        """True when every ``B`` is exactly zero (the adapter adds nothing), checked by value on CPU.
-
-        Read by value, not cached (the per-slot optimizer writes through ``.data``);
-        False on an accelerator, where the check would be a device sync.
-        """
-        bs = [getattr(self, f"b{j}") for j in range(self.num_targets)]
-        if any(b.device.type != "cpu" for b in bs):
-            return False
-        return not any(bool(b.any()) for b in bs)
-
-    def delta(self, j: int, x: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
-        """The adapter's output for target ``j``: ``x [B, T, in]`` -> ``[B, T, out]``."""
-        a = getattr(self, f"a{j}")[slot]  # [B, r, in]
-        b = getattr(self, f"b{j}")[slot]  # [B, out, r]
-        return (x @ a.transpose(1, 2)) @ b.transpose(1, 2)

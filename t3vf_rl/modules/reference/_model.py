@@ -9,9 +9,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from t3vf_rl.modules.heads import fast_linear, low_res_context
+from t3vf_rl.modules._kernels import (
+    ONEDNN_LINEAR,
+    ONEDNN_LINEAR_ADD,
+    cached_plan,
+    packed_linear,
+    packed_weight,
+)
+from t3vf_rl.modules.heads import low_res_context
 from t3vf_rl.modules.reference._base import ForesightVLABase
-from t3vf_rl.modules.reference._cache import Prefix
+from t3vf_rl.modules.reference._cache import Prefix, StackedKV
 from t3vf_rl.modules.reference._config import TINY_SHARED, ForesightVLAConfig
 from t3vf_rl.modules.reference._layers import InstructionPooler, SlotLoRA
 from t3vf_rl.modules.tokenizer import ByteTokenizer
@@ -120,44 +127,104 @@ class _Block(nn.Module):
         return x, (k, v)
 
     def fast_forward(
-        self, x: torch.Tensor, bias: torch.Tensor, rows_from: int = 0, adapter: _Adapter | None = None
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        self,
+        x: torch.Tensor,
+        bias: torch.Tensor,
+        rows_from: int = 0,
+        adapter: _Adapter | None = None,
+        packed: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The act-time :meth:`forward` of a whole sequence (no past) under an additive mask ``bias``.
 
+        Returns the states and the K/V as one ``[2, B, H, T, hd]`` tensor (``k, v = kv``).
         Only rows ``rows_from:`` get attention, projection and MLP (their states are
         returned); every row gets its K/V. Why: in the last layer only the K/V of the
-        prefix and the states of the action queries are ever read.
+        prefix and the states of the action queries are ever read. ``packed`` (the
+        ``"fused"`` act-time path): oneDNN matmuls on packed weights, the MLP's GELU and
+        both residual adds fused into them (:func:`~t3vf_rl.modules._kernels.packed_linear`);
+        ``False``: ``addmm`` on cached transposes (the ``"prev"`` path, bit for bit).
         """
+        if packed and adapter is None:
+            return self._fused_forward(x, bias, rows_from)
         b, t, d = x.shape
         hd = d // self.heads
         h = F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
         if rows_from == 0:
-            qkv = fast_linear(h, self.qkv)
+            qkv = packed_linear(h, self.qkv, packed=packed)
             if adapter is not None:
                 qkv = adapter(0, h, qkv)
             # why: one copy to head-major [3, B, H, T, hd] (not one per q / k / v in _attend)
-            q, k, v = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            qkv = qkv.view(b, t, 3, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            q, k, v = qkv
+            kv = qkv[1:]
         else:  # why: queries only for the rows that attend; keys/values for all
-            kv = fast_linear(h, self.qkv, slice(d, None))
-            q = fast_linear(h[:, rows_from:], self.qkv, slice(0, d))
+            kv = packed_linear(h, self.qkv, slice(d, None), packed=packed)
+            q = packed_linear(h[:, rows_from:], self.qkv, slice(0, d), packed=packed)
             if adapter is not None:  # the adapted rows start:, a superset of the rows that attend
                 start = adapter.start
                 assert rows_from >= start, (rows_from, start)
                 delta = adapter.lora.delta(2 * adapter.layer, h[:, start:], adapter.slot)
                 kv = torch.cat([kv[:, :start], kv[:, start:] + delta[..., d:]], dim=1)
                 q = q + delta[:, rows_from - start :, :d]
-            k, v = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            kv = kv.view(b, t, 2, self.heads, hd).permute(2, 0, 3, 1, 4).contiguous()
+            k, v = kv
             q = q.view(b, t - rows_from, self.heads, hd).transpose(1, 2)
             x = x[:, rows_from:]
         a = _attend(q, k, v, bias[rows_from:])
-        out = fast_linear(a, self.proj)
-        if adapter is not None:
+        if adapter is None:  # x + proj(a), the residual add fused into the matmul when packed
+            x = packed_linear(a, self.proj, add=x, packed=packed)
+        else:
+            out = packed_linear(a, self.proj, packed=packed)
             out = _Adapter(adapter.lora, adapter.layer, adapter.slot, max(adapter.start - rows_from, 0))(1, a, out)
-        x = x + out
+            x = x + out
         fc1, fc2 = self.mlp[0], self.mlp[2]
         m = F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
-        x = x + fast_linear(F.gelu(fast_linear(m, fc1)), fc2)
-        return x, (k, v)
+        x = packed_linear(packed_linear(m, fc1, act="gelu", packed=packed), fc2, add=x, packed=packed)
+        return x, kv
+
+
+    def _fused_plan(self) -> tuple:
+        """The weights :meth:`_fused_forward` reads, resolved once per weights (packed; the
+        fused QKV layer also as its query and key/value halves for the last layer)."""
+
+        def make() -> tuple:
+            d = self.qkv.in_features
+            n1, n2 = self.norm1, self.norm2
+            return ((n1.normalized_shape, n1.weight, n1.bias, n1.eps), packed_weight(self.qkv),
+                    packed_weight(self.qkv, slice(0, d)), packed_weight(self.qkv, slice(d, None)),
+                    packed_weight(self.proj), (n2.normalized_shape, n2.weight, n2.bias, n2.eps),
+                    packed_weight(self.mlp[0]), packed_weight(self.mlp[2]))
+
+        return cached_plan(self, "fused", make)
+
+    def _fused_forward(
+        self, x: torch.Tensor, bias: torch.Tensor, rows_from: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`fast_forward` with ``packed`` and no adapter: every matmul on oneDNN's packed
+        weights (resolved once per weights, :meth:`_fused_plan`), the GELU and both residual
+        adds fused in (same result to float rounding)."""
+        b, t, d = x.shape
+        hd = d // self.heads
+        norm1, (w_qkv, b_qkv), (w_q, b_q), (w_kv, b_kv), (w_p, b_p), norm2, (w1, b1), (w2, b2) = (
+            self._fused_plan()
+        )
+        lin, add = ONEDNN_LINEAR, ONEDNN_LINEAR_ADD
+        h = F.layer_norm(x, *norm1)
+        if rows_from == 0:  # one copy to head-major [3, B, H, T, hd]
+            qkv = lin(h, w_qkv, b_qkv, "none", [], "").view(b, t, 3, self.heads, hd)
+            qkv = qkv.permute(2, 0, 3, 1, 4).contiguous()
+            q, k, v = qkv
+            kv = qkv[1:]
+        else:  # queries only for the rows that attend; keys/values for all
+            kv = lin(h, w_kv, b_kv, "none", [], "").view(b, t, 2, self.heads, hd)
+            kv = kv.permute(2, 0, 3, 1, 4).contiguous()
+            k, v = kv
+            q = lin(h[:, rows_from:], w_q, b_q, "none", [], "").view(b, t - rows_from, self.heads, hd)
+            q = q.transpose(1, 2)
+            x = x[:, rows_from:]
+        x = add(_attend(q, k, v, bias[rows_from:]), x, w_p, b_p, "add")
+        x = add(lin(F.layer_norm(x, *norm2), w1, b1, "gelu", [], "none"), x, w2, b2, "add")
+        return x, kv
 
 
 class ReferenceVF(ForesightVLABase):
@@ -276,31 +343,61 @@ class ReferenceVF(ForesightVLABase):
             return None
         c = self.config
         b, tp = image.shape[0], self.prefix_length
+        packed = self._packed_kernels(state)
         inst, _ = self._instruction(tokens)
+        image_float = image.float() if packed else None  # for the encoder and the context
+        if packed:  # the slot range is checked by _read_inputs: the tables are indexed directly
+            enc_identity, lora_identity = self._identity_adapters()
+            norm = None if enc_identity else self.encoder_norm
+            lora = None if lora_identity else slot
+            queries = [self.image_queries.weight[slot], self.action_queries.weight[slot]]
+        else:
+            norm = self._encoder_norm()
+            queries = [self.image_queries(slot), self.action_queries(slot)]
         x = torch.cat(
             [
                 inst,
                 self.state_encoder(state, fast=True),
                 self.gap_token.expand(b, -1, -1),
-                self.image_tokens(image, self._encoder_norm(), slot, fast=True),
-                self.image_queries(slot),
-                self.action_queries(slot),
+                self.image_tokens(image, norm, slot, fast=True, packed=packed, image_float=image_float),
+                *queries,
             ],
             dim=1,
         )
         bias = self._mask_bias(x)
-        lora = self._lora_slot(slot)
-        kv = []
+        if not packed:
+            lora = self._lora_slot(slot)
+        kv, stacked = [], []
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             adapter = None if lora is None else _Adapter(self.query_lora, i, lora, tp)
-            x, (k, v) = block.fast_forward(x, bias, rows_from=tp + out_from if i == last else 0, adapter=adapter)
-            kv.append((k[:, :, :tp], v[:, :, :tp]))
-        if image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
-            context = low_res_context(image.float(), c.context_size) / 255.0
+            rows_from = tp + out_from if i == last else 0
+            x, layer_kv = block.fast_forward(x, bias, rows_from=rows_from, adapter=adapter, packed=packed)
+            if packed:  # the prefix K/V as one [2, B, H, Tp, hd] view per layer (one copy each in _pack)
+                layer_kv = layer_kv[:, :, :, :tp]
+                stacked.append(layer_kv)
+                kv.append((layer_kv[0], layer_kv[1]))
+            else:
+                k, v = layer_kv
+                kv.append((k[:, :, :tp], v[:, :, :tp]))
+        if packed:  # the context straight into its part of the cache buffer, from the shared float image
+            flat = image_float.new_empty(b, self.cache_size)
+            g = c.context_size
+            context = flat[:, self.cache_size - 3 * g * g :].view(b, 3, g, g)
+            pooled = low_res_context(image_float, g)
+            if image.dtype == torch.uint8:
+                torch.div(pooled, 255.0, out=context)
+            else:
+                context.copy_(pooled)
+            prefix = Prefix(kv, None, context, StackedKV(flat, stacked))
+        elif image.dtype == torch.uint8:  # why: average the 0..255 values, scale only the small context
+            prefix = Prefix(kv, None, low_res_context(image.float(), c.context_size) / 255.0)
         else:
-            context = low_res_context(image.float(), c.context_size)
-        prefix = Prefix(kv, None, context)
+            prefix = Prefix(kv, None, low_res_context(image.float(), c.context_size))
+        if packed:  # the per-slot affine of the final norm as one addcmul
+            n, qn = self.final_norm, self.query_norm
+            h = F.layer_norm(x, n.normalized_shape, n.weight, n.bias, n.eps)
+            return prefix, torch.addcmul(qn.bias[slot], h, qn.weight[slot])
         return prefix, self.query_norm(self.final_norm(x), slot)
 
     def _mask_bias(self, like: torch.Tensor) -> torch.Tensor:
