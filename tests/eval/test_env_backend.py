@@ -1,33 +1,20 @@
 """``--env-backend batched``: one ``BatchedTabletopEnv`` gives the per-episode results of the ``SerialEnv``."""
 
 import pytest
-from mocks import TinyBackbone
 
+from eval.backend_runs import FIELDS, lift_red_episodes, run_eval
 from eval.fakes import FakeSuite, tiny_backbone
 from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.eval.config import ConfigError, EvalConfig
-from t3vf_rl.eval.runner import RecordStore, TabletopSuite, evaluate
-
-FIELDS = ("success", "steps", "updates", "accept_rate", "env")
-
-
-def _run(tmp_path, name, eps, **kw):
-    cfg = EvalConfig(suite="x", checkpoint="x", videos=0, batch_size=2, **kw).validate()
-    store = RecordStore(tmp_path / f"{name}.jsonl")
-    # a tabletop-shaped tiny backbone (4-D state and action, any image size): the full T3VF transforms
-    backbone = TinyBackbone(num_slots=1, num_samples=5, action_dim=4, state_dim=4, seed=0)
-    evaluate(cfg, eps, suite=TabletopSuite(), backbone=backbone, store=store)
-    return store.records
+from t3vf_rl.eval.runner import RecordStore, evaluate
 
 
 @pytest.mark.parametrize("assignment", ["shared", pytest.param("static", marks=pytest.mark.slow)])
 def test_batched_env_gives_the_serial_envs_per_episode_results(tmp_path, assignment):
-    # 4 short episodes (lift_red: horizon 40) over several perturbations, a layout one among them
-    eps = [e for e in TabletopSuite().episodes("eval") if e.task == "lift_red"]
-    eps = [next(e for e in eps if e.dimension == d) for d in ("camera", "noise", "layout", "light")]
+    eps = lift_red_episodes()
     kw = {"methods": ("base", "t3vf"), "num_envs": 2, "assignment": assignment}
-    ref = _run(tmp_path, "serial", eps, **kw)
-    got = _run(tmp_path, "batched", eps, env_backend="batched", **kw)
+    ref = run_eval(tmp_path, "serial", eps, **kw)
+    got = run_eval(tmp_path, "batched", eps, env_backend="batched", **kw)
     assert len(got) == len(ref) == 8
     assert set(got) == set(ref)
     for k, r in ref.items():

@@ -4,29 +4,12 @@ import functools
 
 import pytest
 import torch
-from mocks import TinyBackbone
 
+from eval.backend_runs import FIELDS, lift_red_episodes, run_eval
 from eval.fakes import FakeSuite, tiny_backbone
 from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.eval.config import ConfigError, EvalConfig
-from t3vf_rl.eval.runner import RecordStore, TabletopSuite, evaluate
-
-FIELDS = ("success", "steps", "updates", "accept_rate", "env")
-
-
-def _run(tmp_path, name, eps, **kw):
-    cfg = EvalConfig(suite="x", checkpoint="x", videos=0, batch_size=2, **kw).validate()
-    store = RecordStore(tmp_path / f"{name}.jsonl")
-    # a tabletop-shaped tiny backbone (4-D state and action, any image size): the full T3VF transforms
-    backbone = TinyBackbone(num_slots=1, num_samples=5, action_dim=4, state_dim=4, seed=0)
-    evaluate(cfg, eps, suite=TabletopSuite(), backbone=backbone, store=store)
-    return store.records
-
-
-def _episodes():
-    # short episodes (lift_red: horizon 40) over several perturbations, a layout one among them
-    eps = [e for e in TabletopSuite().episodes("eval") if e.task == "lift_red"]
-    return [next(e for e in eps if e.dimension == d) for d in ("camera", "noise", "layout", "light")]
+from t3vf_rl.eval.runner import RecordStore, evaluate
 
 
 def _assert_same(got, ref):
@@ -49,11 +32,11 @@ def test_group_worker_processes_give_the_in_process_results(tmp_path, monkeypatc
         init(self, *args, **kwargs)
 
     monkeypatch.setattr(ProcessEnv, "__init__", counted)
-    eps = _episodes()
+    eps = lift_red_episodes()
     kw = {"methods": ("base", "t3vf"), "num_envs": 4}
-    ref = _run(tmp_path, "serial", eps, assignment="static", **kw)
+    ref = run_eval(tmp_path, "serial", eps, assignment="static", **kw)
     # 2 groups of 2 envs per method, each group's 2 simulations in one worker process (0: groups from the cores)
-    got = _run(tmp_path, "process", eps, env_backend="process", overlap=groups, **kw)
+    got = run_eval(tmp_path, "process", eps, env_backend="process", overlap=groups, **kw)
     assert len(got) == len(ref) == 8
     assert len(workers) == 2 * (groups or EvalConfig(num_envs=4, env_backend="process").env_groups())
     assert all(w.batch_size == (4 // (groups or len(workers) // 2),) and w.is_closed for w in workers)

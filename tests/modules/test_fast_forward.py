@@ -8,28 +8,16 @@ Measured by ``benchmarks/bench_modules.py`` (``forward_old_ms`` vs ``forward_ms`
 
 import pytest
 import torch
+from forward_inputs import act_inputs
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules import load_checkpoint
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
-from t3vf_rl.tokenizer import ByteTokenizer
 
 TOL = 1e-5
 
-
-def _inputs(model, n: int, text: str, seed: int) -> TensorDict:
-    c = model.config
-    g = torch.Generator().manual_seed(seed)
-    s = c.image_size
-    return TensorDict({
-        K.IMAGE_KEY: torch.randint(0, 256, (n, 3, s, s), dtype=torch.uint8, generator=g),
-        K.STATE_KEY: torch.randn(n, c.state_dim, generator=g),
-        K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(c.max_instruction_length)([text] * n),
-        K.SLOT_KEY: torch.arange(n) % model.num_slots,
-        K.ACTION_NOISE_KEY: torch.randn(n, c.num_samples, c.chunk_size * c.action_dim, generator=g),
-    }, batch_size=[n])
 
 
 def _act(model, td: TensorDict, fast: bool) -> TensorDict:
@@ -52,15 +40,15 @@ def test_shipped_checkpoints_unchanged_batch8_k5(name):
     assert model.config.num_samples == 5
     texts = ["put the red block on the plate"] * 3 + ["push the blue block to the zone"] * 2 + ["lift red"]
     for step, text in enumerate(texts):  # the instruction changes mid-sequence: the cache must follow
-        _assert_same(model, _inputs(model, 8, text, seed=step))
+        _assert_same(model, act_inputs(model, 8, text, seed=step))
     # a different batch size with the same text: no stale reuse
-    _assert_same(model, _inputs(model, 3, texts[-1], seed=99))
+    _assert_same(model, act_inputs(model, 3, texts[-1], seed=99))
 
 
 def test_cache_follows_weight_changes_and_adapter_values():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
     model.set_num_slots(2)
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     _assert_same(model, td)
     # trained weights change in place (an optimizer step, load_state_dict): the cached pooling follows
     with torch.no_grad():
@@ -81,11 +69,11 @@ def test_instruction_pooled_once_per_episode():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
     calls = []
     model.instruction.register_forward_hook(lambda *a: calls.append(1))
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     for seed in range(3):  # three steps of the same episodes: pooled once
-        _act(model, _inputs(model, 2, "push the cube", seed=seed), True)
+        _act(model, act_inputs(model, 2, "push the cube", seed=seed), True)
     assert len(calls) == 1
-    _act(model, _inputs(model, 2, "lift the cube", seed=0), True)  # a new instruction: pooled again
+    _act(model, act_inputs(model, 2, "lift the cube", seed=0), True)  # a new instruction: pooled again
     _act(model, td, False)  # the plain path always pools
     assert len(calls) == 3
 
@@ -94,7 +82,7 @@ def test_identity_adapters_still_get_gradients():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
     model.set_num_slots(2)
     model.act_time_caches = True
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     assert model.query_lora.b0.abs().max() == 0  # identity at init: skipped at act time
     for group in ("query_lora", "encoder_norm"):
         model.prepare_group(group)
@@ -130,7 +118,7 @@ def _ttt_update(model, td: TensorDict, slots: torch.Tensor, group: str = "image_
 def test_shipped_checkpoints_fast_path_after_ttt_and_with_adapters(name):
     model = load_checkpoint(name).eval()
     model.set_num_slots(8)
-    td = _inputs(model, 8, "put the red block on the plate", seed=1)
+    td = act_inputs(model, 8, "put the red block on the plate", seed=1)
     before = _assert_close(model, td)
     # a TTT update of q in some slots: the act-time path must see the new q at once
     slots = torch.tensor([0, 3, 5])
@@ -139,7 +127,7 @@ def test_shipped_checkpoints_fast_path_after_ttt_and_with_adapters(name):
     moved = (after[K.ACTION_SAMPLES_KEY] - before[K.ACTION_SAMPLES_KEY]).flatten(1).abs().amax(1)
     assert (moved[slots] > 1e-4).all() and (moved[[1, 2, 4, 6, 7]] == 0).all()
     # a new instruction, then non-identity encoder_norm / query_lora (first and last layer)
-    _assert_close(model, _inputs(model, 8, "push the blue block to the zone", seed=2))
+    _assert_close(model, act_inputs(model, 8, "push the blue block to the zone", seed=2))
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         model.encoder_norm.weight1.data[2] += 0.1 * torch.randn(model.encoder_norm.weight1.shape[1], generator=g)
@@ -164,7 +152,7 @@ def test_fast_path_taken_only_at_act_time():
         calls.append(1)
         return orig(self, *a, **k)
 
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     _Block.fast_forward = counting
     try:
         _act(model, td, True)
@@ -184,7 +172,7 @@ def test_fast_path_configs_and_in_place_weight_updates(overrides):
     model = ReferenceVF(ReferenceVFConfig.tiny(**overrides)).eval()
     model.set_num_slots(2)
     keys = [K.ACTION_SAMPLES_KEY, K.PREFIX_CACHE_KEY] + ([K.FORESIGHT_KEY] if model.config.write_foresight else [])
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     first = _assert_close(model, td, keys)
     # optimizer-style in-place updates of trunk, encoder and head weights: the cached transposes follow
     with torch.no_grad():
@@ -204,7 +192,7 @@ def test_fast_path_configs_and_in_place_weight_updates(overrides):
 def test_predict_foresight_and_losses_unchanged_by_fast_path():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
     model.set_num_slots(2)
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     acted = _act(model, td, True)
     outs = []
     for fast in (False, True):

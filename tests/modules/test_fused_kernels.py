@@ -15,31 +15,19 @@ import warnings
 
 import pytest
 import torch
+from forward_inputs import act_inputs
 from tensordict import TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
 
 from t3vf_rl import keys as K
 from t3vf_rl.modules import _kernels, load_checkpoint
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
-from t3vf_rl.tokenizer import ByteTokenizer
 from t3vf_rl.ttt.query_optimizer import SlotQueryOptimizer
 
 TOL = 1e-5
 ONEDNN = torch.backends.mkldnn.is_available() and _kernels.ONEDNN_LINEAR is not None
 KEYS = (K.ACTION_SAMPLES_KEY, K.PREFIX_CACHE_KEY, K.FORESIGHT_KEY)
 
-
-def _inputs(model, n: int, text: str, seed: int) -> TensorDict:
-    c = model.config
-    g = torch.Generator().manual_seed(seed)
-    s = c.image_size
-    return TensorDict({
-        K.IMAGE_KEY: torch.randint(0, 256, (n, 3, s, s), dtype=torch.uint8, generator=g),
-        K.STATE_KEY: torch.randn(n, c.state_dim, generator=g),
-        K.INSTRUCTION_TOKENS_KEY: ByteTokenizer(c.max_instruction_length)([text] * n),
-        K.SLOT_KEY: torch.arange(n) % model.num_slots,
-        K.ACTION_NOISE_KEY: torch.randn(n, c.num_samples, c.chunk_size * c.action_dim, generator=g),
-    }, batch_size=[n])
 
 
 def _act(model, td: TensorDict, path: str) -> TensorDict:
@@ -74,7 +62,7 @@ def test_shipped_checkpoints_fused_equals_prev_batch8_k5(name):
     model = load_checkpoint(name).eval()
     model.set_num_slots(8)
     model.config.write_foresight = True  # the predicted image is compared too
-    td = _inputs(model, 8, "put the red block on the plate", seed=1)
+    td = act_inputs(model, 8, "put the red block on the plate", seed=1)
     before, _ = _assert_close(model, td)
     # TTT steps of q in some slots, then a partial reset of one of them: both paths see the new q at once
     opt = SlotQueryOptimizer(model.adapted_parameters("image_queries"), lr=0.05)
@@ -88,7 +76,7 @@ def test_shipped_checkpoints_fused_equals_prev_batch8_k5(name):
     reset, _ = _assert_close(model, td)
     assert (reset[K.ACTION_SAMPLES_KEY][3] - before[K.ACTION_SAMPLES_KEY][3]).abs().max() <= TOL
     # a new instruction, then non-identity encoder_norm / query_lora (first and last layer)
-    _assert_close(model, _inputs(model, 8, "push the blue block to the zone", seed=2))
+    _assert_close(model, act_inputs(model, 8, "push the blue block to the zone", seed=2))
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         model.encoder_norm.weight1.data[2] += 0.1 * torch.randn(model.encoder_norm.weight1.shape[1], generator=g)
@@ -106,7 +94,7 @@ def test_shipped_checkpoints_fused_equals_prev_batch8_k5(name):
 def test_tiny_configs_and_in_place_weight_updates(overrides):
     model = ReferenceVF(ReferenceVFConfig.tiny(**overrides)).eval()
     model.set_num_slots(2)
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     first, _ = _assert_close(model, td)
     # optimizer-style in-place updates (version bumps): every packed / derived weight is rebuilt
     with torch.no_grad():
@@ -138,13 +126,13 @@ def test_tiny_configs_and_in_place_weight_updates(overrides):
     td_float = td.clone()  # float images in [0, 1]
     td_float[K.IMAGE_KEY] = td[K.IMAGE_KEY].float() / 255
     _assert_close(model, td_float)
-    _assert_close(model, _inputs(model, 5, "push the cube", seed=3))  # another batch size
+    _assert_close(model, act_inputs(model, 5, "push the cube", seed=3))  # another batch size
 
 
 @pytest.mark.skipif(not ONEDNN, reason="oneDNN not built in")
 def test_fused_uses_onednn_and_prev_never(monkeypatch):
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     calls = []
     real = _kernels.ONEDNN_LINEAR
 
@@ -172,7 +160,7 @@ def test_fused_uses_onednn_and_prev_never(monkeypatch):
 
 def test_training_and_losses_never_take_the_fused_path(monkeypatch):
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     monkeypatch.setattr(_kernels, "packed_weight", lambda *a, **k: pytest.fail("packed kernels under autograd"))
     with set_interaction_type(InteractionType.RANDOM):
         model(td.clone())  # autograd on: the plain path
@@ -183,7 +171,7 @@ def test_training_and_losses_never_take_the_fused_path(monkeypatch):
 
 def test_copies_after_a_fused_forward():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
-    td = _inputs(model, 2, "push the cube", seed=0)
+    td = act_inputs(model, 2, "push the cube", seed=0)
     ref = _act(model, td, "fused")  # packed weights (opaque oneDNN tensors) now cached on the modules
     for clone in (copy.deepcopy(model), pickle.loads(pickle.dumps(model))):
         out = _act(clone, td, "fused")
@@ -196,7 +184,7 @@ def test_copies_after_a_fused_forward():
 
 def test_deterministic_samples_and_bad_path():
     model = ReferenceVF(ReferenceVFConfig.tiny()).eval()
-    td = _inputs(model, 2, "push the cube", seed=0).exclude(K.ACTION_NOISE_KEY)
+    td = act_inputs(model, 2, "push the cube", seed=0).exclude(K.ACTION_NOISE_KEY)
     model.act_time_path = "fused"
     with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
         d = model(td.clone())[K.ACTION_SAMPLES_KEY]

@@ -143,10 +143,12 @@ class PrefixCache:
         host read per tensor); here the weights minus 1 and the biases / ``B`` matrices
         are read in one buffer (``w - 1 == 0`` exactly when ``w == 1``; a NaN is nonzero).
         """
-        en, lo = self.encoder_norm._parameters, self.query_lora._parameters
-        n_layers, n_targets = self.encoder_norm.num_layers, self.query_lora.num_targets
-        ws = [en[f"weight{i}"] for i in range(n_layers)]
-        rest = [en[f"bias{i}"] for i in range(n_layers)] + [lo[f"b{j}"] for j in range(n_targets)]
+        # getattr, not ``_parameters``: a meta-training swap (``train.meta._swap``) puts per-slot
+        # tensors in place of the parameters as plain attributes
+        en, lo = self.encoder_norm, self.query_lora
+        n_layers, n_targets = en.num_layers, lo.num_targets
+        ws = [getattr(en, f"weight{i}") for i in range(n_layers)]
+        rest = [getattr(en, f"bias{i}") for i in range(n_layers)] + [getattr(lo, f"b{j}") for j in range(n_targets)]
         if any(t.device.type != "cpu" for t in ws + rest):
             return False, False  # as is_identity: no device sync off the CPU
         flat = torch.cat([t.reshape(-1) for t in ws + rest])
