@@ -261,6 +261,17 @@ class EvalConfig:
             check_output_dir("--output-dir", self.output_dir)
         return self
 
+    @property
+    def envs_in_workers(self) -> bool:
+        """The envs step in other processes (``--env-processes`` or ``--env-backend process``), so they
+        cannot take episodes from a queue that lives in this one.
+
+        Examples:
+            >>> EvalConfig().envs_in_workers, EvalConfig(env_backend="process").envs_in_workers
+            (False, True)
+        """
+        return self.env_processes or self.env_backend == "process"
+
     def env_groups(self, cores: int | None = None) -> int:
         """Env groups of a run (:mod:`t3vf_rl.eval.overlap`): ``--overlap``, or its automatic value.
 

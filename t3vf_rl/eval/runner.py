@@ -92,9 +92,7 @@ def shares_episodes(config: EvalConfig, suite: Suite) -> bool:
         >>> shares_episodes(EvalConfig(), TabletopSuite()), shares_episodes(EvalConfig(reset_policy="never"), TabletopSuite())
         (True, False)
     """
-    # worker-process envs cannot take from a queue that lives in this process
-    able = (bool(getattr(suite, "shares_episodes", False)) and not config.env_processes
-            and config.env_backend != "process")
+    able = bool(getattr(suite, "shares_episodes", False)) and not config.envs_in_workers
     if config.assignment == "shared" and not able:
         raise ConfigError(f"--assignment: got 'shared' but suite {getattr(suite, 'name', suite)!r} has no "
                           "shares_episodes (its make_env takes fixed lists only): use static or auto")
