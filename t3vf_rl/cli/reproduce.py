@@ -40,7 +40,7 @@ SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tableto
                             "tabletop-meta": "w/ Perturbed Train + ttt-meta",
                             "tabletop-onpolicy": "w/ Perturbed Train + ttt-meta on own rollouts"}
 #: The dynamics dimensions (``t3vf_rl.envs.dynamics.DYNAMICS_DIMENSIONS``, written out: parsing imports no torch).
-DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency")
+DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency", "gain")
 #: Methods of the dynamics table, in its row order.
 DYNAMICS_METHODS: tuple[str, ...] = ("base", "ttt", "t3vf", "oracle")
 #: TTT fields a sweep's ``best.json`` may set.

@@ -11,7 +11,7 @@ adaptation must help (issue 17).
 A shift acts on the xyz part of the commanded action in ``TabletopSim.step``
 (after the env's ``[-1, 1]`` clipping, before the mocap target is computed):
 the affine map ``a' = g * R(theta) @ a + b``, then a delay line
-(:class:`DelayLine`); the gripper command ``a[3]`` is untouched. Three
+(:class:`DelayLine`); the gripper command ``a[3]`` is untouched. Four
 dimensions each switch on one term (``m`` ~ level):
 
 ========== ==================================================================
@@ -27,22 +27,31 @@ latency    the motion of a command comes ``0.5 m`` control steps late (L5:
            2.5 steps, 250 ms at 10 Hz; a fractional delay splits the motion
            over two steps): a slow controller or a network hop, under which
            a policy that re-plans from the current frame overshoots.
+gain       the commanded xyz displacement is scaled by ``g = 1 + 0.6 m`` (L1:
+           1.6x, L5: 4.0x): an arm whose controller has the wrong units or
+           velocity scale. A closed-loop controller that closes a fraction
+           ``k`` of the remaining distance per step overshoots once
+           ``g k > 1`` and oscillates without converging once ``g k > 2``.
 ========== ==================================================================
 
-Why these three: each is invisible in any one frame, each is revealed by
+Why these four: each is invisible in any one frame, each is revealed by
 one or two steps of motion (the attained displacement beside the command),
-they are three different ways an actuation can go wrong (offset, direction,
-timing), and each has an exact remedy the scripted expert can apply
+they are four different ways an actuation can go wrong (offset, direction,
+timing, scale), and each has an exact remedy the scripted expert can apply
 (:func:`t3vf_rl.envs.experts.shift_aware_expert_action`: invert the affine map, plan from the
 hand's position once the commands in flight have acted), so every task stays
-solvable. Left out: a **gain** on the commanded displacement (``(1 + 0.12
-m)^{+-1}``, then ``(1 + 0.3 m)^{+-1}``, up to 2.4x / 0.42x at L5) was tried
-first and dropped, because the closed-loop policies absorb it
-(``tabletop-perturbed`` lost 6 points at L5 on ``validation``, see
-``docs/envs.md``): re-planning every step corrects a mis-scaled step within a
-step or two. :class:`DynamicsShift` keeps its ``gain`` term for custom
-shifts. Friction/mass change only contact, so most of an episode's
-pairs would not reveal them.
+solvable. **Only latency and gain defeat a closed loop that does not know
+them**: the scripted expert sending its intended, uncompensated command
+still succeeds under every bias and every rotation of the sets (it
+re-plans from the state it reaches), while under latency (levels 3-5) and a
+gain of 3x or more it overshoots and fails (``docs/envs.md``). ``gain``
+was added for that reason (issue 17: a shift where adaptation must matter,
+beside ``bias``, whose room the oracle did not show). A first gain design
+(``(1 + 0.12 m)^{+-1}``, then ``(1 + 0.3 m)^{+-1}``, up to 2.4x / 0.42x at
+L5) was dropped, because the closed-loop policies absorb a slow arm and a
+gain up to ~2.5x (``tabletop-perturbed`` lost 6 points at L5): only gains
+above 1, and large, are kept. Friction/mass change only contact, so most of
+an episode's pairs would not reveal them.
 
 Magnitudes follow the suite's scheme: level ``L`` draws ``m ~ U(L - 0.25,
 L + 0.25)`` in the eval pool and ``m ~ U(L - 0.75, L - 0.25)`` in the train
@@ -80,16 +89,19 @@ __all__ = [
     "BIAS_PER_LEVEL",
     "ROTATION_DEG_PER_LEVEL",
     "LATENCY_STEPS_PER_LEVEL",
+    "GAIN_PER_LEVEL",
     "DelayLine",
     "delay_line",
 ]
 
 #: The dynamics dimensions (a second family beside the seven visual ones).
-DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency")
-#: Per unit of magnitude ``m``: bias (action units), rotation (degrees), latency (control steps).
+DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency", "gain")
+#: Per unit of magnitude ``m``: bias (action units), rotation (degrees), latency (control steps),
+#: gain (``g = 1 + GAIN_PER_LEVEL m``).
 BIAS_PER_LEVEL: float = 0.05
 ROTATION_DEG_PER_LEVEL: float = 9.0
 LATENCY_STEPS_PER_LEVEL: float = 0.5
+GAIN_PER_LEVEL: float = 0.6
 #: Longest accepted delay, control steps (the delay line's buffer length follows from it).
 MAX_DELAY: float = 10.0
 
@@ -252,7 +264,7 @@ def sample_dynamics(
     dyn = [d for d in dimensions if d in DYNAMICS_DIMENSIONS]
     if not dyn:
         return None
-    bias, rot, delay = (0.0, 0.0, 0.0), 0.0, 0.0
+    bias, rot, delay, gain = (0.0, 0.0, 0.0), 0.0, 0.0, 1.0
     for dim in dyn:
         choice = _rng(seed, dim, pool)
         m = _magnitude(level, pool, _rng(seed, dim, "magnitude", level, pool))
@@ -264,4 +276,6 @@ def sample_dynamics(
             rot = (1.0 if choice.random() < 0.5 else -1.0) * ROTATION_DEG_PER_LEVEL * m
         elif dim == "latency":
             delay = LATENCY_STEPS_PER_LEVEL * m  # nothing to choose: only the magnitude
-    return DynamicsShift(bias=bias, rotation_deg=rot, delay=delay)
+        elif dim == "gain":
+            gain = 1.0 + GAIN_PER_LEVEL * m  # only above 1: a slow arm is absorbed by re-planning
+    return DynamicsShift(gain=gain, bias=bias, rotation_deg=rot, delay=delay)

@@ -6,7 +6,7 @@ visual set (see the table in :mod:`~t3vf_rl.envs.benchmark_sets`):
 =============================== ============= ==========================================
 set                             seeds         content
 =============================== ============= ==========================================
-``eval-dynamics``               20000-20019   3 dims x 8 tasks x 5 levels x 4 seeds = 480
+``eval-dynamics``               20000-20019   4 dims x 8 tasks x 5 levels x 4 seeds = 640
                                               (160 per dimension), eval pool; level L
                                               uses seeds 20000+4(L-1)..+3
 ``eval-<dyn>``                  20000-20019   the ``<dyn>`` slice of ``eval-dynamics``
@@ -17,7 +17,7 @@ set                             seeds         content
                                               selection never sees eval magnitudes)
 ``validation-<dyn>``            60000-60019   the ``<dyn>`` slice of ``validation-dynamics``
 ``clean-validation-dynamics``   60000-60019   the clean pair of ``validation-dynamics``
-``train-dynamics``              300000-300124 3 dims x 8 tasks x 5 levels x 25 seeds, train pool
+``train-dynamics``              300000-300124 4 dims x 8 tasks x 5 levels x 25 seeds, train pool
 ``train-<dyn>``                 300000-300124 the ``<dyn>`` slice of ``train-dynamics``
 =============================== ============= ==========================================
 
@@ -27,7 +27,7 @@ per-dimension paired comparison on it (160 episodes) can reach p < 0.05.
 Examples:
     >>> from t3vf_rl.envs import get_episode_set
     >>> len(get_episode_set("eval-dynamics")), len(get_episode_set("validation-latency"))
-    (480, 160)
+    (640, 160)
 """
 
 from __future__ import annotations

@@ -88,7 +88,7 @@ def dynamics_strip_array(
     Examples:
         >>> grid, rows, cols = dynamics_strip_array(tasks=("lift_red",), levels=(5,), image_size=32, scale=1)
         >>> grid.shape, cols
-        ((32, 128, 3), ['clean', 'bias\\nL5', 'rotation\\nL5', 'latency\\nL5'])
+        ((32, 160, 3), ['clean', 'bias\\nL5', 'rotation\\nL5', 'latency\\nL5', 'gain\\nL5'])
     """
     sim = TabletopSim(image_size=image_size, pool=pool)
     columns = [("clean", 0)] + [(d, lv) for d in DYNAMICS_DIMENSIONS for lv in levels]

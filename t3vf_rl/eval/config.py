@@ -170,6 +170,8 @@ class EvalConfig:
     q pulled back to q0 + anchor_carry (q - q0) at every episode end (ours: its drift stays bounded)."""
     anchor_carry: float = _TTT.anchor_carry
     """--reset-policy anchor: fraction of q's offset from the checkpoint carried into the next episode, in [0, 1)."""
+    max_drift: float | None = _TTT.max_drift
+    """Largest RMS per coordinate of q - q0 in an episode (ours; unset: unbounded, the paper); q is pulled back onto it after every step."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2

@@ -50,7 +50,8 @@ def ttt_config_of(config: Any) -> TTTConfig:
     """The :class:`TTTConfig` of an evaluation config's test-time options (after ``resolve_ttt_settings``)."""
     return TTTConfig(batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
                      weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
-                     reset_policy=config.reset_policy, anchor_carry=config.anchor_carry)
+                     reset_policy=config.reset_policy, anchor_carry=config.anchor_carry,
+                     max_drift=config.max_drift)
 
 
 def expert_action_loss(backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:

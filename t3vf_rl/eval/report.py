@@ -38,7 +38,7 @@ __all__ = [
 
 #: Column order of Table 1 (the paper's), the dynamics table's, then anything else in order of appearance.
 DIMENSION_ORDER: tuple[str, ...] = ("robot", "language", "noise", "layout", "background", "camera", "light",
-                                    "bias", "rotation", "latency")
+                                    "bias", "rotation", "latency", "gain")
 METHOD_LABELS: dict[str, str] = {"base": "Base", "ttt": "TTT", "ttt-fixed": "TTT + fixed filter",
                                  "t3vf": "T3VF", "oracle": "Oracle"}
 

@@ -103,6 +103,13 @@ class TTTConfig:
     """``anchor``, ``deferred``: fraction of q's offset from the checkpoint's q0 carried into the next episode, in [0, 1).
     0.25 was chosen on validation dimensions (noise, robot: mean delta +1.0 points against 0.5's -1.0;
     ``docs/adaptation.md`` section 7); 0 is the paper's per-episode reset."""
+    max_drift: float | None = None
+    """Largest RMS per coordinate of ``q - q0`` a slot may reach in an episode (ours; ``None``: unbounded, the
+    paper). After every step a slot further from the checkpoint's q0 is pulled back radially onto that ball
+    (projected gradient descent). Why: a meta-trained checkpoint was trained for q within ``grad_steps`` inner
+    steps of q0 (nsgd moves ``lr`` per coordinate per step, whatever the gradient's size); the paper's
+    schedule makes several updates per episode, and past that region the coupling of q to the actions was
+    never trained. ``docs/adaptation.md`` section 10 chooses it on validation."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 
@@ -125,6 +132,9 @@ class TTTConfig:
         self._check_rule()
         check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
         check_float("--weight-decay", self.weight_decay, min=0.0, max=MAX_WEIGHT_DECAY)
+        if self.max_drift is not None:
+            check_float("--max-drift", self.max_drift, min=0.0, min_open=True,
+                        what=" (an RMS distance of q from the checkpoint's q0)")
         if not isinstance(self.group, str) or not self.group:
             raise ConfigError(f"--group: got {self.group!r}; expected the name of a parameter group")
         return self

@@ -194,6 +194,42 @@ class SlotQueryOptimizer:
         self.steps[slots] = 0
 
     @torch.no_grad()
+    def drift(self, slots: torch.Tensor | None = None) -> torch.Tensor:
+        """RMS per coordinate of ``q - q0`` of ``slots`` (all when ``None``), over all the group's tensors: ``[len(slots)]``."""
+        slots = self._slots(slots)
+        sq = sum((p.data[slots.to(p.device)] - self.initial[k][slots.to(p.device)]).pow(2).flatten(1).sum(1).cpu()
+                 for k, p in self.params.items())
+        count = sum(p[0].numel() for p in self.params.values())
+        return (torch.as_tensor(sq, dtype=torch.float64) / count).sqrt()
+
+    @torch.no_grad()
+    def project(self, slots: torch.Tensor | None, radius: float) -> torch.Tensor:
+        """Pull the ``slots`` whose :meth:`drift` exceeds ``radius`` radially back onto it; returns their mask.
+
+        The moments are kept (only q moves), so a following Adam step continues from its state.
+
+        Examples:
+            >>> q = nn.Parameter(torch.zeros(2, 2))
+            >>> opt = SlotQueryOptimizer({"q": q}, optimizer="sgd", lr=1.0)
+            >>> q.grad = torch.tensor([[-3.0, -4.0], [0.0, -0.5]]); opt.step()
+            >>> opt.project(None, 1.0).tolist(), [round(v, 3) for v in q.data[0].tolist()]
+            ([True, False], [0.849, 1.131])
+        """
+        slots = self._slots(slots)
+        if slots.numel() == 0:
+            return torch.zeros(0, dtype=torch.bool)
+        rms = self.drift(slots)
+        over = rms > radius
+        if over.any():
+            scale = (radius / rms[over]).to(torch.float64)
+            for name, p in self.params.items():
+                idx = slots[over].to(p.device)
+                q0 = self.initial[name][idx]
+                shape = (-1,) + (1,) * (p.dim() - 1)
+                p.data[idx] = q0 + (p.data[idx] - q0) * scale.to(p.device, p.dtype).reshape(shape)
+        return over
+
+    @torch.no_grad()
     def snapshot(self, slots: torch.Tensor | None = None) -> dict:
         """Copies of the rows of ``slots`` (all when ``None``): parameters, moments and step counts.
 

@@ -199,6 +199,8 @@ class TTTTrainer:
                 skipped[slots[~ok]] = True
                 self.optimizer.step(slots[ok])
                 self.optimizer.zero_grad()
+                if self.config.max_drift is not None:
+                    self.optimizer.project(slots[ok], self.config.max_drift)
         still = self._settle(slots, snapshot, skipped)
         self.backbone.train(was_training)
         counted = ~skipped[slots] & ~still[slots]

@@ -19,6 +19,7 @@ from t3vf_rl.envs import (
 )
 from t3vf_rl.envs.dynamics import (
     BIAS_PER_LEVEL,
+    GAIN_PER_LEVEL,
     LATENCY_STEPS_PER_LEVEL,
     ROTATION_DEG_PER_LEVEL,
     DelayLine,
@@ -36,12 +37,14 @@ def _magnitude(dim: str, s: DynamicsShift) -> float:
         return s.delay / LATENCY_STEPS_PER_LEVEL
     if dim == "bias":
         return math.hypot(*s.bias) / BIAS_PER_LEVEL
+    if dim == "gain":
+        return (s.gain - 1.0) / GAIN_PER_LEVEL
     return abs(s.rotation_deg) / ROTATION_DEG_PER_LEVEL
 
 
 def _direction(dim: str, s: DynamicsShift) -> float:
-    """The level-independent choice of a shift: sign of the rotation, angle of the bias (latency: none)."""
-    if dim == "latency":
+    """The level-independent choice of a shift: sign of the rotation, angle of the bias (latency, gain: none)."""
+    if dim in ("latency", "gain"):
         return 0.0
     if dim == "bias":
         return math.atan2(s.bias[1], s.bias[0])
@@ -81,7 +84,7 @@ def test_levels_monotone_same_direction_and_pools_disjoint(dim):
         dirs = [_direction(dim, s) for s in ev]  # atan2 of r*(cos, sin) rounds: 1e-12
         assert max(dirs) - min(dirs) < 1e-12
     signs = {_direction(dim, sample_dynamics(s, (dim,), 3, "eval")) for s in range(40)}
-    assert len(signs) > 1 or dim == "latency"  # both signs / many directions are drawn
+    assert len(signs) > 1 or dim in ("latency", "gain")  # both signs / many directions are drawn
 
 
 def test_composition_keeps_each_dimensions_draw():
@@ -140,7 +143,7 @@ def test_delay_line_executes_every_command_late():
 def test_env_applies_the_shift_and_clean_env_is_untouched(sim):
     a = np.array([0.4, -0.3, 0.2, -1.0])
     moves = {}
-    for dim in ("clean", "camera", "bias", "rotation"):
+    for dim in ("clean", "camera", "bias", "rotation", "gain"):
         spec = EpisodeSpec(TASK, dim, 0 if dim == "clean" else 4, 3)
         sim.reset(spec)
         h = sim.handles
@@ -151,7 +154,7 @@ def test_env_applies_the_shift_and_clean_env_is_untouched(sim):
         want = a[:3] if shift is None else shift.apply(a)[:3]
         np.testing.assert_allclose(moves[dim], want, atol=1e-9)  # float64 arithmetic
     np.testing.assert_allclose(moves["clean"], a[:3], atol=1e-9)
-    for d in ("bias", "rotation"):
+    for d in ("bias", "rotation", "gain"):
         assert np.abs(moves[d] - a[:3]).max() > 0.02, d
     # latency: the first command moves nothing for floor(delay) steps, then all of it arrives
     spec = EpisodeSpec(TASK, "latency", 4, 3)
@@ -175,7 +178,7 @@ def test_shift_is_invisible_in_the_first_frame(sim):
 
 
 def test_expert_compensates(sim):
-    for d in ("bias", "rotation"):
+    for d in ("bias", "rotation", "gain"):
         sim.reset(EpisodeSpec(TASK, d, 5, 2))
         intended = expert_action(sim.task, sim.scene_state())
         sent = expert_command(sim)
@@ -206,9 +209,21 @@ def test_expert_looks_ahead_under_latency(sim):
     assert all(ok), ok
 
 
+def test_gain_defeats_the_uncompensated_expert_at_level5_and_not_at_level1(sim):
+    """Why ``gain`` is in the family: a closed loop that does not know the gain overshoots and fails at L5."""
+    def uncompensated(task, level):
+        sim.reset(EpisodeSpec(task, "gain", level, 20016))
+        while True:
+            _, _, terminated, truncated = sim.step(expert_action(sim.task, sim.scene_state()))
+            if terminated or truncated:
+                return terminated
+    assert sum(uncompensated(t, 5) for t in TASKS) <= 1  # a push may still end in its zone
+    assert all(uncompensated(t, 1) for t in TASKS)
+
+
 def test_sets_sizes_pools_pairing_and_disjoint_seeds():
     ev = get_episode_set("eval-dynamics")
-    assert len(ev) == len(set(ev)) == 3 * 8 * 5 * 4 and {e.pool for e in ev} == {"eval"}
+    assert len(ev) == len(set(ev)) == len(DYNAMICS_DIMENSIONS) * 8 * 5 * 4 and {e.pool for e in ev} == {"eval"}
     assert {e.dimension for e in ev} == set(DYNAMICS_DIMENSIONS)
     for d in DYNAMICS_DIMENSIONS:
         assert get_episode_set(f"eval-{d}") == select_episodes(ev, dimensions=d)

@@ -67,8 +67,9 @@ def test_dynamics_strip_shows_shifted_trails():
     from t3vf_rl.envs.dynamics_sheet import dynamics_strip_array
 
     grid, rows, cols = dynamics_strip_array(tasks=("lift_red",), levels=(5,), image_size=48, scale=2)
-    assert grid.shape == (96, 96 * 4, 3) and cols[0] == "clean" and rows == ["lift_red"]
-    tiles = [grid[:, 96 * i: 96 * (i + 1)] for i in range(4)]
+    n = len(cols)  # clean + one per dynamics dimension
+    assert n == 5 and grid.shape == (96, 96 * n, 3) and cols[0] == "clean" and rows == ["lift_red"]
+    tiles = [grid[:, 96 * i: 96 * (i + 1)] for i in range(n)]
 
     def red(tile):  # the trail's exact colour (the red block is shaded, never exactly this)
         return int((tile == np.array([255, 40, 40], np.uint8)).all(-1).sum())

@@ -63,12 +63,14 @@ def test_reproduce_dynamics_table(tmp_path, capsys):
     out = tmp_path / "rep"
     rc = reproduce.main(["--suite", "eval.test_oracle_method:DynamicsFakeSuite", "--tables", "dynamics",
                          "--dynamics-checkpoints", EXPERT[3], "eval.fakes:tiny_backbone_with_loss",
+                         "--dynamics-dimensions", "bias", "rotation", "latency",
                          "--dynamics-episodes", "2", "--num-envs", "2", "--batch-size", "2", "--lr", "0.5",
                          "--gap", "2", "--videos", "0", "--no-plots", "--output-dir", str(out)])
     text = capsys.readouterr()
     assert rc == 2 and "tiny_backbone_with_loss" in text.err  # a checkpoint that does not exist is named
     rc = reproduce.main(["--suite", "eval.test_oracle_method:DynamicsFakeSuite", "--tables", "dynamics",
                          "--dynamics-checkpoints", EXPERT[3], "--dynamics-episodes", "2", "--num-envs", "2",
+                         "--dynamics-dimensions", "bias", "rotation", "latency",
                          "--batch-size", "2", "--lr", "0.5", "--gap", "2", "--videos", "0", "--no-plots",
                          "--output-dir", str(out)])
     assert rc == 0

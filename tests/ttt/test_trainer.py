@@ -199,3 +199,31 @@ def test_stale_parameters_are_an_error():
     trainer.observe(TinyBackbone.random_pairs(1, slots=[0]))
     with pytest.raises(RuntimeError, match="set_num_slots"):
         trainer.update()
+
+
+def test_max_drift_keeps_every_slot_within_the_ball_and_moves_only_the_slots_beyond_it():
+    """``max_drift``: after any number of updates q stays within RMS ``r`` of q0; unbounded it leaves the ball."""
+    radius, lr = 0.1, 0.05
+    bounded, free = TinyBackbone(num_slots=2), TinyBackbone(num_slots=2)
+    q0 = q_of(bounded)
+    tb = TTTTrainer(bounded, TTTConfig(batch_size=2, lr=lr, optimizer="nsgd", max_drift=radius))
+    tf = TTTTrainer(free, TTTConfig(batch_size=2, lr=lr, optimizer="nsgd"))
+    for r in range(6):  # 6 nsgd steps of lr per coordinate each: the free slot ends well beyond 2 * lr
+        pairs = TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1], seed=r)
+        tb.observe(pairs.clone()), tf.observe(pairs.clone())
+        tb.update(), tf.update()
+        drift = tb.optimizer.drift()
+        assert (drift <= radius * (1 + 1e-5)).all(), drift
+        if r == 0:  # one step of lr (< radius) is inside the ball: both trainers agree exactly
+            torch.testing.assert_close(q_of(bounded), q_of(free), atol=0, rtol=0)
+    assert (tf.optimizer.drift() > radius).all()
+    # the bounded q is the free direction's projection only in the first step; later it is its own path,
+    # but it points from q0 along where it was pushed (not shrunk to q0)
+    assert (tb.optimizer.drift() > 0.9 * radius).all()
+    tb.end_episodes(torch.tensor([0, 1]))
+    torch.testing.assert_close(q_of(bounded), q0, atol=0, rtol=0)
+
+
+def test_max_drift_is_checked():
+    with pytest.raises(ValueError, match="--max-drift"):
+        TTTConfig(max_drift=0.0).validate()
