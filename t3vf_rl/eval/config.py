@@ -57,7 +57,7 @@ BACKENDS: tuple[str, ...] = ("local", "ray")
 #: How the --num-envs envs of a run are stepped (``--env-backend``): a ``SerialEnv`` of one env per
 #: simulation, one batched env (a suite's ``make_batched_env``, e.g. the tabletop's ``BatchedTabletopEnv``),
 #: or that batched env in one worker process per env group (``process``, :mod:`t3vf_rl.eval.overlap`).
-ENV_BACKENDS: tuple[str, ...] = ("serial", "batched", "process")
+ENV_BACKENDS: tuple[str, ...] = ("auto", "serial", "batched", "process")
 #: How episodes reach the envs (``--assignment``): a queue shared by the envs, fixed per-env lists, or
 #: the queue whenever results cannot depend on it (``--reset-policy episode`` and a suite that supports it).
 ASSIGNMENTS: tuple[str, ...] = ("auto", "shared", "static")
@@ -123,8 +123,8 @@ class EvalConfig:
     """Env groups per method stepped concurrently in threads, one group's env steps overlapping another's forward (0: off, or with --env-backend process one group per usable CPU core; >= 2 splits --num-envs into that many groups)."""
     env_processes: bool = False
     """Step the --num-envs envs of each run in worker processes (TorchRL ParallelEnv, forkserver start) instead of one SerialEnv in this process; episodes then go to fixed per-env lists."""
-    env_backend: str = choice_field(ENV_BACKENDS, "serial")
-    """How the --num-envs envs of a run are stepped: serial (a TorchRL SerialEnv of one env per simulation, in this process), batched (one env of batch size N holding the N simulations, sharing their renderers; the suite must offer it, the tabletop suite does), or process (the envs in --overlap groups, each group's simulations in one batched env in its own worker process, stepped while another group's forward runs here; --overlap 0 picks one group per usable CPU core, at most --num-envs; fixed per-env episode lists). Same per-episode results."""
+    env_backend: str = choice_field(ENV_BACKENDS, "auto")
+    """How the --num-envs envs of a run are stepped: auto (batched where the suite offers it and --env-processes is off, else serial), serial (a TorchRL SerialEnv of one env per simulation, in this process), batched (one env of batch size N holding the N simulations, sharing their renderers; the suite must offer it, the tabletop suite does), or process (the envs in --overlap groups, each group's simulations in one batched env in its own worker process, stepped while another group's forward runs here; --overlap 0 picks one group per usable CPU core, at most --num-envs; fixed per-env episode lists). Same per-episode results."""
     assignment: str = choice_field(ASSIGNMENTS, "auto")
     """How episodes reach the envs: shared (the next episode goes to whichever env resets first, so no env idles while others finish), static (episode j on env j mod N), auto (shared unless --reset-policy never)."""
     backend: str = choice_field(BACKENDS, "local")
@@ -172,6 +172,8 @@ class EvalConfig:
     """--reset-policy anchor: fraction of q's offset from the checkpoint carried into the next episode, in [0, 1)."""
     max_drift: float | None = _TTT.max_drift
     """Largest RMS per coordinate of q - q0 in an episode (ours; unset: unbounded, the paper); q is pulled back onto it after every step."""
+    max_updates: int | None = _TTT.max_updates
+    """Most query updates per episode and env (ours; unset: no limit, the paper); later accepted pairs are dropped."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2
@@ -212,7 +214,7 @@ class EvalConfig:
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
         check_choice("--env-backend", self.env_backend, ENV_BACKENDS)
-        if self.env_processes and self.env_backend != "serial":
+        if self.env_processes and self.env_backend not in ("auto", "serial"):
             raise ConfigError(f"--env-backend: got {self.env_backend!r} with --env-processes; the worker "
                               "processes step one env each: use --env-backend serial (or --env-backend process "
                               "without --env-processes: one worker process per env group)")

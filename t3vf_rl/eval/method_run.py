@@ -79,6 +79,21 @@ def _check_batched(suite: Suite, backend: str) -> None:
                           "batched env (make_batched_env): use --env-backend serial")
 
 
+def env_backend_of(config: Any, suite: Suite) -> str:
+    """The env backend a run uses: ``--env-backend``, with ``auto`` resolved for ``suite``.
+
+    ``auto`` is ``batched`` where the suite offers a batched env (the tabletop suite) and the envs do
+    not step in ``--env-processes`` workers, else ``serial``: the same per-episode results either way
+    (``tests/eval/test_env_backend.py``), and the batched env steps N simulations without SerialEnv's
+    per-env bookkeeping (docs/scale.md: 2.23x one env against SerialEnv's 1.59x on 2 quiet cores).
+    """
+    backend = config.env_backend
+    if backend != "auto":
+        return backend
+    offers = getattr(suite, "make_batched_env", None) is not None
+    return "batched" if offers and not config.env_processes else "serial"
+
+
 def _make_batched_env(suite: Suite, image_size: int, env_episodes: Sequence[Any]):
     """``suite.make_batched_env``: one env of batch size ``len(env_episodes)``, env ``i`` running ``env_episodes[i]``."""
     _check_batched(suite, "batched")
@@ -213,9 +228,10 @@ class MethodRun:
         env_kwargs = ([{"episodes": self.view}] * n if self.view is not None
                       else [{"episodes": lst} for lst in self.lists])
         make = functools.partial(_make_env, suite, image_size)
-        if config.env_backend == "batched":  # one env of batch size n holding the n simulations
+        backend = env_backend_of(config, suite)
+        if backend == "batched":  # one env of batch size n holding the n simulations
             base_env = _make_batched_env(suite, image_size, [kw["episodes"] for kw in env_kwargs])
-        elif config.env_backend == "process":  # that env in one worker process (fixed lists: no queue here)
+        elif backend == "process":  # that env in one worker process (fixed lists: no queue here)
             if self.view is not None:
                 raise ConfigError("--env-backend: got 'process' with a shared episode queue; the queue lives "
                                   "in this process: use --assignment static or auto")

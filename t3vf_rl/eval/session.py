@@ -47,6 +47,7 @@ import torch
 
 from t3vf_rl.eval.config import NON_RESULT_FIELDS, ConfigError, EvalConfig, effective_rho
 from t3vf_rl.eval.fit import check_backbone_fits
+from t3vf_rl.eval.method_run import env_backend_of
 from t3vf_rl.eval.report import eval_info, rows_to_csv, success_table, summary_rows
 from t3vf_rl.eval.runner import (
     RECORD_FIELDS,
@@ -392,6 +393,7 @@ def _run_locked(config: EvalConfig, run_dir: Path, suite: Any, episodes: Sequenc
         "checkpoint_sha256": fingerprint,
         "memory_estimate_gb": round(estimate, 3),
         "ttt_settings": resolve_ttt_settings(config),
+        "env_backend": env_backend_of(config, suite),  # what --env-backend auto picked
     })
     meta = {"config": config.to_dict(), "resolved": resolved,
             "started": saved.get("started") if saved else time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -110,6 +110,11 @@ class TTTConfig:
     steps of q0 (nsgd moves ``lr`` per coordinate per step, whatever the gradient's size); the paper's
     schedule makes several updates per episode, and past that region the coupling of q to the actions was
     never trained. ``docs/adaptation.md`` section 10 chooses it on validation."""
+    max_updates: int | None = None
+    """Most updates a slot takes per episode (ours; ``None``: no limit, the paper). Later ready batches are
+    dropped and q stays as it is until the episode ends. Why: ttt-meta trains the inner step on an episode's
+    *early* pairs only (B of them, ``grad_steps`` steps); an update from late pairs (a grasp, a hold) is a
+    regime the coupling of q to the actions never saw. ``docs/adaptation.md`` section 10."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 
@@ -122,6 +127,8 @@ class TTTConfig:
             check_int(f"--{name.replace('_', '-')}", getattr(self, name), min=1)
         check_choice("--reset-policy", self.reset_policy, RESET_POLICIES)
         check_float("--anchor-carry", self.anchor_carry, min=0.0)
+        if self.max_updates is not None:
+            check_int("--max-updates", self.max_updates, min=1)
         if self.anchor_carry >= 1.0:
             raise ConfigError(f"--anchor-carry: got {self.anchor_carry}; expected a fraction in [0, 1) "
                               "(1 is --reset-policy never)")

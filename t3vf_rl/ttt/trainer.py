@@ -128,6 +128,7 @@ class TTTTrainer:
         self._held = {n: torch.zeros_like(p, requires_grad=False) for n, p in self.params.items()} if deferred else {}
         self._holding = torch.zeros(self.num_slots, dtype=torch.bool)
         self.num_updates = torch.zeros(self.num_slots, dtype=torch.long)
+        self.episode_updates = torch.zeros(self.num_slots, dtype=torch.long)  # since the slot's episode began
         self.num_skipped = 0
         self.num_unchanged = 0  # slot updates that moved nothing (not in num_updates)
 
@@ -162,6 +163,12 @@ class TTTTrainer:
         slots, batch = self.buffer.pop_ready()
         if batch is None:
             return UpdateResult()
+        if self.config.max_updates is not None:  # a slot at its episode's limit drops its batch
+            room = self.episode_updates[slots] < self.config.max_updates
+            if not bool(room.all()):
+                slots, batch = slots[room], batch[room]
+                if slots.numel() == 0:
+                    return UpdateResult()
         start = time.perf_counter()
         current = self.backbone.adapted_parameters(self.config.group)
         if any(current[n] is not p for n, p in self.params.items()):
@@ -206,6 +213,7 @@ class TTTTrainer:
         counted = ~skipped[slots] & ~still[slots]
         done = slots[counted]
         self.num_updates[done] += 1
+        self.episode_updates[done] += 1
         return UpdateResult(
             slots=done,
             losses=first_losses[counted],
@@ -268,7 +276,10 @@ class TTTTrainer:
     def end_episodes(self, slots: torch.Tensor) -> None:
         """Apply the reset policy to the slots whose episode ended."""
         slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).unique()
-        if slots.numel() == 0 or self.config.reset_policy == "never":
+        if slots.numel() == 0:
+            return
+        self.episode_updates[slots] = 0
+        if self.config.reset_policy == "never":
             return
         if self.config.reset_policy == "deferred":
             # Why: the losses of anchor's continual runs were episodes the base policy solves in a few
@@ -290,6 +301,7 @@ class TTTTrainer:
     def reset(self) -> None:
         """Restore every slot and empty the buffer."""
         self.optimizer.reset()
+        self.episode_updates.zero_()
         for held in self._held.values():
             held.zero_()
         self._holding.zero_()

@@ -6,7 +6,9 @@ from eval.backend_runs import FIELDS, lift_red_episodes, run_eval
 from eval.fakes import FakeSuite, tiny_backbone
 from t3vf_rl.cli.eval import config_from_args
 from t3vf_rl.eval.config import ConfigError, EvalConfig
+from t3vf_rl.eval.method_run import env_backend_of
 from t3vf_rl.eval.runner import RecordStore, evaluate
+from t3vf_rl.eval.suites import load_suite
 
 
 @pytest.mark.parametrize("assignment", ["shared", pytest.param("static", marks=pytest.mark.slow)])
@@ -25,7 +27,11 @@ def test_batched_env_gives_the_serial_envs_per_episode_results(tmp_path, assignm
 
 
 def test_env_backend_is_validated(tmp_path):
-    assert config_from_args([]).env_backend == "serial"
+    assert config_from_args([]).env_backend == "auto"
+    auto = config_from_args([])
+    assert env_backend_of(auto, FakeSuite()) == "serial"  # the fake suite offers no batched env
+    assert env_backend_of(auto, load_suite("tabletop")) == "batched"
+    assert env_backend_of(config_from_args(["--env-processes"]), load_suite("tabletop")) == "serial"
     with pytest.raises(ConfigError, match="--env-backend: got 'batched' with --env-processes"):
         config_from_args(["--env-backend", "batched", "--env-processes"])
     with pytest.raises(ConfigError, match="--env-backend: invalid value 'parallel'"):

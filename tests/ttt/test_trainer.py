@@ -227,3 +227,22 @@ def test_max_drift_keeps_every_slot_within_the_ball_and_moves_only_the_slots_bey
 def test_max_drift_is_checked():
     with pytest.raises(ValueError, match="--max-drift"):
         TTTConfig(max_drift=0.0).validate()
+
+
+def test_max_updates_caps_each_episode_and_the_count_restarts_with_the_next_episode():
+    backbone = TinyBackbone(num_slots=2)
+    trainer = TTTTrainer(backbone, TTTConfig(batch_size=2, lr=0.05, max_updates=2))
+    done = []
+    for r in range(4):
+        trainer.observe(TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1], seed=r))
+        done.append(trainer.update().slots.tolist())
+        if r == 2:
+            q_capped = q_of(backbone)
+    assert done == [[0, 1], [0, 1], [], []]
+    torch.testing.assert_close(q_of(backbone), q_capped, atol=0, rtol=0)  # a capped slot's q stays put
+    assert trainer.episode_updates.tolist() == [2, 2] and trainer.num_updates.tolist() == [2, 2]
+    trainer.end_episodes(torch.tensor([1]))  # slot 1's next episode may update again, slot 0 still capped
+    trainer.observe(TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1], seed=9))
+    assert trainer.update().slots.tolist() == [1]
+    with pytest.raises(ValueError, match="--max-updates"):
+        TTTConfig(max_updates=0)
