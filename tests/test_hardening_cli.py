@@ -228,7 +228,7 @@ def test_eval_takes_its_ttt_and_gate_settings_from_their_configs(monkeypatch):
     assert all(getattr(cfg, name) is None for name in TTT_SETTINGS)  # unset: the checkpoint's, else the paper's
     resolve_ttt_settings(cfg)  # tabletop-perturbed has no ttt metadata: the paper's defaults
     shared = [f.name for f in dataclasses.fields(TTTConfig) if hasattr(cfg, f.name)]
-    assert len(shared) == 10 and all(getattr(cfg, name) == getattr(ttt, name) for name in shared), shared
+    assert len(shared) == 11 and all(getattr(cfg, name) == getattr(ttt, name) for name in shared), shared
     assert (cfg.window, cfg.warmup, cfg.rho) == (gate.window, gate.warmup, gate.rho)
     assert OPTIMIZER_CHOICES is OPTIMIZERS and RESET_CHOICES is RESET_POLICIES
     # below the ttt layer the torch side keeps its own copies: they must agree

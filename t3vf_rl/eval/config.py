@@ -174,6 +174,8 @@ class EvalConfig:
     """Largest RMS per coordinate of q - q0 in an episode (ours; unset: unbounded, the paper); q is pulled back onto it after every step."""
     max_updates: int | None = _TTT.max_updates
     """Most query updates per episode and env (ours; unset: no limit, the paper); later accepted pairs are dropped."""
+    min_loss: float | None = _TTT.min_loss
+    """Smallest image loss of a ready batch of B pairs that is used for an update (ours; unset: every batch, the paper); a batch below it is dropped."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2

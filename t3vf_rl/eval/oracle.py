@@ -51,7 +51,8 @@ def ttt_config_of(config: Any) -> TTTConfig:
     return TTTConfig(batch_size=config.batch_size, lr=config.lr, optimizer=config.optimizer,
                      weight_decay=config.weight_decay, grad_steps=config.grad_steps, group=config.group,
                      reset_policy=config.reset_policy, anchor_carry=config.anchor_carry,
-                     max_drift=config.max_drift, max_updates=config.max_updates)
+                     max_drift=config.max_drift, max_updates=config.max_updates,
+                     min_loss=config.min_loss)
 
 
 def expert_action_loss(backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:

@@ -115,6 +115,12 @@ class TTTConfig:
     dropped and q stays as it is until the episode ends. Why: ttt-meta trains the inner step on an episode's
     *early* pairs only (B of them, ``grad_steps`` steps); an update from late pairs (a grasp, a hold) is a
     regime the coupling of q to the actions never saw. ``docs/adaptation.md`` section 10."""
+    min_loss: float | None = None
+    """Smallest L_TTT of a ready batch (under the slot's current q) that is used for an update (ours; ``None``:
+    every batch, the paper); a batch below it is dropped, not counted, and the slot waits for the next one.
+    Why: pairs the model already predicts as well as on clean episodes carry no shift to adapt to, and an
+    update on them only moves q (a surprise gate, calibrated on clean validation episodes; ``docs/adaptation.md``
+    section 10)."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 
@@ -129,6 +135,8 @@ class TTTConfig:
         check_float("--anchor-carry", self.anchor_carry, min=0.0)
         if self.max_updates is not None:
             check_int("--max-updates", self.max_updates, min=1)
+        if self.min_loss is not None:
+            check_float("--min-loss", self.min_loss, min=0.0, what=" (an image loss L_TTT, which is >= 0)")
         if self.anchor_carry >= 1.0:
             raise ConfigError(f"--anchor-carry: got {self.anchor_carry}; expected a fraction in [0, 1) "
                               "(1 is --reset-policy never)")

@@ -131,6 +131,7 @@ class TTTTrainer:
         self.episode_updates = torch.zeros(self.num_slots, dtype=torch.long)  # since the slot's episode began
         self.num_skipped = 0
         self.num_unchanged = 0  # slot updates that moved nothing (not in num_updates)
+        self.num_quiet = 0  # ready batches dropped below min_loss (not in num_updates)
 
     # -- pairs -----------------------------------------------------------------------------
     def observe(self, pairs: TensorDictBase, valid: torch.Tensor | None = None) -> int:
@@ -169,6 +170,10 @@ class TTTTrainer:
                 slots, batch = slots[room], batch[room]
                 if slots.numel() == 0:
                     return UpdateResult()
+        if self.config.min_loss is not None:  # a batch the model already predicts well is dropped
+            slots, batch = self._surprising(slots, batch)
+            if slots.numel() == 0:
+                return UpdateResult()
         start = time.perf_counter()
         current = self.backbone.adapted_parameters(self.config.group)
         if any(current[n] is not p for n, p in self.params.items()):
@@ -221,6 +226,19 @@ class TTTTrainer:
             unchanged=still.nonzero().squeeze(-1),
             seconds=time.perf_counter() - start,
         )
+
+    @torch.no_grad()
+    def _surprising(self, slots: torch.Tensor, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
+        """The slots (and their pairs) whose batch loss under the current q is at least ``min_loss``."""
+        was_training = self.backbone.training
+        self.backbone.eval()
+        try:
+            losses = self._slot_losses(batch, slots.numel())
+        finally:
+            self.backbone.train(was_training)
+        keep = (losses >= self.config.min_loss).to(slots.device)  # NaN: dropped too
+        self.num_quiet += int((~keep).sum())
+        return slots[keep], batch[keep]
 
     def _settle(self, slots: torch.Tensor, snapshot: dict, skipped: torch.Tensor) -> torch.Tensor:
         """After the steps: mark the slots that ended non-finite as ``skipped`` (in place), find those

@@ -246,3 +246,24 @@ def test_max_updates_caps_each_episode_and_the_count_restarts_with_the_next_epis
     assert trainer.update().slots.tolist() == [1]
     with pytest.raises(ValueError, match="--max-updates"):
         TTTConfig(max_updates=0)
+
+
+def test_min_loss_drops_the_batches_below_it_and_updates_the_others_as_without_it():
+    pairs = TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1], seed=3)
+    free = TinyBackbone(num_slots=2)
+    tf = TTTTrainer(free, TTTConfig(batch_size=2, lr=0.05))
+    tf.observe(pairs.clone())
+    losses = tf.update().losses
+    assert losses[0] != losses[1]
+    cut = float(losses.mean())  # between the two slots' losses
+    gated = TinyBackbone(num_slots=2)
+    q0 = q_of(gated)
+    tg = TTTTrainer(gated, TTTConfig(batch_size=2, lr=0.05, min_loss=cut))
+    tg.observe(pairs.clone())
+    res = tg.update()
+    hi = int(losses.argmax())
+    assert res.slots.tolist() == [hi] and tg.num_quiet == 1 and tg.num_updates.tolist()[1 - hi] == 0
+    torch.testing.assert_close(q_of(gated)[hi], q_of(free)[hi], atol=1e-6, rtol=0)  # the kept slot: as without
+    torch.testing.assert_close(q_of(gated)[1 - hi], q0[1 - hi], atol=0, rtol=0)  # the quiet one never moved
+    with pytest.raises(ValueError, match="--min-loss"):
+        TTTConfig(min_loss=-1.0).validate()
