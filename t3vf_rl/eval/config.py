@@ -175,7 +175,7 @@ class EvalConfig:
     max_updates: int | None = _TTT.max_updates
     """Most query updates per episode and env (ours; unset: no limit, the paper); later accepted pairs are dropped."""
     min_loss: float | None = _TTT.min_loss
-    """Smallest image loss of a ready batch of B pairs that is used for an update (ours; unset: every batch, the paper); a batch below it is dropped."""
+    """A surprise test (ours; unset: none, the paper): an episode whose first B accepted pairs have an image loss below this takes no update."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2

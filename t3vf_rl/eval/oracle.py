@@ -18,7 +18,7 @@ measurement, never a method a robot could run.
 from __future__ import annotations
 
 import contextlib
-import copy
+import dataclasses
 import hashlib
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -136,7 +136,10 @@ class ExpertOracle(TensorDictModuleBase):
             backbone.prepare_group(config.group)
         self.seeds = torch.zeros(num_envs, 1, dtype=torch.long) if seeds is None else torch.as_tensor(seeds).long()
         self._calls = 0
-        self.trainer = TTTTrainer(backbone, copy.copy(config), loss_fn=self._loss, pair_target_key="target_action")
+        # min_loss gates on the image loss of (o_t, o_t+n) pairs; the oracle's pairs are (o_t, expert label) and
+        # carry no attained image, so the oracle adapts wherever the schedule allows (a ceiling for that gate too)
+        self.trainer = TTTTrainer(backbone, dataclasses.replace(config, min_loss=None), loss_fn=self._loss,
+                                  pair_target_key="target_action")
 
     def _loss(self, backbone: nn.Module, pairs: TensorDictBase, group: str) -> torch.Tensor:
         b = self.trainer.config.batch_size

@@ -116,11 +116,11 @@ class TTTConfig:
     *early* pairs only (B of them, ``grad_steps`` steps); an update from late pairs (a grasp, a hold) is a
     regime the coupling of q to the actions never saw. ``docs/adaptation.md`` section 10."""
     min_loss: float | None = None
-    """Smallest L_TTT of a ready batch (under the slot's current q) that is used for an update (ours; ``None``:
-    every batch, the paper); a batch below it is dropped, not counted, and the slot waits for the next one.
-    Why: pairs the model already predicts as well as on clean episodes carry no shift to adapt to, and an
-    update on them only moves q (a surprise gate, calibrated on clean validation episodes; ``docs/adaptation.md``
-    section 10)."""
+    """A surprise test, once per episode (ours; ``None``: none, the paper): a slot whose *first* ready batch has
+    L_TTT below this (under q0) takes no update until its episode ends; otherwise it adapts as without the
+    test. Why: pairs the model predicts as well as on clean episodes carry no shift to adapt to, and an update
+    on them only moves q; the threshold is a quantile of that first-batch loss on clean validation episodes
+    (``docs/adaptation.md`` section 10)."""
     capacity: int = 16
     """Pairs a slot may hold before an update must drain it (the loop drains every step, so B + 1 suffice)."""
 

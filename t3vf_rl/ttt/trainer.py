@@ -131,7 +131,9 @@ class TTTTrainer:
         self.episode_updates = torch.zeros(self.num_slots, dtype=torch.long)  # since the slot's episode began
         self.num_skipped = 0
         self.num_unchanged = 0  # slot updates that moved nothing (not in num_updates)
-        self.num_quiet = 0  # ready batches dropped below min_loss (not in num_updates)
+        self.num_quiet = 0  # episodes whose first batch was below min_loss (they take no update)
+        self._decided = torch.zeros(self.num_slots, dtype=torch.bool)  # min_loss: the episode's test was made
+        self._quiet = torch.zeros(self.num_slots, dtype=torch.bool)  # ... and it said "not shifted"
 
     # -- pairs -----------------------------------------------------------------------------
     def observe(self, pairs: TensorDictBase, valid: torch.Tensor | None = None) -> int:
@@ -229,15 +231,26 @@ class TTTTrainer:
 
     @torch.no_grad()
     def _surprising(self, slots: torch.Tensor, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
-        """The slots (and their pairs) whose batch loss under the current q is at least ``min_loss``."""
-        was_training = self.backbone.training
-        self.backbone.eval()
-        try:
-            losses = self._slot_losses(batch, slots.numel())
-        finally:
-            self.backbone.train(was_training)
-        keep = (losses >= self.config.min_loss).to(slots.device)  # NaN: dropped too
-        self.num_quiet += int((~keep).sum())
+        """The slots (and their pairs) that may update: decided once per episode, on its first ready batch.
+
+        A slot whose first batch has a loss below ``min_loss`` under q0 is *quiet* until its episode ends
+        (its batches are dropped); one at or above it adapts as without the test. Why once: over a whole
+        episode some batch (a grasp, a contact) exceeds any threshold, so a per-batch test would let almost
+        every episode adapt; the question is whether the episode is shifted, which its first pairs answer.
+        """
+        first = ~self._decided[slots]
+        if first.any():
+            was_training = self.backbone.training
+            self.backbone.eval()
+            try:
+                losses = self._slot_losses(batch[first], int(first.sum()))
+            finally:
+                self.backbone.train(was_training)
+            quiet = ~(losses >= self.config.min_loss).to(slots.device)  # NaN: quiet too
+            self._quiet[slots[first][quiet]] = True
+            self._decided[slots[first]] = True
+            self.num_quiet += int(quiet.sum())
+        keep = ~self._quiet[slots]
         return slots[keep], batch[keep]
 
     def _settle(self, slots: torch.Tensor, snapshot: dict, skipped: torch.Tensor) -> torch.Tensor:
@@ -297,6 +310,8 @@ class TTTTrainer:
         if slots.numel() == 0:
             return
         self.episode_updates[slots] = 0
+        self._decided[slots] = False
+        self._quiet[slots] = False
         if self.config.reset_policy == "never":
             return
         if self.config.reset_policy == "deferred":
@@ -320,6 +335,8 @@ class TTTTrainer:
         """Restore every slot and empty the buffer."""
         self.optimizer.reset()
         self.episode_updates.zero_()
+        self._decided.zero_()
+        self._quiet.zero_()
         for held in self._held.values():
             held.zero_()
         self._holding.zero_()

@@ -265,5 +265,11 @@ def test_min_loss_drops_the_batches_below_it_and_updates_the_others_as_without_i
     assert res.slots.tolist() == [hi] and tg.num_quiet == 1 and tg.num_updates.tolist()[1 - hi] == 0
     torch.testing.assert_close(q_of(gated)[hi], q_of(free)[hi], atol=1e-6, rtol=0)  # the kept slot: as without
     torch.testing.assert_close(q_of(gated)[1 - hi], q0[1 - hi], atol=0, rtol=0)  # the quiet one never moved
+    # the test is made once per episode: the quiet slot's later batches are dropped whatever their loss
+    tg.observe(TinyBackbone.random_pairs(4, slots=[0, 0, 1, 1], seed=4))
+    assert tg.update().slots.tolist() == [hi] and tg.num_quiet == 1
+    tg.end_episodes(torch.tensor([0, 1]))  # a new episode is tested again
+    tg.observe(pairs.clone())
+    assert tg.update().slots.tolist() == [hi] and tg.num_quiet == 2
     with pytest.raises(ValueError, match="--min-loss"):
         TTTConfig(min_loss=-1.0).validate()
