@@ -1,0 +1,108 @@
+"""Paired outcome flips of adapted runs against a base run, per dimension and level group.
+
+    python benchmarks/paired_flips.py BASE_RUN RUN [RUN ...] [--thresholds 0.06 0.063]
+
+``BASE_RUN`` is a run directory (or its ``episodes.jsonl``) holding the ``base``
+method's episodes; each ``RUN`` is compared method by method on the episodes it
+shares with the base (same key: task, dimension, level, seed): episodes gained
+(base failed, the method succeeded), lost, the net in points, the exact McNemar
+p-value and the updates per episode; over all levels, levels 1-2 and levels 3-5.
+The last column pools the dimensions named by ``--pool`` (the ones whose room the
+oracle showed).
+
+``--thresholds X ...`` replays the once-per-episode surprise test
+(``--min-loss X``) on a run made with ``--max-updates 1`` and no test: an episode
+whose single update had a loss (its record's ``ttt_loss``) below ``X`` would have
+taken none, and an episode without an update runs exactly as the base episode
+(the same seeded draws), so its flip is dropped. That is how ``docs/adaptation.md``
+section 10 chose ``X`` on validation before running it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable, Sequence
+from math import comb
+from pathlib import Path
+
+LEVEL_GROUPS: tuple[tuple[str, tuple[int, ...]], ...] = (("all", (1, 2, 3, 4, 5)), ("L1-2", (1, 2)),
+                                                         ("L3-5", (3, 4, 5)))
+
+
+def mcnemar(gained: int, lost: int) -> float:
+    """Exact two-sided McNemar p-value of ``gained`` against ``lost`` discordant pairs."""
+    n = gained + lost
+    if n == 0:
+        return 1.0
+    return min(1.0, 2 * sum(comb(n, i) for i in range(min(gained, lost) + 1)) / 2**n)
+
+
+def load(path: str | Path) -> list[dict]:
+    p = Path(path)
+    p = p / "episodes.jsonl" if p.is_dir() else p
+    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
+
+def flips(base: dict[str, dict], records: Iterable[dict], threshold: float | None = None) -> tuple[int, int]:
+    """``(gained, lost)`` of ``records`` against ``base`` (key -> record); with ``threshold``, only episodes
+    whose update loss reached it count (the others would have run as the base episode)."""
+    gained = lost = 0
+    for r in records:
+        b = base.get(r["key"])
+        if b is None or (threshold is not None and (r.get("ttt_loss") or 0.0) < threshold):
+            continue
+        gained += bool(r["success"] and not b["success"])
+        lost += bool(b["success"] and not r["success"])
+    return gained, lost
+
+
+def table(base_records: Sequence[dict], runs: Sequence[tuple[str, Sequence[dict]]], pool: Sequence[str],
+          thresholds: Sequence[float | None] = (None,)) -> list[str]:
+    """The report's lines, one per (run, method, threshold, level group)."""
+    base = {r["key"]: r for r in base_records if r["method"] == "base"}
+    lines = []
+    for name, records in runs:
+        for method in sorted({r["method"] for r in records} - {"base"}):
+            mine = [r for r in records if r["method"] == method and r["key"] in base]
+            dims = list(dict.fromkeys(r["dimension"] for r in mine))
+            for threshold in thresholds:
+                for group, levels in LEVEL_GROUPS:
+                    cells, pooled = [], [0, 0]
+                    for d in dims:
+                        x = [r for r in mine if r["dimension"] == d and r["level"] in levels]
+                        if not x:
+                            continue
+                        g, lo = flips(base, x, threshold)
+                        if d in pool:
+                            pooled[0] += g
+                            pooled[1] += lo
+                        ups = sum(r.get("updates", 0) for r in x) / len(x)
+                        cells.append(f"{d} {100 * (g - lo) / len(x):+.1f} (+{g}/-{lo}, p={mcnemar(g, lo):.2g}, "
+                                     f"{ups:.1f} upd)")
+                    tag = "" if threshold is None else f" min-loss {threshold:g}"
+                    lines.append(f"{name} {method}{tag} {group}: " + " | ".join(cells)
+                                 + f" || pooled +{pooled[0]}/-{pooled[1]} (p={mcnemar(*pooled):.2g})")
+    return lines
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("base", help="run directory (or episodes.jsonl) with the base method's episodes")
+    p.add_argument("runs", nargs="+", help="run directories (or episodes.jsonl) to compare")
+    p.add_argument("--pool", nargs="*", default=["bias", "rotation", "latency"],
+                   help="dimensions pooled in the last column")
+    p.add_argument("--thresholds", nargs="*", type=float, default=[],
+                   help="replay --min-loss X on a --max-updates 1 run without it")
+    args = p.parse_args(argv)
+    thresholds = args.thresholds or [None]
+    if any(t < 0 for t in args.thresholds):
+        p.error(f"--thresholds: got {args.thresholds}; expected image losses >= 0")
+    runs = [(Path(r).name if Path(r).is_dir() else Path(r).parent.name, load(r)) for r in args.runs]
+    for line in table(load(args.base), runs, args.pool, thresholds):
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

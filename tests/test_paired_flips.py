@@ -1,0 +1,33 @@
+"""``benchmarks/paired_flips.py``: paired gains and losses against a base run, and the surprise-test replay."""
+
+from __future__ import annotations
+
+import json
+
+from benchmark_loader import load_benchmark
+
+pf = load_benchmark("paired_flips")
+
+
+def _rec(method, dim, level, seed, success, loss=None, updates=0):
+    return {"method": method, "key": f"t/{dim}/{level}/{seed}", "dimension": dim, "level": level,
+            "success": success, "ttt_loss": loss, "updates": updates}
+
+
+def test_flips_pool_levels_and_the_threshold_replay(tmp_path, capsys):
+    base = [_rec("base", d, lv, s, ok) for d, lv, s, ok in
+            [("rotation", 4, 0, False), ("rotation", 4, 1, True), ("bias", 1, 0, True), ("gain", 5, 0, False)]]
+    run = [_rec("ttt", "rotation", 4, 0, True, 0.09, 1), _rec("ttt", "rotation", 4, 1, False, 0.05, 1),
+           _rec("ttt", "bias", 1, 0, False, 0.04, 1), _rec("ttt", "gain", 5, 0, True, 0.10, 1),
+           _rec("ttt", "rotation", 4, 9, True, 0.2, 1)]  # not in the base run: ignored
+    assert pf.flips({r["key"]: r for r in base}, run) == (2, 2)
+    assert pf.flips({r["key"]: r for r in base}, run, threshold=0.06) == (2, 0)  # the low-loss flips drop out
+    assert pf.mcnemar(0, 0) == 1.0 and pf.mcnemar(10, 0) < 0.01
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "episodes.jsonl").write_text("\n".join(json.dumps(r) for r in base))
+    (tmp_path / "r.jsonl").write_text("\n".join(json.dumps(r) for r in run))
+    assert pf.main([str(tmp_path / "b"), str(tmp_path / "r.jsonl"), "--thresholds", "0.06"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    # pooled over bias/rotation/latency only (gain's flip is outside the pool)
+    assert "ttt min-loss 0.06 all:" in out[0] and out[0].endswith("pooled +1/-0 (p=1)")
+    assert "rotation +50.0 (+1/-0" in out[2] and out[1].endswith("pooled +0/-0 (p=1)")  # L3-5 / L1-2
