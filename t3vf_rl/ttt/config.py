@@ -137,6 +137,9 @@ class TTTConfig:
             check_int("--max-updates", self.max_updates, min=1)
         if self.min_loss is not None:
             check_float("--min-loss", self.min_loss, min=0.0, what=" (an image loss L_TTT, which is >= 0)")
+        if self.max_drift is not None:
+            check_float("--max-drift", self.max_drift, min=0.0, min_open=True,
+                        what=" (an RMS distance of q from the checkpoint's q0)")
         if self.anchor_carry >= 1.0:
             raise ConfigError(f"--anchor-carry: got {self.anchor_carry}; expected a fraction in [0, 1) "
                               "(1 is --reset-policy never)")
@@ -147,9 +150,6 @@ class TTTConfig:
         self._check_rule()
         check_float("--lr", self.lr, min=0.0, min_open=True, max=MAX_LR, what=" (a learning rate)")
         check_float("--weight-decay", self.weight_decay, min=0.0, max=MAX_WEIGHT_DECAY)
-        if self.max_drift is not None:
-            check_float("--max-drift", self.max_drift, min=0.0, min_open=True,
-                        what=" (an RMS distance of q from the checkpoint's q0)")
         if not isinstance(self.group, str) or not self.group:
             raise ConfigError(f"--group: got {self.group!r}; expected the name of a parameter group")
         return self

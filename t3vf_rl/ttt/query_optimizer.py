@@ -195,18 +195,21 @@ class SlotQueryOptimizer:
 
     @torch.no_grad()
     def drift(self, slots: torch.Tensor | None = None) -> torch.Tensor:
-        """RMS per coordinate of ``q - q0`` of ``slots`` (all when ``None``), over all the group's tensors: ``[len(slots)]``."""
+        """RMS per coordinate of ``q - q0`` of ``slots`` (all when ``None``) over all the group's tensors.
+
+        ``[len(slots)]`` float64, on the parameters' device (no host sync).
+        """
         slots = self._slots(slots)
-        sq = sum((p.data[slots.to(p.device)] - self.initial[k][slots.to(p.device)]).pow(2).flatten(1).sum(1).cpu()
+        sq = sum((p.data[slots.to(p.device)] - self.initial[k][slots.to(p.device)]).double().pow(2).flatten(1).sum(1)
                  for k, p in self.params.items())
-        count = sum(p[0].numel() for p in self.params.values())
-        return (torch.as_tensor(sq, dtype=torch.float64) / count).sqrt()
+        return (sq / sum(p[0].numel() for p in self.params.values())).sqrt()
 
     @torch.no_grad()
     def project(self, slots: torch.Tensor | None, radius: float) -> torch.Tensor:
         """Pull the ``slots`` whose :meth:`drift` exceeds ``radius`` radially back onto it; returns their mask.
 
-        The moments are kept (only q moves), so a following Adam step continues from its state.
+        The moments are kept (only q moves), so a following Adam step continues from its state. A slot
+        inside the ball keeps q bit for bit, and nothing here waits on the device (no host sync).
 
         Examples:
             >>> q = nn.Parameter(torch.zeros(2, 2))
@@ -220,13 +223,13 @@ class SlotQueryOptimizer:
             return torch.zeros(0, dtype=torch.bool)
         rms = self.drift(slots)
         over = rms > radius
-        if over.any():
-            scale = (radius / rms[over]).to(torch.float64)
-            for name, p in self.params.items():
-                idx = slots[over].to(p.device)
-                q0 = self.initial[name][idx]
-                shape = (-1,) + (1,) * (p.dim() - 1)
-                p.data[idx] = q0 + (p.data[idx] - q0) * scale.to(p.device, p.dtype).reshape(shape)
+        scale = radius / rms.clamp(min=radius)  # 1 inside the ball (where q is kept as it is anyway)
+        for name, p in self.params.items():
+            idx = slots.to(p.device)
+            q, q0 = p.data[idx], self.initial[name][idx]
+            shape = (-1,) + (1,) * (p.dim() - 1)
+            pulled = q0 + (q - q0) * scale.to(p.dtype).reshape(shape)
+            p.data[idx] = torch.where(over.reshape(shape), pulled, q)
         return over
 
     @torch.no_grad()

@@ -226,7 +226,7 @@ def test_max_drift_keeps_every_slot_within_the_ball_and_moves_only_the_slots_bey
 
 def test_max_drift_is_checked():
     with pytest.raises(ValueError, match="--max-drift"):
-        TTTConfig(max_drift=0.0).validate()
+        TTTConfig(max_drift=0.0)
 
 
 def test_max_updates_caps_each_episode_and_the_count_restarts_with_the_next_episode():
