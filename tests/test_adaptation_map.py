@@ -52,3 +52,19 @@ def test_shipped_continual_results_hold_the_documented_numbers(amap, capsys):
     out = capsys.readouterr().out
     assert "| light | continual: never (paper's rule) | 48 | 39.6 | 2.1 | -37.5" in out
     assert "| camera | continual: deferred 0.25 | 48 | 18.8 | 18.8 | +0.0" in out
+
+
+def test_section10_map_script_recomputes_the_documented_cells(tmp_path):
+    """docs/adaptation.md section 10 quotes these cells; scripts/adaptation_map_onestep.sh rebuilds them."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("matplotlib")
+    env = {**os.environ, "PYTHON": sys.executable, "OUT": str(tmp_path / "map.png")}
+    out = subprocess.run(["bash", str(ROOT / "scripts" / "adaptation_map_onestep.sh")], cwd=ROOT, env=env,
+                         capture_output=True, text=True, check=True).stdout
+    assert "| rotation | held-out | 160 | 28.7 | 40.6 | +11.9" in out
+    assert "| latency | continual: deferred | 48 | 47.9 | 72.9 | +25.0" in out
+    assert "| camera | held-out | 64 | 67.2 | 32.8 | -34.4" in out
+    assert (tmp_path / "map.png").stat().st_size > 0
