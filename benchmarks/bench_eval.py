@@ -48,7 +48,7 @@ def overhead(args, backbone, work: Path) -> dict:
     suite = load_suite(args.suite)
     eps = _episodes(suite, args.split, args.dimension, args.overhead_episodes)
     cfg = EvalConfig(checkpoint=args.checkpoint, suite=args.suite, methods=("base", "ttt", "t3vf"),
-                     num_envs=args.overhead_envs, videos=0, plots=False, progress=False,
+                     num_envs=args.overhead_envs, videos=0, plots=False, progress=False, env_backend="serial",
                      output_dir=str(work / "overhead")).validate()
     res = run_evaluation(cfg, episodes=eps, backbone=backbone)
     return {"episodes": len(eps), "num_envs": cfg.num_envs, "efficiency": efficiency(res.records, dimension=None),
@@ -57,10 +57,13 @@ def overhead(args, backbone, work: Path) -> dict:
 
 def _scale_configs(args) -> list[tuple[str, dict]]:
     n = args.batch_envs
-    configs = [("in-process, 1 env", {"num_envs": 1}),
-               (f"in-process, {n} envs, fixed lists", {"num_envs": n, "assignment": "static"}),
-               (f"in-process, {n} envs", {"num_envs": n}),
-               (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap}),
+    # "serial" written out: the rows that name no backend are SerialEnv runs (--env-backend auto, the
+    # default since, would step the tabletop suite's batched env and change what those rows measure)
+    serial = {"env_backend": "serial"}
+    configs = [("in-process, 1 env", {"num_envs": 1, **serial}),
+               (f"in-process, {n} envs, fixed lists", {"num_envs": n, "assignment": "static", **serial}),
+               (f"in-process, {n} envs", {"num_envs": n, **serial}),
+               (f"overlapped, {n} envs ({args.overlap} groups)", {"num_envs": n, "overlap": args.overlap, **serial}),
                (f"{n} envs in worker processes", {"num_envs": n, "env_processes": True}),
                (f"overlapped, {n} envs in worker processes ({args.overlap} groups)",
                 {"num_envs": n, "env_processes": True, "overlap": args.overlap}),
@@ -73,7 +76,7 @@ def _scale_configs(args) -> list[tuple[str, dict]]:
     if args.only:
         configs = [configs[0], *[c for c in configs[1:] if any(s in c[0] for s in args.only)]]
     for w in args.ray_workers:
-        configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w}))
+        configs.append((f"Ray W={w}, {n} envs each", {"num_envs": n, "backend": "ray", "workers": w, **serial}))
     return configs
 
 
