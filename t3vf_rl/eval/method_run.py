@@ -86,6 +86,11 @@ def env_backend_of(config: Any, suite: Suite) -> str:
     not step in ``--env-processes`` workers, else ``serial``: the same per-episode results either way
     (``tests/eval/test_env_backend.py``), and the batched env steps N simulations without SerialEnv's
     per-env bookkeeping (docs/scale.md: 2.23x one env against SerialEnv's 1.59x on 2 quiet cores).
+
+    Examples:
+        >>> class NoBatchedEnv: ...
+        >>> env_backend_of(EvalConfig(), NoBatchedEnv()), env_backend_of(EvalConfig(env_backend="process"), None)
+        ('serial', 'process')
     """
     backend = config.env_backend
     if backend != "auto":

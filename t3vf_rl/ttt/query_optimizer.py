@@ -198,6 +198,13 @@ class SlotQueryOptimizer:
         """RMS per coordinate of ``q - q0`` of ``slots`` (all when ``None``) over all the group's tensors.
 
         ``[len(slots)]`` float64, on the parameters' device (no host sync).
+
+        Examples:
+            >>> q = nn.Parameter(torch.zeros(2, 4))
+            >>> opt = SlotQueryOptimizer({"q": q}, optimizer="sgd", lr=1.0)
+            >>> q.grad = torch.tensor([[-1.0] * 4, [0.0] * 4]); opt.step()
+            >>> opt.drift().tolist()
+            [1.0, 0.0]
         """
         slots = self._slots(slots)
         sq = sum((p.data[slots.to(p.device)] - self.initial[k][slots.to(p.device)]).double().pow(2).flatten(1).sum(1)
