@@ -23,19 +23,12 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Iterable, Sequence
-from math import comb
 from pathlib import Path
+
+from t3vf_rl.eval.stats import mcnemar_exact as mcnemar
 
 LEVEL_GROUPS: tuple[tuple[str, tuple[int, ...]], ...] = (("all", (1, 2, 3, 4, 5)), ("L1-2", (1, 2)),
                                                          ("L3-5", (3, 4, 5)))
-
-
-def mcnemar(gained: int, lost: int) -> float:
-    """Exact two-sided McNemar p-value of ``gained`` against ``lost`` discordant pairs."""
-    n = gained + lost
-    if n == 0:
-        return 1.0
-    return min(1.0, 2 * sum(comb(n, i) for i in range(min(gained, lost) + 1)) / 2**n)
 
 
 def load(path: str | Path) -> list[dict]:

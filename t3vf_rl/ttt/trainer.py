@@ -172,7 +172,7 @@ class TTTTrainer:
                 slots, batch = slots[room], batch[room]
                 if slots.numel() == 0:
                     return UpdateResult()
-        if self.config.min_loss is not None:  # a batch the model already predicts well is dropped
+        if self.config.min_loss is not None:  # the episode's surprise test, made on its first ready batch
             slots, batch = self._surprising(slots, batch)
             if slots.numel() == 0:
                 return UpdateResult()
@@ -304,14 +304,18 @@ class TTTTrainer:
         self.optimizer.reset(slots)
         self._holding[slots] = True
 
+    def _new_episode(self, slots: torch.Tensor | slice) -> None:
+        """Clear the per-episode schedule state of ``slots`` (update count, surprise test), whatever the reset policy."""
+        self.episode_updates[slots] = 0
+        self._decided[slots] = False
+        self._quiet[slots] = False
+
     def end_episodes(self, slots: torch.Tensor) -> None:
         """Apply the reset policy to the slots whose episode ended."""
         slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).unique()
         if slots.numel() == 0:
             return
-        self.episode_updates[slots] = 0
-        self._decided[slots] = False
-        self._quiet[slots] = False
+        self._new_episode(slots)
         if self.config.reset_policy == "never":
             return
         if self.config.reset_policy == "deferred":
@@ -334,9 +338,7 @@ class TTTTrainer:
     def reset(self) -> None:
         """Restore every slot and empty the buffer."""
         self.optimizer.reset()
-        self.episode_updates.zero_()
-        self._decided.zero_()
-        self._quiet.zero_()
+        self._new_episode(slice(None))
         for held in self._held.values():
             held.zero_()
         self._holding.zero_()
