@@ -1,6 +1,6 @@
 """Paired outcome flips of adapted runs against a base run, per dimension and level group.
 
-    python benchmarks/paired_flips.py BASE_RUN RUN [RUN ...] [--thresholds 0.06 0.063]
+    python benchmarks/paired_flips.py BASE_RUN RUN [RUN ...] [--thresholds 0.06 0.063] [--familiarity 0.95]
 
 ``BASE_RUN`` is a run directory (or its ``episodes.jsonl``) holding the ``base``
 method's episodes; each ``RUN`` is compared method by method on the episodes it
@@ -16,6 +16,13 @@ whose single update had a loss (its record's ``ttt_loss``) below ``X`` would hav
 taken none, and an episode without an update runs exactly as the base episode
 (the same seeded draws), so its flip is dropped. That is how ``docs/adaptation.md``
 section 10 chose ``X`` on validation before running it.
+
+``--familiarity Q ...`` replays the first-frame familiarity test (``--familiarity Q``)
+the same way on a run made without it: the first frame of each episode is rendered
+(the run's ``config.json`` names its split, so the episode's variation pool is
+known) and scored against the tabletop suite's clean reference frames; an episode
+above the threshold would have taken no update, so its flip is dropped. Both
+replays may be given together (an episode counts only if it passes both).
 """
 
 from __future__ import annotations
@@ -37,36 +44,76 @@ def load(path: str | Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
 
 
-def flips(base: dict[str, dict], records: Iterable[dict], threshold: float | None = None) -> tuple[int, int]:
+def flips(base: dict[str, dict], records: Iterable[dict], threshold: float | None = None,
+          unfamiliar: frozenset[str] = frozenset()) -> tuple[int, int]:
     """``(gained, lost)`` of ``records`` against ``base`` (key -> record); with ``threshold``, only episodes
-    whose update loss reached it count (the others would have run as the base episode)."""
+    whose update loss reached it count, and never those in ``unfamiliar`` (the others would have run as the
+    base episode)."""
     gained = lost = 0
     for r in records:
         b = base.get(r["key"])
-        if b is None or (threshold is not None and (r.get("ttt_loss") or 0.0) < threshold):
+        if b is None or r["key"] in unfamiliar or (
+                threshold is not None and (r.get("ttt_loss") or 0.0) < threshold):
             continue
         gained += bool(r["success"] and not b["success"])
         lost += bool(b["success"] and not r["success"])
     return gained, lost
 
 
+def familiarity_scores(run: str | Path, keys: Iterable[str]) -> dict[str, float]:
+    """The first-frame familiarity score of each episode ``key`` of the run directory ``run`` (its split from
+    its ``config.json``), against the tabletop suite's clean reference frames."""
+    import numpy as np
+    import torch
+
+    from t3vf_rl.envs.tabletop import TabletopSim
+    from t3vf_rl.eval.suites.tabletop import TabletopSuite
+    from t3vf_rl.transforms import FamiliarityGate
+
+    p = Path(run)
+    p = p if p.is_dir() else p.parent
+    split = json.loads((p / "config.json").read_text())["config"]["split"]
+    suite = TabletopSuite()
+    specs = {e.key: e.spec for e in suite.episodes(split)}
+    wanted = [k for k in dict.fromkeys(keys) if k in specs]
+    sim = TabletopSim(pool="train")
+    try:
+        frames = torch.from_numpy(np.stack([sim.reset(specs[k])["image"] for k in wanted])).permute(0, 3, 1, 2)
+    finally:
+        sim.close()
+    reference, calibration = suite.familiarity_frames(image_size=frames.shape[-1])
+    gate = FamiliarityGate.calibrate(1, reference, calibration, quantile=1.0)
+    return dict(zip(wanted, gate.scores(frames).tolist(), strict=True))
+
+
+def familiarity_thresholds(quantiles: Sequence[float], image_size: int = 64) -> dict[float, float]:
+    """``--familiarity Q`` -> the score threshold it calibrates to (the tabletop suite's clean frames)."""
+    from t3vf_rl.eval.suites.tabletop import TabletopSuite
+    from t3vf_rl.transforms import FamiliarityGate
+
+    reference, calibration = TabletopSuite().familiarity_frames(image_size=image_size)
+    return {q: FamiliarityGate.calibrate(1, reference, calibration, quantile=q).threshold for q in quantiles}
+
+
 def table(base_records: Sequence[dict], runs: Sequence[tuple[str, Sequence[dict]]], pool: Sequence[str],
-          thresholds: Sequence[float | None] = (None,)) -> list[str]:
-    """The report's lines, one per (run, method, threshold, level group)."""
+          thresholds: Sequence[float | None] = (None,),
+          familiarity: Sequence[tuple[float | None, frozenset[str]]] = ((None, frozenset()),)) -> list[str]:
+    """The report's lines, one per (run, method, threshold, familiarity quantile, level group);
+    ``familiarity`` pairs a quantile with the keys of the episodes it finds unfamiliar."""
     base = {r["key"]: r for r in base_records if r["method"] == "base"}
     lines = []
     for name, records in runs:
         for method in sorted({r["method"] for r in records} - {"base"}):
             mine = [r for r in records if r["method"] == method and r["key"] in base]
             dims = list(dict.fromkeys(r["dimension"] for r in mine))
-            for threshold in thresholds:
+            for threshold, (quantile, unfamiliar) in ((t, f) for t in thresholds for f in familiarity):
                 for group, levels in LEVEL_GROUPS:
                     cells, pooled = [], [0, 0]
                     for d in dims:
                         x = [r for r in mine if r["dimension"] == d and r["level"] in levels]
                         if not x:
                             continue
-                        g, lo = flips(base, x, threshold)
+                        g, lo = flips(base, x, threshold, unfamiliar)
                         if d in pool:
                             pooled[0] += g
                             pooled[1] += lo
@@ -74,6 +121,7 @@ def table(base_records: Sequence[dict], runs: Sequence[tuple[str, Sequence[dict]
                         cells.append(f"{d} {100 * (g - lo) / len(x):+.1f} (+{g}/-{lo}, p={mcnemar(g, lo):.2g}, "
                                      f"{ups:.1f} upd)")
                     tag = "" if threshold is None else f" min-loss {threshold:g}"
+                    tag += "" if quantile is None else f" familiarity {quantile:g}"
                     lines.append(f"{name} {method}{tag} {group}: " + " | ".join(cells)
                                  + f" || pooled +{pooled[0]}/-{pooled[1]} (p={mcnemar(*pooled):.2g})")
     return lines
@@ -87,12 +135,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="dimensions pooled in the last column")
     p.add_argument("--thresholds", nargs="*", type=float, default=[],
                    help="replay --min-loss X on a --max-updates 1 run without it")
+    p.add_argument("--familiarity", nargs="*", type=float, default=[],
+                   help="replay --familiarity Q on a run without it (renders the episodes' first frames)")
     args = p.parse_args(argv)
     thresholds = args.thresholds or [None]
     if any(t < 0 for t in args.thresholds):
         p.error(f"--thresholds: got {args.thresholds}; expected image losses >= 0")
+    if any(not 0 < q <= 1 for q in args.familiarity):
+        p.error(f"--familiarity: got {args.familiarity}; expected quantiles in (0, 1]")
     runs = [(Path(r).name if Path(r).is_dir() else Path(r).parent.name, load(r)) for r in args.runs]
-    for line in table(load(args.base), runs, args.pool, thresholds):
+    familiarity: list[tuple[float | None, frozenset[str]]] = [(None, frozenset())]
+    if args.familiarity:
+        scores: dict[str, float] = {}
+        for r, (_, records) in zip(args.runs, runs, strict=True):
+            scores.update(familiarity_scores(r, (x["key"] for x in records if x["key"] not in scores)))
+        cut = familiarity_thresholds(args.familiarity)
+        familiarity = [(q, frozenset(k for k, s in scores.items() if s > cut[q])) for q in args.familiarity]
+    for line in table(load(args.base), runs, args.pool, thresholds, familiarity):
         print(line)
     return 0
 

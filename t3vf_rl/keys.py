@@ -63,6 +63,7 @@ __all__ = [
     "PREFIX_CACHE_KEY",
     "FORESIGHT_KEY",
     "ACCEPT_KEY",
+    "FAMILIARITY_KEY",
     "PAIR_KEY",
     "PAIR_INPUTS_KEY",
     "PAIR_TARGET_KEY",
@@ -95,6 +96,9 @@ FORESIGHT_KEY: NestedKey = (T3VF_KEY, "foresight")
 
 #: Gate decision for step t (written in ``next`` by the gate transform).
 ACCEPT_KEY: NestedKey = (T3VF_KEY, "accept")
+
+#: First-frame familiarity score of the env's episode (:class:`~t3vf_rl.transforms.FamiliarityGate`).
+FAMILIARITY_KEY: NestedKey = (T3VF_KEY, "familiarity")
 
 #: Root of a predicted-attained pair (written in ``next`` by the pairing transform).
 PAIR_KEY: NestedKey = (T3VF_KEY, "pair")

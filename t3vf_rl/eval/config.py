@@ -176,6 +176,8 @@ class EvalConfig:
     """Most query updates per episode and env (ours; unset: no limit, the paper); later accepted pairs are dropped."""
     min_loss: float | None = _TTT.min_loss
     """A surprise test (ours; unset: none, the paper): an episode whose first B accepted pairs have an image loss below this takes no update."""
+    familiarity: float | None = None
+    """A first-frame familiarity test (ours; unset: none, the paper): an episode whose first frame is farther from the suite's clean reference frames than this quantile of clean validation frames is (a visual shift) takes no update, e.g. 0.95."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2
@@ -259,6 +261,9 @@ class EvalConfig:
         for name in ("episodes", "chunk", "videos", "threads"):
             check_int(f"--{name}", getattr(self, name), min=0)
         check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
+        if self.familiarity is not None:
+            check_float("--familiarity", self.familiarity, min=0.0, min_open=True, max=1.0,
+                        what=" (a quantile of the clean frames' familiarity scores)")
         for level in self.levels:
             if not 1 <= level <= 5:
                 raise ConfigError(f"--levels: got {level}; expected levels in 1..5")

@@ -99,6 +99,20 @@ def env_backend_of(config: Any, suite: Suite) -> str:
     return "batched" if offers and not config.env_processes else "serial"
 
 
+
+def _familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_size: int):
+    """``--familiarity Q``: the first-frame test calibrated on the suite's clean frames (``None`` when unset)."""
+    if config.familiarity is None:
+        return None
+    frames = getattr(suite, "familiarity_frames", None)
+    if frames is None:
+        raise ConfigError(f"--familiarity: suite {suite.name!r} offers no clean reference frames "
+                          "(familiarity_frames); leave --familiarity unset")
+    from t3vf_rl.transforms import FamiliarityGate
+
+    reference, calibration = frames(image_size=image_size)
+    return FamiliarityGate.calibrate(num_envs, reference, calibration, quantile=config.familiarity)
+
 def _make_batched_env(suite: Suite, image_size: int, env_episodes: Sequence[Any]):
     """``suite.make_batched_env``: one env of batch size ``len(env_episodes)``, env ``i`` running ``env_episodes[i]``."""
     _check_batched(suite, "batched")
@@ -249,7 +263,9 @@ class MethodRun:
         self._base_env = base_env  # closed by __init__ if the rest of the build fails
         if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
             self.backbone.prepare_group(config.group)
-        self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate)
+        familiarity = _familiarity_gate(suite, config, n, image_size) if method.adapt else None
+        self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate,
+                                 familiarity=familiarity)
         self.env.append_transform(StepCounter())  # the per-episode step t of the noise key
         env_lists, seeds = _episode_seeds(queue, self.lists, config.seed)
         longest = max(len(lst) for lst in env_lists)

@@ -14,6 +14,7 @@ from t3vf_rl.modules.contract import VFBackbone, pairing_keys
 from t3vf_rl.transforms import (
     AdaptationSlot,
     DelayedPairing,
+    FamiliarityGate,
     FiniteCheck,
     RollingQuantileGate,
     TokenizeInstruction,
@@ -65,8 +66,9 @@ def make_t3vf_env(
     input_specs: dict[NestedKey, TensorSpec] | None = None,
     group: str | None = None,
     check_finite: bool = True,
+    familiarity: FamiliarityGate | None = None,
 ) -> TransformedEnv:
-    """Wrap a batched env with the finiteness check, tokens, slots, the gate and the pairing, in that order.
+    """Wrap a batched env with the finiteness check, tokens, slots, the gate(s) and the pairing, in that order.
 
     Calls ``backbone.set_num_slots`` (``num_envs`` slots, or 1 with ``shared_slot``)
     when the count differs, so build optimizers after this call. The pairing
@@ -91,6 +93,8 @@ def make_t3vf_env(
             ``encoder_norm`` needs the raw inputs). ``None``: the backbone as it is.
         check_finite: add the :class:`~t3vf_rl.transforms.FiniteCheck` (default). ``False``
             is the opt-out (the reference backbones still refuse non-finite inputs they read).
+        familiarity: an optional :class:`~t3vf_rl.transforms.FamiliarityGate` (ours), placed after the
+            variance gate: an episode whose first frame is unfamiliar is rejected at every step.
 
     Examples:
         >>> import sys; sys.path.insert(0, "tests")
@@ -122,6 +126,7 @@ def make_t3vf_env(
                 threshold=gate.threshold,
                 interpolation=gate.interpolation,
             ),
+            *([familiarity] if familiarity is not None else []),
             DelayedPairing(num_envs, gap=gap, input_keys=pairing_keys(backbone), input_specs=specs),
         ),
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import operator
 from collections.abc import Sequence
 
@@ -11,6 +12,26 @@ from t3vf_rl.eval.suites._base import EvalEpisode
 from t3vf_rl.validation import ConfigError, did_you_mean
 
 __all__ = ["TabletopSuite"]
+
+
+@functools.lru_cache(maxsize=2)
+def _familiarity_frames(image_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    import numpy as np
+
+    from t3vf_rl.envs import get_episode_set
+    from t3vf_rl.envs.tabletop import TabletopSim
+
+    sim = TabletopSim(image_size=image_size, pool="train")
+    try:
+        def first_frames(episodes) -> torch.Tensor:
+            frames = np.stack([sim.reset(e)["image"] for e in episodes])
+            return torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+
+        reference = [e for e in get_episode_set("train-clean") if e.seed % 16 == 0]
+        calibration = get_episode_set("validation") + get_episode_set("clean-validation-dynamics")
+        return first_frames(reference), first_frames(calibration)
+    finally:
+        sim.close()
 
 
 class TabletopSuite:
@@ -89,6 +110,15 @@ class TabletopSuite:
             return dynamics_split_for(split, dimensions)
         except ValueError as err:
             raise ConfigError(f"--dimensions: {err}") from None
+
+    def familiarity_frames(self, *, image_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clean first frames ``(reference, calibration)``, uint8 ``[M, 3, H, W]``, for ``--familiarity``.
+
+        Optional part of a :class:`Suite`. The reference is the first frame of 504 ``train-clean`` episodes
+        (every 16th seed), the calibration the first frames of ``validation`` and
+        ``clean-validation-dynamics`` (320): never an eval episode. Rendered once per process and image size.
+        """
+        return _familiarity_frames(int(image_size))
 
     def expert_actions(self, env) -> torch.Tensor:
         """The scripted experts' actions ``[N, A]`` for the current state of every sub-env of ``env``.

@@ -97,48 +97,72 @@ class Losses:
                 cache when ``cache_prefix`` is on and the key is present.
         """
         who = f"{type(self).__name__}.image_loss"
-        if group not in (None, ADAPTABLE):
-            self.check_group(group)
+        with self._grad_only(group if group in (None, ADAPTABLE) else self._checked(group)):
+            pred, lead = self._foresight(inputs, target_image, group, use_cache, who)
+            current = None
+            if self.config.change_weight > 0:
+                current = self._get(inputs, K.IMAGE_KEY, who).reshape(-1, 3, *target_image.shape[-2:])
+            loss = self._pixel_loss(pred, target_image.reshape(-1, *target_image.shape[-3:]), current)
+            if group is not None and torch.is_grad_enabled() and not loss.requires_grad:
+                # e.g. "action_queries": causally after the image queries, so the image loss
+                # does not depend on them; return an explicit zero gradient, not an error.
+                loss = loss + sum(p.sum() for p in self._group_params(group).values()) * 0.0
+            return loss.reshape(lead)
+
+    def predict_image(
+        self, inputs: TensorDictBase, group: str | None = ADAPTABLE, use_cache: bool | None = None
+    ) -> torch.Tensor:
+        """The foresight itself: the predicted o_{t+n}, float ``[P, 3, H, W]`` in about [0, 1].
+
+        An optional part of the backbone contract (:meth:`VFBackbone.predict_image`), used by the
+        familiarity test (``--max-static-loss``): it compares the prediction with the attained frame
+        on the pixels that did not move. ``group`` and ``use_cache`` as in :meth:`image_loss`.
+        """
+        who = f"{type(self).__name__}.predict_image"
+        with self._grad_only(group if group in (None, ADAPTABLE) else self._checked(group)):
+            pred, lead = self._foresight(inputs, None, group, use_cache, who)
+            return pred.reshape(*lead, *pred.shape[1:])
+
+    def _checked(self, group: str) -> str:
+        self.check_group(group)
+        return group
+
+    def _foresight(
+        self,
+        inputs: TensorDictBase,
+        target_image: torch.Tensor | None,
+        group: str | None,
+        use_cache: bool | None,
+        who: str,
+    ) -> tuple[torch.Tensor, torch.Size]:
+        """The image head's prediction ``[P, 3, H, W]`` and the inputs' leading shape (target: shape-checked)."""
         has_cache = K.PREFIX_CACHE_KEY in inputs.keys(include_nested=True)
         cached = self.config.cache_prefix and has_cache if use_cache is None else use_cache
         if use_cache is None and group in PREFIX_GROUPS:
             cached = False  # the detached cache is constant in a prefix group
         if cached and group in PREFIX_GROUPS:
             raise ValueError(f"{who}: group={group!r} adapts the prefix; it cannot use the prefix cache")
-        with self._grad_only(group):
-            if not cached and K.IMAGE_KEY not in inputs.keys(include_nested=True):
-                raise KeyError(
-                    f"{who}: group={group!r} needs the raw inputs of each pair (image, state, "
-                    "tokens) but only the prefix cache was stored; call backbone.prepare_group(group) "
-                    "before building the env (or use cache_prefix=False)"
-                )
-            inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
-            if cached:
-                prefix = self._unpack(inp["cache"])
-            else:
-                prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
-            current = None
-            if self.config.change_weight > 0:
-                current = self._get(inputs, K.IMAGE_KEY, who).reshape(
-                    -1, 3, *target_image.shape[-2:]
-                )
-            tgt = target_image.reshape(-1, *target_image.shape[-3:])
-            if (
-                tgt.shape[0] != prefix.context.shape[0]
-                or tgt.shape[-2:] != (self.config.image_size,) * 2
-            ):
-                raise ValueError(
-                    f"{who}: target_image has shape {tuple(target_image.shape)}; expected "
-                    f"[{', '.join(map(str, lead))}, 3, {self.config.image_size}, {self.config.image_size}]"
-                )
-            states = self._query_states(prefix, inp["slot"], with_actions=False)
-            pred = self.image_head(states, prefix.context)
-            loss = self._pixel_loss(pred, tgt, current)
-            if group is not None and torch.is_grad_enabled() and not loss.requires_grad:
-                # e.g. "action_queries": causally after the image queries, so the image loss
-                # does not depend on them; return an explicit zero gradient, not an error.
-                loss = loss + sum(p.sum() for p in self._group_params(group).values()) * 0.0
-            return loss.reshape(lead)
+        if not cached and K.IMAGE_KEY not in inputs.keys(include_nested=True):
+            raise KeyError(
+                f"{who}: group={group!r} needs the raw inputs of each pair (image, state, "
+                "tokens) but only the prefix cache was stored; call backbone.prepare_group(group) "
+                "before building the env (or use cache_prefix=False)"
+            )
+        inp, lead = self._read_inputs(inputs, who, need_raw=not cached)
+        if cached:
+            prefix = self._unpack(inp["cache"])
+        else:
+            prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
+        if target_image is not None and (
+            target_image.reshape(-1, *target_image.shape[-3:]).shape[0] != prefix.context.shape[0]
+            or target_image.shape[-2:] != (self.config.image_size,) * 2
+        ):
+            raise ValueError(
+                f"{who}: target_image has shape {tuple(target_image.shape)}; expected "
+                f"[{', '.join(map(str, lead))}, 3, {self.config.image_size}, {self.config.image_size}]"
+            )
+        states = self._query_states(prefix, inp["slot"], with_actions=False)
+        return self.image_head(states, prefix.context), lead
 
     def action_loss(
         self,
