@@ -5,6 +5,7 @@
 #   scripts/reproduce_checkpoint.sh tabletop-perturbed   # + train-pool perturbations ("w/ perturbed train")
 #   scripts/reproduce_checkpoint.sh tabletop-meta        # tabletop-perturbed, then fine-tuned with --objective ttt-meta
 #   scripts/reproduce_checkpoint.sh tabletop-onpolicy    # tabletop-meta meta-trained on its own on-policy rollouts
+#   scripts/reproduce_checkpoint.sh tabletop-dynamics    # two more rounds of own rollouts from tabletop-onpolicy
 #
 # tabletop-meta starts from the tabletop-perturbed run of the same WORK directory (reproduced first when it is
 # missing: ~35 min more); INIT=tabletop-perturbed starts from the shipped checkpoint instead (the same weights
@@ -25,7 +26,8 @@ case "$name" in
   tabletop-perturbed) pool=train; seed=0 ;;
   tabletop-meta)      pool=train; seed=0 ;;
   tabletop-onpolicy)  pool=train; seed=0 ;;
-  *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed, tabletop-meta or tabletop-onpolicy)" >&2
+  tabletop-dynamics)  pool=train; seed=0 ;;
+  *) echo "unknown checkpoint $name (expected tabletop-clean, tabletop-perturbed, tabletop-meta, tabletop-onpolicy or tabletop-dynamics)" >&2
      exit 2 ;;
 esac
 # INSTALL=1: copy the run's final model, configs and dataset meta into t3vf_rl/checkpoints/<name>/.
@@ -39,6 +41,48 @@ install_run() {
     echo "installed $dest"
   fi
 }
+if [ "$name" = "tabletop-dynamics" ]; then
+  # docs/adaptation.md sections 9-10: round 2 = rollouts of tabletop-onpolicy (rotation x3, bias and latency
+  # x2), ttt-meta with 3 inner steps; round 3 = rollouts of round 2's model (gain x3, rotation and latency x2),
+  # 500 more ttt-meta steps. Then the test-time schedule chosen on validation joins the model's ttt metadata.
+  init="${INIT:-tabletop-onpolicy}"
+  demos="$work/$name/demos"
+  mkdir -p "$work/$name"
+  start=$(date +%s)
+  if [ ! -f "$demos/meta.json" ]; then
+    "$t3vf" collect --pool train --output "$demos" --seed "$seed" --no-progress
+  fi
+  if [ ! -f "$work/$name/onpolicy2/meta.json" ]; then
+    "$t3vf" collect --policy "$init" --beta 0.2 --pool train --episodes-per-task 128 --seed 1000 --clean-fraction 0.1 \
+      --dimensions rotation rotation rotation bias bias latency latency camera robot language light background noise \
+      layout --output "$work/$name/onpolicy2" --no-progress
+  fi
+  meta=(--model-overrides '{"change_weight": 2.0}' --batch-size 16 --lr 2e-4 --min-lr-ratio 0.05 --weight-decay 0.01
+        --meta-inner-rule nsgd --meta-inner-lr 0.05 --meta-inner-steps 3 --meta-oracle-weight 1.0
+        --meta-align-weight 0.5 --seed "$seed" --held-out 0.05 --no-progress)
+  if [ ! -f "$work/$name/run2/model/model.safetensors" ]; then
+    "$t3vf" train --objective ttt-meta --dataset "$work/$name/onpolicy2" --base-dataset "$demos" \
+      --init-checkpoint "$init" --output "$work/$name/run2" --steps "${STEPS2:-800}" --warmup-steps 100 "${meta[@]}"
+  fi
+  if [ ! -f "$work/$name/onpolicy3/meta.json" ]; then
+    "$t3vf" collect --policy "$work/$name/run2/model" --beta 0.2 --pool train --episodes-per-task 128 --seed 2000 \
+      --clean-fraction 0.1 --dimensions gain gain gain rotation rotation latency latency bias camera robot language \
+      light background noise layout --output "$work/$name/onpolicy3" --no-progress
+  fi
+  if [ ! -f "$work/$name/run/model/model.safetensors" ]; then
+    "$t3vf" train --objective ttt-meta --dataset "$work/$name/onpolicy3" --base-dataset "$demos" \
+      --init-checkpoint "$work/$name/run2/model" --output "$work/$name/run" --steps "${STEPS:-500}" \
+      --warmup-steps 50 --eval-episodes 10 "${meta[@]}"
+  fi
+  "$t3vf" set-ttt-schedule "$work/$name/run/model" --max-drift 0.15 --max-updates 1 --min-loss 0.063 \
+    --familiarity 0.95 --gate-mode history
+  end=$(date +%s)
+  echo "{\"total_s\": $((end - start))}" | tee "$work/$name/wall_time.json"
+  data="$work/$name/onpolicy3"
+  run="$work/$name/run"
+  install_run
+  exit 0
+fi
 if [ "$name" = "tabletop-onpolicy" ]; then
   # DAgger-style data: the shipped tabletop-meta's own rollouts (beta 0.2 expert steps) under the train
   # pools, dynamics shifts weighted x2 beside the seven visual dimensions, labelled by the shift-aware

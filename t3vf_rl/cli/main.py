@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "foresight-quality": ("t3vf_rl.cli.foresight_quality",
                           "foresight MSE on changing pixels vs copy and blur, into a model card"),
     "model-card": ("t3vf_rl.cli.model_card", "install a training run as a shipped checkpoint with its card"),
+    "set-ttt": ("t3vf_rl.cli.set_ttt", "write the test-time settings chosen for a checkpoint into its metadata"),
     "evaluate-experts": ("t3vf_rl.cli.evaluate_experts", "scripted-expert success per task and dimension"),
     "contact-sheet": ("t3vf_rl.cli.contact_sheet", "a PNG of every task x perturbation (needs matplotlib)"),
     "dynamics-sheet": ("t3vf_rl.cli.dynamics_sheet", "a PNG of what each dynamics shift does to the same commands"),

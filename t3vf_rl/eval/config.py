@@ -105,8 +105,8 @@ class EvalConfig:
     methods: tuple[str, ...] = choice_field(EVAL_METHODS, ("base", "t3vf"))
     """Methods to compare: base, ttt (unfiltered), ttt-fixed (fixed threshold), t3vf (adaptive buffer), oracle
     (the ceiling: the same updates on the scripted expert's action labels; needs a suite with an expert)."""
-    gate_mode: str = choice_field(GATE_MODES, "rolling")
-    """Gate of t3vf: rolling (the paper's |V|-window quantile) or history (the official code)."""
+    gate_mode: str | None = choice_field(GATE_MODES, None)
+    """Gate of t3vf: rolling (the paper's |V|-window quantile) or history (the official code) (unset: the checkpoint's ttt setting, else rolling)."""
     split: str = "eval"
     """Episode set: eval (report), validation-perturbed (choose hyperparameters), clean, eval-<dim>, ..."""
     dimensions: tuple[str, ...] = ()
@@ -171,13 +171,15 @@ class EvalConfig:
     anchor_carry: float = _TTT.anchor_carry
     """--reset-policy anchor: fraction of q's offset from the checkpoint carried into the next episode, in [0, 1)."""
     max_drift: float | None = _TTT.max_drift
-    """Largest RMS per coordinate of q - q0 in an episode (ours; unset: unbounded, the paper); q is pulled back onto it after every step."""
+    """Largest RMS per coordinate of q - q0 in an episode (ours; unset: the checkpoint's ttt setting, else unbounded, the paper); q is pulled back onto it after every step."""
     max_updates: int | None = _TTT.max_updates
-    """Most query updates per episode and env (ours; unset: no limit, the paper); later accepted pairs are dropped."""
+    """Most query updates per episode and env (ours; unset: the checkpoint's ttt setting, else no limit, the paper); later accepted pairs are dropped."""
     min_loss: float | None = _TTT.min_loss
-    """A surprise test (ours; unset: none, the paper): an episode whose first B accepted pairs have an image loss below this takes no update."""
+    """A surprise test (ours; unset: the checkpoint's ttt setting, else none, the paper): an episode whose first B accepted pairs have an image loss below this takes no update."""
     familiarity: float | None = None
-    """A first-frame familiarity test (ours; unset: none, the paper): an episode whose first frame is farther from the suite's clean reference frames than this quantile of clean validation frames is (a visual shift) takes no update, e.g. 0.95."""
+    """A first-frame familiarity test (ours; unset: the checkpoint's ttt setting, else none, the paper): an episode whose first frame is farther from the suite's clean reference frames than this quantile of clean validation frames is (a visual shift) takes no update, e.g. 0.95."""
+    paper_schedule: bool = False
+    """Ignore the test-time schedule a checkpoint carries (gate mode, max drift, max updates, min loss, familiarity): the paper's, unless given as options."""
     chunk: int = 0
     """Episodes a method runs before the next method's turn (interleaved timing; 0: num_envs)."""
     videos: int = 2
@@ -213,7 +215,8 @@ class EvalConfig:
             check_choice("--methods", m, EVAL_METHODS)
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"--methods: duplicate methods in {list(self.methods)}")
-        check_choice("--gate-mode", self.gate_mode, GATE_MODES)
+        if self.gate_mode is not None:
+            check_choice("--gate-mode", self.gate_mode, GATE_MODES)
         self._check_ttt_and_gate()
         check_choice("--backend", self.backend, BACKENDS)
         check_choice("--assignment", self.assignment, ASSIGNMENTS)
@@ -310,7 +313,7 @@ class EvalConfig:
         """
         given = {f.name: getattr(self, f.name) for f in dataclasses.fields(TTTConfig) if hasattr(self, f.name)}
         TTTConfig(**{name: value for name, value in given.items() if value is not None}).validate()
-        GateConfig(mode=self.gate_mode, window=self.window, rho=self.rho, warmup=self.warmup,
+        GateConfig(mode=self.gate_mode or "rolling", window=self.window, rho=self.rho, warmup=self.warmup,
                    threshold=self.fixed_threshold).validate()
 
     def to_dict(self) -> dict[str, Any]:

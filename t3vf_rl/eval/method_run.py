@@ -51,6 +51,9 @@ def method_for(name: str, config: EvalConfig, fixed_threshold: float | None = No
         raise ConfigError("--fixed-threshold: method 'ttt-fixed' needs a threshold (none was calibrated)")
     if name == "oracle":  # the run adapts nothing itself: its ExpertOracle wrapper does (eval.oracle)
         return Method(name, adapt=False, gate=GateConfig(mode="off"))
+    from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
+
+    resolve_ttt_settings(config)  # an unset --gate-mode: the checkpoint's, else the paper's (idempotent)
     gate = GateConfig(mode=config.gate_mode, window=config.window, rho=config.rho, warmup=config.warmup)
     return method_preset(name, gate=gate, fixed_threshold=fixed_threshold)
 

@@ -16,6 +16,12 @@ checkpoints ran before). An option given explicitly always wins. The returned
 table (value and source per setting) goes into the run's ``config.json``
 (``resolved.ttt_settings``) and the command's output.
 
+The checkpoint may also carry a test-time *schedule* chosen for it on validation (ours, all unset in the
+paper): ``gate_mode``, ``max_drift``, ``max_updates``, ``min_loss`` and ``familiarity``
+(:data:`SCHEDULE_SETTINGS`, written by ``t3vf-rl set-ttt``). They resolve the same way (an option
+given wins), and ``--paper-schedule`` ignores the checkpoint's: the paper's rolling gate, unbounded,
+every batch, no test.
+
 Examples:
     >>> from t3vf_rl.eval.config import EvalConfig
     >>> cfg = EvalConfig(checkpoint="tabletop-meta", lr=0.01)
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -38,22 +45,40 @@ from typing import Any
 from t3vf_rl.ttt.config import TTTConfig
 from t3vf_rl.validation import ConfigError
 
-__all__ = ["TTT_SETTINGS", "PAPER_TTT_SETTINGS", "checkpoint_ttt", "resolve_ttt_settings", "describe_ttt_settings"]
+__all__ = ["TTT_SETTINGS", "RULE_SETTINGS", "SCHEDULE_SETTINGS", "PAPER_TTT_SETTINGS", "checkpoint_ttt",
+           "resolve_ttt_settings", "describe_ttt_settings", "write_checkpoint_ttt"]
 
-#: The options a checkpoint's ``ttt`` metadata may set (``--optimizer --lr --batch-size --group --grad-steps``).
-TTT_SETTINGS: tuple[str, ...] = ("optimizer", "lr", "batch_size", "group", "grad_steps")
-#: The paper's values (:class:`~t3vf_rl.ttt.config.TTTConfig`'s defaults), used where neither an option nor
-#: the checkpoint says.
-PAPER_TTT_SETTINGS: dict[str, Any] = {n: getattr(TTTConfig(), n) for n in TTT_SETTINGS}
+#: The update rule a meta-trained checkpoint was trained for (``--optimizer --lr --batch-size --group --grad-steps``).
+RULE_SETTINGS: tuple[str, ...] = ("optimizer", "lr", "batch_size", "group", "grad_steps")
+#: The schedule chosen for a checkpoint on validation (``t3vf-rl set-ttt``); ``--paper-schedule`` ignores it.
+SCHEDULE_SETTINGS: tuple[str, ...] = ("gate_mode", "max_drift", "max_updates", "min_loss", "familiarity")
+#: The options a checkpoint's ``ttt`` metadata may set.
+TTT_SETTINGS: tuple[str, ...] = RULE_SETTINGS + SCHEDULE_SETTINGS
+#: The paper's values (:class:`~t3vf_rl.ttt.config.TTTConfig`'s defaults, the rolling gate, no schedule option
+#: of ours), used where neither an option nor the checkpoint says.
+PAPER_TTT_SETTINGS: dict[str, Any] = {**{n: getattr(TTTConfig(), n) for n in RULE_SETTINGS}, "gate_mode": "rolling",
+                                      "max_drift": None, "max_updates": None, "min_loss": None, "familiarity": None}
 #: Attribute of a resolved config holding the table (not a dataclass field: never an option).
 _TABLE_ATTR = "_ttt_settings"
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _valid(name: str, value: Any) -> bool:
     if name in ("optimizer", "group"):
         return isinstance(value, str) and bool(value)
-    if name == "lr":
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    if name == "gate_mode":
+        from t3vf_rl.ttt.config import GATE_MODES
+
+        return value in GATE_MODES
+    if name in ("lr", "max_drift"):
+        return _number(value) and value > 0
+    if name == "min_loss":
+        return _number(value) and value >= 0
+    if name == "familiarity":
+        return _number(value) and 0 < value <= 1
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
@@ -82,7 +107,8 @@ def checkpoint_ttt(checkpoint: str, names: Sequence[str] = TTT_SETTINGS) -> dict
             if not _valid(name, ttt[name]):
                 raise ConfigError(f"--checkpoint: {path}: metadata ttt.{name} = {ttt[name]!r} is not a valid "
                                   f"--{name.replace('_', '-')}; fix the checkpoint or pass the option explicitly")
-            out[name] = float(ttt[name]) if name == "lr" else ttt[name]
+            floats = ("lr", "max_drift", "min_loss", "familiarity")
+            out[name] = float(ttt[name]) if name in floats else ttt[name]
     return out
 
 
@@ -94,10 +120,12 @@ def resolve_ttt_settings(config: Any) -> dict[str, dict[str, Any]]:
     the first call's table.
     """
     table = getattr(config, _TABLE_ATTR, None)
-    if table is not None and all(getattr(config, n) == table[n]["value"] for n in TTT_SETTINGS):
+    if table is not None and all(getattr(config, n) == table.get(n, {"value": None})["value"] for n in TTT_SETTINGS):
         return table
     unset = [n for n in TTT_SETTINGS if getattr(config, n) is None]
-    from_ckpt = checkpoint_ttt(config.checkpoint, unset) if unset else {}
+    paper = bool(getattr(config, "paper_schedule", False))
+    wanted = [n for n in unset if not (paper and n in SCHEDULE_SETTINGS)]
+    from_ckpt = checkpoint_ttt(config.checkpoint, wanted) if wanted else {}
     table = {}
     for name in TTT_SETTINGS:
         if name not in unset:
@@ -108,6 +136,8 @@ def resolve_ttt_settings(config: Any) -> dict[str, dict[str, Any]]:
         else:
             setattr(config, name, PAPER_TTT_SETTINGS[name])
             source = "default"
+        if source == "default" and PAPER_TTT_SETTINGS[name] is None:
+            continue  # an option of ours, unset: the paper's behaviour, not worth a line
         table[name] = {"value": getattr(config, name), "source": source}
     object.__setattr__(config, _TABLE_ATTR, table)
     if unset and hasattr(config, "validate"):
@@ -126,3 +156,35 @@ def describe_ttt_settings(table: dict[str, dict[str, Any]]) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)
 
     return ", ".join(f"{n.replace('_', '-')} {fmt(e['value'])} ({e['source']})" for n, e in table.items())
+
+
+def write_checkpoint_ttt(checkpoint_dir: str | Path, settings: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``settings`` (names of :data:`TTT_SETTINGS`) into a checkpoint directory's ``metadata["ttt"]``.
+
+    Each value must pass the option's own check (:class:`ConfigError` naming it otherwise); ``None`` removes
+    a setting. The ``config.json`` is replaced atomically (a crash leaves the old one). Returns the new
+    ``ttt`` metadata. The weights are not touched.
+    """
+    from t3vf_rl.modules.checkpoint import CONFIG_NAME
+
+    path = Path(checkpoint_dir) / CONFIG_NAME
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict):
+        raise ConfigError(f"checkpoint: {path} holds no checkpoint config (a JSON object)")
+    metadata = data.setdefault("metadata", {}) or {}
+    data["metadata"] = metadata
+    ttt = dict(metadata.get("ttt") or {})
+    for name, value in settings.items():
+        if name not in TTT_SETTINGS:
+            raise ConfigError(f"{name}: not a test-time setting; expected one of {list(TTT_SETTINGS)}")
+        if value is None:
+            ttt.pop(name, None)
+        elif not _valid(name, value):
+            raise ConfigError(f"--{name.replace('_', '-')}: got {value!r}; not a valid value for it")
+        else:
+            ttt[name] = value
+    metadata["ttt"] = ttt
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+    return ttt

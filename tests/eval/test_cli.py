@@ -72,6 +72,8 @@ def test_smoke_writes_plots_and_videos(tmp_path, capsys):
         (["--max-drift", "0"], "--max-drift: got 0.0; expected a finite number > 0"),
         (["--max-updates", "0"], "--max-updates: got 0; expected an integer >= 1"),
         (["--min-loss", "-0.1"], "--min-loss: got -0.1"),
+        (["--familiarity", "0"], "--familiarity: got 0.0; expected a finite number > 0 and <= 1"),
+        (["--familiarity", "1.5"], "--familiarity: got 1.5"),
         (["--env-backend", "serail"], "--env-backend: invalid value 'serail'; did you mean 'serial'?"),
         (["--levels", "7"], "--levels: got 7"),
         ([*FAKE, "--dimensions", "robto"], "--dimensions: invalid value 'robto'; did you mean 'robot'?"),
@@ -127,3 +129,28 @@ def test_shipped_checkpoint_on_the_tabletop_suite(tmp_path, capsys):
     assert [r["method"] for r in records] == ["base", "t3vf"]
     assert records[0]["key"] == records[1]["key"]
     assert sorted(p.parent.name for p in (out / "videos").rglob("*.mp4")) == ["base", "t3vf"]
+
+
+def test_familiarity_keeps_a_visual_shift_from_adapting(tmp_path):
+    """``--familiarity``: camera level-5 episodes are unfamiliar from their first frame (no step accepted, no
+    update); clean validation episodes adapt as without the test."""
+    out = tmp_path / "run"
+    common = ["--checkpoint", "tabletop-perturbed", "--methods", "ttt", "--max-updates", "1", "--familiarity",
+              "0.95", "--num-envs", "2", "--videos", "0", "--no-plots", "--no-progress"]
+    assert cli_eval.main([*common, "--split", "validation-perturbed", "--dimensions", "camera", "--levels", "5",
+                          "--episodes", "2", "--output-dir", str(out / "camera")]) == 0
+    assert cli_eval.main([*common, "--split", "validation", "--episodes", "2", "--output-dir", str(out / "clean")]) == 0
+    camera = [json.loads(x) for x in (out / "camera" / "episodes.jsonl").read_text().splitlines()]
+    clean = [json.loads(x) for x in (out / "clean" / "episodes.jsonl").read_text().splitlines()]
+    assert len(camera) == len(clean) == 2
+    assert all(r["updates"] == 0 and r["accept_rate"] == 0 for r in camera)
+    assert all(r["updates"] == 1 and r["accept_rate"] == 1 for r in clean)
+    config = json.loads((out / "camera" / "config.json").read_text())
+    assert config["config"]["familiarity"] == 0.95
+
+
+def test_familiarity_needs_a_suite_with_reference_frames(capsys, tmp_path):
+    rc = cli_eval.main([*FAKE, "--methods", "ttt", "--familiarity", "0.95", "--episodes", "1", "--num-envs", "1",
+                        "--videos", "0", "--no-plots", "--output-dir", str(tmp_path / "r")])
+    assert rc == 2
+    assert "--familiarity: suite 'fake' offers no clean reference frames" in capsys.readouterr().err

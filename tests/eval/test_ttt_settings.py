@@ -21,6 +21,7 @@ from t3vf_rl.eval.ttt_settings import (
     TTT_SETTINGS,
     checkpoint_ttt,
     resolve_ttt_settings,
+    write_checkpoint_ttt,
 )
 from t3vf_rl.modules.checkpoint import save_checkpoint
 from t3vf_rl.modules.reference import ReferenceVF, ReferenceVFConfig
@@ -75,7 +76,7 @@ def test_resolution_sources(ckpts):
     table = resolve_ttt_settings(cfg)
     assert {n: e["source"] for n, e in table.items()} == {
         "optimizer": "checkpoint", "lr": "option", "batch_size": "checkpoint", "group": "checkpoint",
-        "grad_steps": "checkpoint"}
+        "grad_steps": "checkpoint", "gate_mode": "default"}
     assert (cfg.optimizer, cfg.lr, cfg.batch_size, cfg.grad_steps) == ("nsgd", 0.01, 2, 2)
     assert resolve_ttt_settings(cfg) == table  # idempotent: the sources survive a second call
     for name in (plain, "tabletop-clean", "tabletop-perturbed", "eval.fakes:tiny_backbone"):
@@ -108,11 +109,11 @@ def test_eval_runs_the_checkpoint_rule_and_records_where_it_came_from(ckpts, tmp
     implicit = run_evaluation(_cfg(meta, tmp_path / "implicit"))
     saved = json.loads((tmp_path / "implicit" / "config.json").read_text())
     assert {k: saved["config"][k] for k in META} == META
-    assert all(e["source"] == "checkpoint" for e in saved["resolved"]["ttt_settings"].values())
+    assert all(saved["resolved"]["ttt_settings"][n]["source"] == "checkpoint" for n in META)
     # the same rule given as options: the very same run (same call on the same data)
     explicit = run_evaluation(_cfg(meta, tmp_path / "explicit", **META))
     assert _results(implicit) == _results(explicit)
-    assert all(e["source"] == "option" for e in explicit.ttt_settings.values())
+    assert all(explicit.ttt_settings[n]["source"] == "option" for n in META)
     # the paper's rule on the same weights is another run: the checkpoint's settings were really used
     paper = run_evaluation(_cfg(meta, tmp_path / "paper", **PAPER_TTT_SETTINGS))
     assert _results(paper) != _results(implicit)
@@ -185,3 +186,61 @@ def test_unset_fields_round_trip_through_the_dataclass():
     cfg = EvalConfig()
     assert all(getattr(cfg, n) is None for n in TTT_SETTINGS)
     assert EvalConfig.from_dict(dataclasses.asdict(cfg)) == cfg
+
+
+SCHEDULE = {"gate_mode": "history", "max_drift": 0.15, "max_updates": 1, "min_loss": 0.01}
+
+
+def test_a_checkpoint_carries_its_schedule_and_paper_schedule_ignores_it(tmp_path):
+    path = _checkpoint(tmp_path / "sched", META)
+    assert write_checkpoint_ttt(path, {**SCHEDULE, "familiarity": 0.9}) == {**META, **SCHEDULE, "familiarity": 0.9}
+    cfg = EvalConfig(checkpoint=path, max_updates=3)
+    table = resolve_ttt_settings(cfg)
+    assert (cfg.gate_mode, cfg.max_drift, cfg.max_updates, cfg.min_loss, cfg.familiarity) == (
+        "history", 0.15, 3, 0.01, 0.9)
+    assert table["max_updates"]["source"] == "option" and table["familiarity"]["source"] == "checkpoint"
+    paper = EvalConfig(checkpoint=path, paper_schedule=True)
+    table = resolve_ttt_settings(paper)
+    assert (paper.gate_mode, paper.max_drift, paper.max_updates, paper.min_loss, paper.familiarity) == (
+        "rolling", None, None, None, None)
+    assert paper.optimizer == "nsgd"  # the update rule it was trained for still comes from the checkpoint
+    assert "max_drift" not in table and table["gate_mode"] == {"value": "rolling", "source": "default"}
+    # None removes a setting; a bad value is refused by name and leaves the file as it was
+    write_checkpoint_ttt(path, {"familiarity": None})
+    assert "familiarity" not in checkpoint_ttt(path)
+    before = (tmp_path / "sched" / "config.json").read_text()
+    with pytest.raises(ConfigError, match=r"--max-updates: got 0"):
+        write_checkpoint_ttt(path, {"max_drift": 0.2, "max_updates": 0})
+    with pytest.raises(ConfigError, match="rho: not a test-time setting"):
+        write_checkpoint_ttt(path, {"rho": 0.5})
+    assert (tmp_path / "sched" / "config.json").read_text() == before
+
+
+def test_eval_runs_the_checkpoint_schedule(tmp_path):
+    path = _checkpoint(tmp_path / "sched", META)
+    write_checkpoint_ttt(path, SCHEDULE)
+    methods = ("base", "ttt", "t3vf")
+    implicit = run_evaluation(_cfg(path, tmp_path / "implicit", methods=methods))
+    explicit = run_evaluation(_cfg(path, tmp_path / "explicit", methods=methods, **SCHEDULE))
+    assert _results(implicit) == _results(explicit)
+    assert all(r["updates"] <= 1 for r in implicit.records)
+    paper = run_evaluation(_cfg(path, tmp_path / "paper", methods=methods, paper_schedule=True))
+    assert paper.ttt_settings["gate_mode"] == {"value": "rolling", "source": "default"}
+    assert max(r["updates"] for r in paper.records) > 1  # the paper's schedule updates on every B pairs
+
+
+def test_set_ttt_command(tmp_path, capsys):
+    from t3vf_rl.cli import set_ttt
+
+    path = _checkpoint(tmp_path / "c", META)
+    assert set_ttt.main([path, "--max-updates", "1", "--gate-mode", "history"]) == 0
+    assert checkpoint_ttt(path) == {**META, "max_updates": 1, "gate_mode": "history"}
+    assert set_ttt.main([path, "--clear", "max_updates"]) == 0
+    assert "max_updates" not in checkpoint_ttt(path)
+    capsys.readouterr()
+    assert set_ttt.main([path, "--familiarity", "1.5"]) == 2
+    assert "--familiarity: got 1.5" in capsys.readouterr().err
+    assert set_ttt.main([str(tmp_path / "nowhere"), "--max-updates", "1"]) == 2
+    assert "checkpoint_dir" in capsys.readouterr().err
+    assert set_ttt.main([path]) == 2
+    assert "no setting given" in capsys.readouterr().err

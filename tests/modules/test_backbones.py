@@ -239,6 +239,23 @@ class TestSlotsAndGroups:
         assert open_model._allowed[open_model.prefix_length + c.num_image_queries :, img].all()
 
 
+class TestPredictImage:
+    def test_is_the_foresight_the_image_loss_scores(self, name):
+        model = make(name, write_foresight=True)
+        sharpen(model)
+        td = model(inputs(model, 3))
+        pairs = td.select(*model.pair_input_keys)
+        tgt = targets(model, 3)
+        pred = model.predict_image(pairs)
+        assert pred.shape == (3, 3, model.config.image_size, model.config.image_size)
+        torch.testing.assert_close(pred, td[K.FORESIGHT_KEY].float(), atol=1e-5, rtol=0)
+        current = td[K.IMAGE_KEY] if model.config.change_weight > 0 else None
+        torch.testing.assert_close(model._pixel_loss(pred, tgt, current), model.image_loss(pairs, tgt),
+                                   atol=1e-6, rtol=0)
+        with pytest.raises(ValueError, match="is not an adaptable parameter group"):
+            model.predict_image(pairs, group="no_such_group")
+
+
 class TestPrefixCache:
     @pytest.mark.parametrize("group", ["image_queries", "query_norm", "query_lora"])
     def test_cached_gradient_equals_full_recompute(self, name, group):
