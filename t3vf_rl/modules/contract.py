@@ -264,14 +264,6 @@ class VFBackbone(TensorDictModuleBase, abc.ABC):
         ``None`` lets gradient reach everything.
         """
 
-    def predict_image(self, inputs: TensorDictBase, group: str | None = DEFAULT_GROUP) -> torch.Tensor:
-        """The foresight itself, float ``[P, 3, H, W]``: what :meth:`image_loss` scores (optional).
-
-        For diagnostics; no part of the library's test-time path needs it. A backbone whose foresight
-        lives elsewhere (e.g. Mantis's VAE latents) need not implement it.
-        """
-        raise NotImplementedError(f"{type(self).__name__} does not expose its predicted image (predict_image)")
-
     def prepare_group(self, group: str) -> None:
         """Called before the env is built to adapt ``group``: a backbone may change
         :attr:`pair_input_keys` (e.g. store raw inputs for a group inside a cached prefix).

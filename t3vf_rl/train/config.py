@@ -73,6 +73,11 @@ class MetaConfig:
     ``--optimizer`` set to the same rule."""
     inner_steps: int = 1
     """Steps of the inner loop (test time: ``grad_steps``)."""
+    inner_updates: int = 1
+    """U, sequential inner updates (test time: ``--max-updates U``). 1: one update on B random early pairs
+    before a random time tau, the outer loss after tau. U > 1 (ours) follows the test-time schedule instead:
+    update u on the B pairs of steps (u-1) B .. u B - 1 of the episode, starting from update u-1's q, and
+    each later step's outer loss with the q of the updates completed before it (the first from step n + B)."""
     inner_lr: float = 0.05
     """Initial inner step size alpha (test time: ``--optimizer <inner_rule> --lr alpha``)."""
     learn_inner_lr: bool = True
@@ -107,7 +112,7 @@ class MetaConfig:
         check_choice(opt("inner_rule"), self.inner_rule, INNER_RULES)
         check_float(opt("inner_lr"), self.inner_lr, min=0.0, min_open=True, max=MAX_INNER_LR,
                     what=" (the inner step size alpha)")
-        for name in ("inner_steps", "episodes", "inner_pairs", "outer_steps"):
+        for name in ("inner_steps", "inner_updates", "episodes", "inner_pairs", "outer_steps"):
             check_int(opt(name), getattr(self, name), min=1, max=MAX_META_SIZE)
         for name in ("base_weight", "outer_image_weight", "oracle_weight", "align_weight"):
             check_float(opt(name), getattr(self, name), min=0.0, max=MAX_META_WEIGHT)

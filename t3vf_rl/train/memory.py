@@ -137,21 +137,26 @@ def step_memory_gb(cfg: Any) -> dict[str, float]:
         mc = model.config
         batch_bytes = sum(v.numel() * v.element_size() for v in _zeros_batch(mc, (1,)).values(True, True))
         if cfg.objective == "ttt-meta":
-            from t3vf_rl.train.meta import MetaObjective
+            from t3vf_rl.train.meta import META_STAGE_KEY, MetaObjective
 
             m = cfg.meta
             meta = MetaObjective(model, dataclasses.replace(m, episodes=1))
 
+            def outer(e: int):
+                td = _zeros_batch(mc, (e, m.outer_steps))
+                if m.inner_updates > 1:  # the last stage: every update's graph is kept
+                    td.set(META_STAGE_KEY, torch.full((e, m.outer_steps), m.inner_updates, dtype=torch.long))
+                return td
+
             def at(e: int, b: int) -> int:
-                return _saved_bytes(model, lambda: meta(_zeros_batch(mc, (e, m.inner_pairs)),
-                                                        _zeros_batch(mc, (e, m.outer_steps)),
-                                                        _zeros_batch(mc, (b,)))[0])
+                return _saved_bytes(model, lambda: meta(_zeros_batch(mc, (e, m.inner_updates * m.inner_pairs)),
+                                                        outer(e), _zeros_batch(mc, (b,)))[0])
 
             one = at(1, 1)
             per_episode, per_sample = at(2, 1) - one, at(1, 2) - one
             saved = one + (m.episodes - 1) * per_episode + (cfg.batch_size - 1) * per_sample
-            rows = cfg.batch_size + m.episodes * (m.inner_pairs + m.outer_steps)
-            what = (f"one ttt-meta step ({m.episodes} episodes x {m.inner_pairs}+"
+            rows = cfg.batch_size + m.episodes * (m.inner_updates * m.inner_pairs + m.outer_steps)
+            what = (f"one ttt-meta step ({m.episodes} episodes x {m.inner_updates * m.inner_pairs}+"
                     f"{m.outer_steps} rows + batch {cfg.batch_size})")
         else:
             one = _saved_bytes(model, lambda: model.training_loss(_zeros_batch(mc, (1,)))[0])

@@ -70,6 +70,9 @@ from t3vf_rl.train.dataset import DemoDataset
 
 __all__ = ["MetaConfig", "MetaSampler", "MetaObjective", "per_slot_parameters", "meta_batch", "heldout_adaptation"]
 
+#: Key of an outer row's update count in a scheduled (``inner_updates`` > 1) meta-batch.
+META_STAGE_KEY = "meta_stage"
+
 #: Per-slot parameter groups of the reference backbones (leading slot dim); ``--meta-group``'s choices.
 _SLOT_MODULES = META_GROUPS
 
@@ -87,9 +90,19 @@ class MetaSampler:
         self.episodes = [e for e, t in lengths.items() if t >= gap + 2]
         if not self.episodes:
             raise ValueError(f"no episode of {data.path} is longer than gap + 1 = {gap + 1} steps")
+        # the schedule's first outer step is n + B: an episode must outlast it
+        self.long_episodes = [e for e, t in lengths.items() if t > gap + config.inner_pairs]
+        if config.inner_updates > 1 and not self.long_episodes:
+            raise ValueError(f"no episode of {data.path} is longer than gap + inner_pairs = "
+                             f"{gap + config.inner_pairs} steps")
 
     def rows(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(inner rows ``[E, B]``, outer rows ``[E, C]``) as indices into the dataset's steps."""
+        """(inner rows ``[E, U * B]``, outer rows ``[E, C]``) as indices into the dataset's steps.
+
+        With ``inner_updates`` U > 1 the inner rows are update 1's B rows, then update 2's, ...
+        (:meth:`stages` gives each outer row's update count)."""
+        if self.config.inner_updates > 1:
+            return self._schedule_rows(step)[:2]
         c = self.config
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
         pick = torch.randint(len(self.episodes), (c.episodes,), generator=g)
@@ -104,6 +117,31 @@ class MetaSampler:
             inner.append(start + early)
             outer.append(start + late)
         return torch.stack(inner), torch.stack(outer)
+
+    def stages(self, step: int) -> torch.Tensor:
+        """``[E, C]``: how many inner updates precede each outer row of :meth:`rows` (``1..U``; 1 when U = 1)."""
+        if self.config.inner_updates > 1:
+            return self._schedule_rows(step)[2]
+        return torch.ones(self.config.episodes, self.config.outer_steps, dtype=torch.long)
+
+    def _schedule_rows(self, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The test-time schedule's rows: update u on steps ``(u-1) B .. u B - 1`` (pairs to ``t + n``), outer
+        steps from ``n + B`` on, each with the updates completed before it (``min(U, (t - n) // B)``)."""
+        c = self.config
+        b, u = c.inner_pairs, c.inner_updates
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
+        pick = torch.randint(len(self.long_episodes), (c.episodes,), generator=g)
+        inner, outer, stage = [], [], []
+        for i in pick.tolist():
+            meta = self.data.all_episodes[self.long_episodes[i]]
+            start, length = meta["start"], meta["length"]
+            # a pair needs t + n < length; an update past the episode's end is never used by an outer row
+            early = torch.arange(u * b).clamp(max=length - 1 - self.gap)
+            late = torch.randint(self.gap + b, length, (c.outer_steps,), generator=g)
+            inner.append(start + early)
+            outer.append(start + late)
+            stage.append(((late - self.gap) // b).clamp(max=u))
+        return torch.stack(inner), torch.stack(outer), torch.stack(stage)
 
 
 def per_slot_parameters(model: nn.Module) -> dict[str, nn.Parameter]:
@@ -181,8 +219,10 @@ class MetaObjective(nn.Module):
         actions: torch.Tensor | None = None,
         mask: torch.Tensor | None = None,
         with_grads: bool = False,
+        start: dict[str, torch.Tensor] | None = None,
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor] | tuple[dict[str, torch.Tensor], torch.Tensor, list]:
-        """Per-slot adapted tensors after ``inner_steps`` steps on ``pairs`` (slot = episode).
+        """Per-slot adapted tensors after ``inner_steps`` steps on ``pairs`` (slot = episode), from ``start``
+        (another update's result) or the model's own q.
 
         Returns ``(tensors, inner loss before the first step [num_slots])`` (and the first step's
         raw per-slot gradients with ``with_grads``); every per-slot parameter is expanded to
@@ -190,7 +230,7 @@ class MetaObjective(nn.Module):
         L_img against ``target``, or, given ``actions`` (``[P, chunk, A]``), the action loss (oracle).
         """
         c = self.config
-        expanded = {
+        expanded = dict(start) if start is not None else {
             n: p.expand(num_slots, *p.shape[1:]) for n, p in per_slot_parameters(self.model).items()
         }
         names = self.adapted_names()
@@ -227,6 +267,33 @@ class MetaObjective(nn.Module):
             return expanded, first, first_grads
         return expanded, first
 
+    def _scheduled_updates(
+        self, inner: TensorDictBase, *, oracle: bool = False
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, list]:
+        """U sequential updates on ``inner`` ``[E, U * B]`` (update u on its own B rows, from update u-1's q):
+        every per-slot tensor at slots ``e * U + u - 1`` (episode e after u updates), the first update's
+        inner loss ``[E]`` and raw gradients."""
+        c = self.config
+        e, u = inner.shape[0], c.inner_updates
+        slot = torch.arange(e).repeat_interleave(c.inner_pairs)
+        current: dict[str, torch.Tensor] | None = None
+        stages: list[dict[str, torch.Tensor]] = []
+        first = grads = None
+        for k in range(u):
+            rows = inner[:, k * c.inner_pairs:(k + 1) * c.inner_pairs].reshape(-1)
+            rows.set(K.SLOT_KEY, slot)
+            pairs = rows.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
+            extra = {} if not oracle else {"actions": rows.get(K.ACTION_CHUNK_KEY),
+                                           "mask": rows.get(CHUNK_MASK_KEY, None)}
+            current, loss, g = self.inner_update(pairs, rows.get(FUTURE_IMAGE_KEY), e, with_grads=True,
+                                                 start=current, **extra)
+            if first is None:
+                first, grads = loss, g
+            stages.append(current)
+        stacked = {n: torch.stack([st[n] for st in stages], 1).reshape(e * u, *stages[0][n].shape[1:])
+                   for n in stages[0]}
+        return stacked, first, grads
+
     def forward(
         self, inner: TensorDictBase, outer: TensorDictBase, base: TensorDictBase | None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -242,20 +309,31 @@ class MetaObjective(nn.Module):
         c = self.config
         e = inner.shape[0]
         slots = torch.arange(e)
-        inner = inner.reshape(-1)
-        inner.set(K.SLOT_KEY, slots.repeat_interleave(inner.shape[0] // e))
-        pairs = inner.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
-        adapted, inner_before, g_img = self.inner_update(
-            pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True
-        )
+        oracle_branch = c.oracle_weight > 0 or c.align_weight > 0
         oracle = None
-        if c.oracle_weight > 0 or c.align_weight > 0:
-            oracle, _, g_act = self.inner_update(
-                pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True,
-                actions=inner.get(K.ACTION_CHUNK_KEY), mask=inner.get(CHUNK_MASK_KEY, None),
+        if c.inner_updates == 1:
+            inner = inner.reshape(-1)
+            inner.set(K.SLOT_KEY, slots.repeat_interleave(inner.shape[0] // e))
+            pairs = inner.select(K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
+            adapted, inner_before, g_img = self.inner_update(
+                pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True
             )
+            if oracle_branch:
+                oracle, _, g_act = self.inner_update(
+                    pairs, inner.get(FUTURE_IMAGE_KEY), e, with_grads=True,
+                    actions=inner.get(K.ACTION_CHUNK_KEY), mask=inner.get(CHUNK_MASK_KEY, None),
+                )
+            outer_slots = slots.repeat_interleave(outer.shape[1])
+        else:
+            adapted, inner_before, g_img = self._scheduled_updates(inner)
+            if oracle_branch:
+                oracle, _, g_act = self._scheduled_updates(inner, oracle=True)
+            # the slot of (episode, stage): the q after that episode's first `stage` updates
+            stage = outer.get(META_STAGE_KEY).reshape(-1)
+            outer_slots = slots.repeat_interleave(outer.shape[1]) * c.inner_updates + stage - 1
+            outer = outer.exclude(META_STAGE_KEY)
         outer = outer.reshape(-1)
-        outer.set(K.SLOT_KEY, slots.repeat_interleave(outer.shape[0] // e))
+        outer.set(K.SLOT_KEY, outer_slots)
         w_img = self.model.config.image_loss_weight
         with _swap(self.model, adapted):
             self.model.config.image_loss_weight = c.outer_image_weight
@@ -305,10 +383,13 @@ class MetaObjective(nn.Module):
 def meta_batch(
     data: DemoDataset, sampler: MetaSampler, step: int, *, gap: int, chunk: int
 ) -> tuple[TensorDict, TensorDict]:
-    """The ``[E, B]`` inner and ``[E, C]`` outer demo batches of meta-step ``step``."""
+    """The ``[E, U * B]`` inner and ``[E, C]`` outer demo batches of meta-step ``step`` (U > 1: the outer
+    batch holds each row's update count under :data:`META_STAGE_KEY`)."""
     inner_rows, outer_rows = sampler.rows(step)
     inner = data.batch(inner_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*inner_rows.shape)
     outer = data.batch(outer_rows.reshape(-1), gap=gap, chunk=chunk).reshape(*outer_rows.shape)
+    if sampler.config.inner_updates > 1:
+        outer.set(META_STAGE_KEY, sampler.stages(step))
     return inner, outer
 
 
@@ -331,6 +412,7 @@ def heldout_adaptation(
     unadapted q (same rows, same noise draws), the gains ``1 - L(q') / L(q)``, and
     the mean cosine between the two inner gradients.
     """
+    config = MetaConfig(**{**config.__dict__, "inner_updates": 1})  # one step: what this report measures
     obj = MetaObjective(model, MetaConfig(**{**config.__dict__, "inner_lr": inner_lr, "learn_inner_lr": False,
                                              "first_order": True, "align_weight": 0.0}))
     sampler = MetaSampler(data, config, gap=gap, seed=seed)

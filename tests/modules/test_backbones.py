@@ -248,7 +248,8 @@ class TestPredictImage:
         tgt = targets(model, 3)
         pred = model.predict_image(pairs)
         assert pred.shape == (3, 3, model.config.image_size, model.config.image_size)
-        torch.testing.assert_close(pred, td[K.FORESIGHT_KEY].float(), atol=1e-5, rtol=0)
+        torch.testing.assert_close(pred.clamp(0, 1), td[K.FORESIGHT_KEY].float(), atol=1e-5, rtol=0)
+        torch.testing.assert_close(model.predict_foresight(td.select(*model.in_keys)), pred.clamp(0, 1), atol=1e-5, rtol=0)
         current = td[K.IMAGE_KEY] if model.config.change_weight > 0 else None
         torch.testing.assert_close(model._pixel_loss(pred, tgt, current), model.image_loss(pairs, tgt),
                                    atol=1e-6, rtol=0)

@@ -222,3 +222,60 @@ def test_meta_training_beats_plain_training_after_one_step():
 def test_meta_training_beats_plain_training_for_every_seed(seed):
     """Not a lucky seed: the same claim for 10 initialisations, training streams and noise draws."""
     _check_meta_beats_plain(seed)
+
+
+def test_scheduled_updates_chain_and_route_each_outer_row_to_its_stage():
+    """``inner_updates`` U = 2: update 2 starts from update 1's q, and an outer row uses the q of the updates
+    completed before it (the loss equals the one rebuilt by hand from two single updates)."""
+    model = tiny()
+    with torch.no_grad():
+        model.image_head.out.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(3))
+    b = 2
+    cfg = MetaConfig(inner_lr=0.2, inner_pairs=b, inner_updates=2, outer_steps=3, episodes=3, base_weight=0.0)
+    obj = MetaObjective(model, cfg)
+    td, _ = shift_episodes(3, 8, torch.Generator().manual_seed(1))
+    inner, outer = td[:, : 2 * b].clone(), td[:, [4, 5, 7]].clone()
+    stage = torch.tensor([[1, 1, 2]] * 3)  # steps 4, 5 (after update 1) and 7 (after update 2), n = 2, B = 2
+    torch.manual_seed(11)
+    loss, info = obj(inner.clone(), outer.clone().set("meta_stage", stage), None)
+    # by hand: two single updates, the second from the first's result
+    slot = torch.arange(3).repeat_interleave(b)
+    keys = (K.IMAGE_KEY, K.STATE_KEY, K.INSTRUCTION_TOKENS_KEY, K.SLOT_KEY)
+    rows1 = inner[:, :b].reshape(-1).set(K.SLOT_KEY, slot)
+    q1, first = obj.inner_update(rows1.select(*keys), rows1.get(FUTURE_IMAGE_KEY), 3)
+    rows2 = inner[:, b:].reshape(-1).set(K.SLOT_KEY, slot)
+    q2, _ = obj.inner_update(rows2.select(*keys), rows2.get(FUTURE_IMAGE_KEY), 3, start=q1)
+    torch.testing.assert_close(info["loss_inner_image"], first.mean())
+    name = obj.adapted_names()[0]
+    assert not torch.allclose(q1[name], q2[name])  # the second update moved q further
+    stacked = {n: torch.stack([q1[n], q2[n]], 1).reshape(6, *q1[n].shape[1:]) for n in q1}
+    out = outer.reshape(-1).set(K.SLOT_KEY, torch.tensor([0, 0, 1, 2, 2, 3, 4, 4, 5]))
+    torch.manual_seed(11)
+    with _swap(model, stacked):
+        by_hand, _ = model.training_loss(out)
+    torch.testing.assert_close(loss, by_hand, rtol=1e-5, atol=1e-6)
+    loss.backward()  # second order through both updates
+    assert obj.log_inner_lr.grad is not None and torch.isfinite(obj.log_inner_lr.grad)
+
+
+def test_schedule_sampler_follows_the_test_time_windows():
+    from t3vf_rl.train.meta import MetaSampler
+
+    class Data:  # two episodes of 20 and 9 steps
+        path = "memory"
+        all_episodes = {0: {"start": 0, "length": 20}, 1: {"start": 20, "length": 9}}
+        episode_indices = [0, 1]
+
+    cfg = MetaConfig(inner_pairs=4, inner_updates=3, outer_steps=16, episodes=8)
+    sampler = MetaSampler(Data(), cfg, gap=4, seed=0)
+    inner, outer = sampler.rows(7)
+    stage = sampler.stages(7)
+    assert inner.shape == (8, 12) and outer.shape == stage.shape == (8, 16)
+    for e in range(8):
+        start = 0 if inner[e, 0] == 0 else 20
+        length = 20 if start == 0 else 9
+        t_in, t_out = inner[e] - start, outer[e] - start
+        assert t_in.tolist() == [min(t, length - 1 - 4) for t in range(12)]  # consecutive from the start
+        assert (t_out >= 8).all() and (t_out < length).all()  # from n + B on
+        assert torch.equal(stage[e], ((t_out - 4) // 4).clamp(max=3))
+    assert torch.equal(sampler.rows(7)[0], inner)  # a pure function of the step

@@ -302,10 +302,8 @@ class ForesightVLABase(
     @torch.no_grad()
     def predict_foresight(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The predicted o_{t+n}, float ``[*B, 3, H, W]`` in [0, 1] (for visualisation)."""
-        inp, lead = self._read_inputs(tensordict, f"{type(self).__name__}.predict_foresight")
-        prefix = self._prefix(inp["image"], inp["state"], inp["tokens"], inp["slot"])
-        states = self._query_states(prefix, inp["slot"], with_actions=False)
-        pred = self.image_head(states, prefix.context).clamp(0, 1)
+        pred, lead = self._foresight(tensordict, None, None, False, f"{type(self).__name__}.predict_foresight")
+        pred = pred.clamp(0, 1)
         return pred.reshape(*lead, *pred.shape[1:])
 
     @property

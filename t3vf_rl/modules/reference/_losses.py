@@ -114,9 +114,10 @@ class Losses:
     ) -> torch.Tensor:
         """The foresight itself: the predicted o_{t+n}, float ``[P, 3, H, W]`` in about [0, 1].
 
-        An optional part of the backbone contract (:meth:`VFBackbone.predict_image`): what
-        :meth:`image_loss` scores, for diagnostics (``docs/adaptation.md`` section 11 measured the
-        error on the pixels that did not move with it). ``group`` and ``use_cache`` as in :meth:`image_loss`.
+        What :meth:`image_loss` scores, from the stored pair inputs (prefix cache or raw), for
+        diagnostics (``docs/adaptation.md`` section 11 measured the error on the pixels that did not
+        move with it); not part of the backbone contract. ``group`` and ``use_cache`` as in
+        :meth:`image_loss`.
         """
         who = f"{type(self).__name__}.predict_image"
         with self._grad_only(group if group in (None, ADAPTABLE) else self._checked(group)):
