@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from benchmark_loader import load_benchmark
 
 pf = load_benchmark("paired_flips")
@@ -31,3 +32,32 @@ def test_flips_pool_levels_and_the_threshold_replay(tmp_path, capsys):
     # pooled over bias/rotation/latency only (gain's flip is outside the pool)
     assert "ttt min-loss 0.06 all:" in out[0] and out[0].endswith("pooled +1/-0 (p=1)")
     assert "rotation +50.0 (+1/-0" in out[2] and out[1].endswith("pooled +0/-0 (p=1)")  # L3-5 / L1-2
+
+
+def test_familiarity_replay_drops_the_flips_of_unfamiliar_episodes(tmp_path, capsys):
+    """``--familiarity Q``: a camera level-5 episode (its first frame unlike any clean one) counts as base,
+    a dynamics episode (a clean-looking first frame) keeps its flip."""
+    from t3vf_rl.eval.suites.tabletop import TabletopSuite
+
+    suite = TabletopSuite()
+    camera = next(e for e in suite.episodes("validation-perturbed") if e.dimension == "camera" and e.level == 5)
+    rotation = next(e for e in suite.episodes("validation-dynamics") if e.dimension == "rotation")
+    runs = {}
+    for name, ep, split in (("vis", camera, "validation-perturbed"), ("dyn", rotation, "validation-dynamics")):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"config": {"split": split}}))
+        rows = [_rec("base", ep.dimension, ep.level, ep.seed, False) | {"key": ep.key},
+                _rec("ttt", ep.dimension, ep.level, ep.seed, True, 0.1, 1) | {"key": ep.key}]
+        (d / "episodes.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+        runs[name] = d
+    scores = pf.familiarity_scores(runs["vis"], [camera.key]) | pf.familiarity_scores(runs["dyn"], [rotation.key])
+    cut = pf.familiarity_thresholds([0.95])[0.95]
+    assert scores[camera.key] > cut >= scores[rotation.key]
+    for name, kept in (("vis", "+0/-0"), ("dyn", "+1/-0")):
+        assert pf.main([str(runs[name]), str(runs[name]), "--familiarity", "0.95", "--pool", "camera", "rotation"]) == 0
+        line = capsys.readouterr().out.splitlines()[0]
+        assert "ttt familiarity 0.95 all:" in line and line.endswith(f"pooled {kept} (p=1)"), line
+    with pytest.raises(SystemExit) as exit_:
+        pf.main([str(runs["vis"]), str(runs["vis"]), "--familiarity", "1.5"])
+    assert exit_.value.code == 2 and "--familiarity: got [1.5]" in capsys.readouterr().err

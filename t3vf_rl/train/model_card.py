@@ -47,6 +47,16 @@ _DESCRIPTIONS = {
         "expert's labels on the policy's later states with the adapted q. The plain-loss batches come "
         "from expert demonstrations of the seven visual dimensions, so it stays a general model."
     ),
+    "tabletop-dynamics": (
+        "`tabletop-onpolicy` after two more rounds on its own mistakes (issue 17, docs/adaptation.md "
+        "sections 9-11): each round collects DAgger-style rollouts of the previous round's model under the "
+        "train pools (round 2: rotation x3, bias and latency x2; round 3: gain x3, rotation and latency x2; "
+        "beside bias and the seven visual dimensions), labelled by the shift-aware expert, and meta-trains "
+        "one update of three inner nsgd steps on the policy's early pairs. It carries the test-time "
+        "schedule chosen for it on validation (below): one update per episode, q within the region its "
+        "training covered, only when the first pairs surprise it and the first frame looks clean (an "
+        "actuation shift, not a visual one). `--paper-schedule` runs the paper's instead."
+    ),
 }
 
 
@@ -72,9 +82,26 @@ def _wall_line(meta: dict[str, Any], wall: dict[str, Any] | None) -> str:
     return f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
 
 
+def _schedule_line(summary: dict[str, Any], ttt: dict[str, Any] | None) -> list[str]:
+    """The test-time schedule a checkpoint carries beyond the rule it was trained for (``t3vf-rl set-ttt``).
+
+    Examples:
+        >>> _schedule_line({"ttt": {"lr": 0.05}}, {"lr": 0.05, "max_updates": 1, "gate_mode": "history"})[0][-48:]
+        'schedule: `--max-updates 1 --gate-mode history`.'
+    """
+    rule = summary.get("ttt") or {}
+    extra = {k: v for k, v in (ttt or {}).items() if k not in rule}
+    if not extra:
+        return []
+    flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in extra.items())
+    return [f"- The checkpoint's `ttt` metadata also carries the test-time schedule: `{flags}`."]
+
+
 def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta: dict[str, Any],
-                train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str) -> str:
-    """The markdown of the model card (``train_cfg``: a ``train_config.json``, flat ``meta_*`` or nested)."""
+                train_cfg: dict[str, Any], wall: dict[str, Any] | None, command: str,
+                ttt: dict[str, Any] | None = None) -> str:
+    """The markdown of the model card (``train_cfg``: a ``train_config.json``, flat ``meta_*`` or nested;
+    ``ttt``: the installed config's ``metadata["ttt"]``)."""
     meta_cfg = TrainConfig.from_dict(train_cfg).meta
     lines = [
         f"# `{name}`",
@@ -116,6 +143,7 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
             if train_cfg.get("objective") == "ttt-meta" and "ttt" in summary
             else []
         ),
+        *_schedule_line(summary, ttt),
         f"- Reproduce: `{command}` (config in `train_config.json`, dataset meta in `dataset_meta.json`).",
         "",
     ]
@@ -212,6 +240,7 @@ def install(name: str, run_dir: str, bench_json: str, wall_json: str | None = No
     shutil.copy(bench_json, dest / "benchmark.json")
     wall = json.loads(Path(wall_json).read_text()) if wall_json else None
     command = f"scripts/reproduce_checkpoint.sh {name}"
-    (dest / "MODEL_CARD.md").write_text(render_card(name, summary, bench, meta, train_cfg, wall, command))
+    ttt = (json.loads((dest / "config.json").read_text()).get("metadata") or {}).get("ttt")
+    (dest / "MODEL_CARD.md").write_text(render_card(name, summary, bench, meta, train_cfg, wall, command, ttt))
     return dest
 
