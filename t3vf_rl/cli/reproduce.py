@@ -38,7 +38,8 @@ TABLES: tuple[str, ...] = ("table1", "table2", "efficiency", "dynamics")
 #: Paper setting names of the shipped checkpoints.
 SETTINGS: dict[str, str] = {"tabletop-perturbed": "w/ Perturbed Train", "tabletop-clean": "w/o Perturbed Train",
                             "tabletop-meta": "w/ Perturbed Train + ttt-meta",
-                            "tabletop-onpolicy": "w/ Perturbed Train + ttt-meta on own rollouts"}
+                            "tabletop-onpolicy": "w/ Perturbed Train + ttt-meta on own rollouts",
+                            "tabletop-dynamics": "w/ Perturbed Train + ttt-meta, three rounds of own rollouts"}
 #: The dynamics dimensions (``t3vf_rl.envs.dynamics.DYNAMICS_DIMENSIONS``, written out: parsing imports no torch).
 DYNAMICS_DIMENSIONS: tuple[str, ...] = ("bias", "rotation", "latency", "gain")
 #: Methods of the dynamics table, in its row order.
@@ -58,7 +59,8 @@ class ReproduceConfig(EvalConfig):
     """Checkpoint of Table 2 and the efficiency comparison."""
     ablation_dimension: str = "robot"
     """Dimension of Table 2 and the efficiency comparison (the paper: Robot)."""
-    dynamics_checkpoints: tuple[str, ...] = ("tabletop-onpolicy", "tabletop-meta", "tabletop-perturbed", "tabletop-clean")
+    dynamics_checkpoints: tuple[str, ...] = ("tabletop-dynamics", "tabletop-onpolicy", "tabletop-meta",
+                                             "tabletop-perturbed", "tabletop-clean")
     """Checkpoints of the dynamics table (base, TTT, T3VF and the oracle on the dynamics shifts)."""
     dynamics_dimensions: tuple[str, ...] = choice_field(DYNAMICS_DIMENSIONS, DYNAMICS_DIMENSIONS)
     """Dynamics dimensions of the dynamics table."""

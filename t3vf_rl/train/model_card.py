@@ -55,7 +55,8 @@ _DESCRIPTIONS = {
         "one update of three inner nsgd steps on the policy's early pairs. It carries the test-time "
         "schedule chosen for it on validation (below): one update per episode, q within the region its "
         "training covered, only when the first pairs surprise it and the first frame looks clean (an "
-        "actuation shift, not a visual one). `--paper-schedule` runs the paper's instead."
+        "actuation shift, not a visual one). `--paper-schedule` runs the paper's instead. Its test-time results "
+        "held out (T3VF against base, the oracle beside) are in docs/adaptation.md sections 10-11."
     ),
 }
 
@@ -150,6 +151,17 @@ def render_card(name: str, summary: dict[str, Any], bench: dict[str, Any], meta:
     return "\n".join([*lines, *_results_lines(name, summary, bench)])
 
 
+def _policy_name(policy: str) -> str:
+    """A packaged name as is, a run's ``.../model`` directory by its path (its last part says nothing).
+
+    Examples:
+        >>> _policy_name("tabletop-meta"), _policy_name("runs/r2/run3/model")
+        ('tabletop-meta', 'runs/r2/run3/model')
+    """
+    p = Path(str(policy))
+    return str(p) if p.name == "model" else p.name
+
+
 def _data_lines(meta: dict[str, Any], summary: dict[str, Any], train_cfg: dict[str, Any]) -> list[str]:
     """The card's data section: expert demonstrations, or on-policy rollouts (``collect --policy``)."""
     cfg = meta["config"]
@@ -158,7 +170,7 @@ def _data_lines(meta: dict[str, Any], summary: dict[str, Any], train_cfg: dict[s
         dims = ", ".join(dict.fromkeys(cfg["dimensions"]))
         return [
             f"- {meta['num_episodes']} on-policy episodes ({meta['num_transitions']} transitions, failed ones "
-            f"kept) of `{Path(str(cfg['policy'])).name}`: 8 tasks x {cfg['episodes_per_task']} episodes, "
+            f"kept) of `{_policy_name(cfg['policy'])}`: 8 tasks x {cfg['episodes_per_task']} episodes, "
             f"pool `{cfg['pool']}`, dimensions drawn from [{dims}] (the list "
             f"`{' '.join(cfg['dimensions'])}`, so repeated ones are weighted), clean fraction "
             f"{cfg['clean_fraction']}. The executed action is the policy's (K-sample mean), or with "

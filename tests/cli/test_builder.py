@@ -92,14 +92,17 @@ def test_bad_values_name_the_option():
         MetaConfig(outer_image_weight=float("nan")).validate()
 
 
-@pytest.mark.parametrize("name", ["tabletop-onpolicy", "tabletop-meta", "tabletop-perturbed", "tabletop-clean"])
+@pytest.mark.parametrize("name", ["tabletop-dynamics", "tabletop-onpolicy", "tabletop-meta", "tabletop-perturbed",
+                                  "tabletop-clean"])
 def test_stored_train_configs_load_and_round_trip(name):
     """Stored configs, flat (written before the nesting) or nested (tabletop-onpolicy), read as their run's."""
     flat = json.loads((PACKAGED / name / "train_config.json").read_text())
     cfg = TrainConfig.from_dict(flat)
     for key, value in flat.items():  # every old key lands on its field
         if key == "meta":  # the nested layout
-            assert json.loads(json.dumps(cfg.to_dict()))["meta"] == value
+            meta = json.loads(json.dumps(cfg.to_dict()))["meta"]
+            assert {k: meta[k] for k in value} == value  # fields added since keep their defaults
+            assert all(getattr(MetaConfig(), k) == v for k, v in meta.items() if k not in value)
         elif key.startswith("meta_"):
             field = {"meta_learn_lr": "learn_inner_lr"}.get(key, key[len("meta_"):])
             assert getattr(cfg.meta, field) == value, key

@@ -244,3 +244,14 @@ def test_set_ttt_command(tmp_path, capsys):
     assert "checkpoint_dir" in capsys.readouterr().err
     assert set_ttt.main([path]) == 2
     assert "no setting given" in capsys.readouterr().err
+
+
+def test_tabletop_dynamics_carries_the_schedule_chosen_for_it():
+    cfg = EvalConfig(checkpoint="tabletop-dynamics")
+    table = resolve_ttt_settings(cfg)
+    assert (cfg.optimizer, cfg.grad_steps, cfg.gate_mode, cfg.max_drift, cfg.max_updates, cfg.min_loss,
+            cfg.familiarity) == ("nsgd", 3, "history", 0.15, 1, 0.063, 0.95)
+    assert all(e["source"] == "checkpoint" for e in table.values())
+    paper = EvalConfig(checkpoint="tabletop-dynamics", paper_schedule=True)
+    resolve_ttt_settings(paper)
+    assert (paper.gate_mode, paper.max_updates, paper.familiarity) == ("rolling", None, None)

@@ -123,5 +123,5 @@ def test_cli_bad_arguments(argv, message, capsys):
 
 @pytest.mark.slow
 def test_cli_passes_the_shipped_checkpoints(capsys):
-    for name in ("tabletop-perturbed", "tabletop-meta", "tabletop-onpolicy"):
+    for name in ("tabletop-perturbed", "tabletop-meta", "tabletop-onpolicy", "tabletop-dynamics"):
         assert cli.main(["check-backbone", name]) == 0, capsys.readouterr().err

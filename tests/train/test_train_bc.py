@@ -66,7 +66,8 @@ def test_cosine_schedule_shape():
     assert lrs[-1] == pytest.approx(0.1) and all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))
 
 
-@pytest.mark.parametrize("name", ["tabletop-clean", "tabletop-perturbed", "tabletop-meta", "tabletop-onpolicy"])
+@pytest.mark.parametrize("name", ["tabletop-clean", "tabletop-perturbed", "tabletop-meta", "tabletop-onpolicy",
+                                  "tabletop-dynamics"])
 def test_shipped_checkpoints_load_by_name_and_act(name):
     from tensordict import TensorDict
 
