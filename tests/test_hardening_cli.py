@@ -77,10 +77,20 @@ def test_eval_runaway_sizes_fail_with_the_estimate(argv, message, tmp_path, caps
     assert not (tmp_path / "r").exists()  # refused before the run directory is made
 
 
+#: The child's own peak RSS in KB: ``VmHWM`` of its (post-exec) address space where /proc has it. Why not
+#: ``ru_maxrss``: Linux carries the parent's high-water mark across fork + exec into it, so a test process
+#: that has grown past 1 GB would fail the child for the parent's memory.
+_PEAK_KB = ("def peak():\n"
+            "    try:\n"
+            "        return next(int(x.split()[1]) for x in open('/proc/self/status') if x.startswith('VmHWM'))\n"
+            "    except OSError:\n"
+            "        import resource; return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n")
+
+
 def test_eval_runaway_sizes_allocate_under_1gb(tmp_path):
-    code = ("import resource, sys; from t3vf_rl.cli.main import main; "
+    code = (_PEAK_KB + "import sys; from t3vf_rl.cli.main import main; "
             "rc = main(['eval', '--num-envs', '10000', '--episodes', '0', '--output-dir', sys.argv[1]]); "
-            "print(rc, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print(rc, peak())")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "r")], capture_output=True, text=True,
                          cwd=ROOT, timeout=120)
     rc, maxrss_kb = out.stdout.split()
