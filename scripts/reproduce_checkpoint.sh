@@ -74,9 +74,10 @@ if [ "$name" = "tabletop-dynamics" ]; then
       --init-checkpoint "$work/$name/run2/model" --output "$work/$name/run" --steps "${STEPS:-500}" \
       --warmup-steps 50 --eval-episodes 10 "${meta[@]}"
   fi
-  "$t3vf" set-ttt-schedule "$work/$name/run/model" --max-drift 0.15 --max-updates 1 --min-loss 0.063 \
+  "$t3vf" set-ttt "$work/$name/run/model" --max-drift 0.15 --max-updates 1 --min-loss 0.063 \
     --familiarity 0.95 --gate-mode history
   end=$(date +%s)
+  # the model-card layout (install_run's card: `t3vf-rl model-card`); a resumed run counts only this call
   echo "{\"total_s\": $((end - start))}" | tee "$work/$name/wall_time.json"
   data="$work/$name/onpolicy3"
   run="$work/$name/run"

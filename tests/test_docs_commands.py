@@ -212,3 +212,26 @@ def test_reproduce_script_runs_the_venvs_t3vf_rl_with_accepted_options(tmp_path,
     for argv in calls:
         accepted, err = _parse_only(argv, monkeypatch, capsys)
         assert accepted, f"reproduce_checkpoint.sh: t3vf-rl {' '.join(argv)}\n{err}"
+
+
+def test_reproduce_script_tabletop_dynamics_calls_parse(tmp_path, monkeypatch, capsys):
+    """The two rounds of ``tabletop-dynamics``, then the schedule written into the final model's metadata."""
+    import os
+    import subprocess
+
+    script = ROOT / "scripts" / "reproduce_checkpoint.sh"
+    log, fake = tmp_path / "calls", tmp_path / "fake-t3vf-rl"
+    fake.write_text(f"#!/usr/bin/env bash\nprintf '%s\\037' \"$@\" >> {log}\necho >> {log}\n")
+    fake.chmod(0o755)
+    env = {**os.environ, "T3VF_RL": str(fake), "WORK": str(tmp_path / "work")}
+    done = subprocess.run(["bash", str(script), "tabletop-dynamics"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    calls = [line.rstrip("\x1f").split("\x1f") for line in log.read_text().splitlines()]
+    assert [c[0] for c in calls] == ["collect", "collect", "train", "collect", "train", "set-ttt"]
+    assert calls[-1][1].endswith("tabletop-dynamics/run/model") and "--familiarity" in calls[-1]
+    for argv in calls:
+        if argv[0] == "set-ttt":  # its positional checkpoint is checked after parsing: parse only
+            argv = [*argv[:1], str(ROOT / "t3vf_rl" / "checkpoints" / "tabletop-dynamics"), *argv[2:]]
+        accepted, err = _parse_only(argv, monkeypatch, capsys)
+        assert accepted, f"reproduce_checkpoint.sh: t3vf-rl {' '.join(argv)}\n{err}"
