@@ -77,9 +77,10 @@ def _wall_line(meta: dict[str, Any], wall: dict[str, Any] | None) -> str:
     if not wall:
         return ""
     if "total_s" in wall and "collect_s" in wall:
+        source = wall.get("source", "`wall_time.json` of the script")
         return (f"; the one-command reproduction end to end {wall['total_s'] / 60:.1f} min (every collection "
                 f"{wall['collect_s'] / 60:.1f} min, training + final evaluation {wall['train_and_eval_s'] / 60:.1f} "
-                "min, `wall_time.json` of the script)")
+                f"min, {source})")
     return f"; collection + training + final evaluation {(meta['wall_time_s'] + wall['train_and_eval_s']) / 60:.1f} min"
 
 
