@@ -192,21 +192,26 @@ def test_inline_python_commands_name_existing_files(where, args):
         assert (ROOT / args[0]).is_file(), f"{where}: no file {args[0]}"
 
 
-def test_reproduce_script_runs_the_venvs_t3vf_rl_with_accepted_options(tmp_path, monkeypatch, capsys):
-    """scripts/reproduce_checkpoint.sh calls ``$T3VF_RL`` (default the clone's .venv), never a bare ``t3vf-rl``."""
+def _script_calls(tmp_path, name: str) -> list[list[str]]:
+    """The ``t3vf-rl`` calls of ``scripts/reproduce_checkpoint.sh name``, recorded by a fake ``$T3VF_RL``."""
     import os
     import subprocess
 
-    script = ROOT / "scripts" / "reproduce_checkpoint.sh"
-    assert not re.findall(r"^\s*t3vf-rl\s", script.read_text(), re.M)
     log, fake = tmp_path / "calls", tmp_path / "fake-t3vf-rl"
     fake.write_text(f"#!/usr/bin/env bash\nprintf '%s\\037' \"$@\" >> {log}\necho >> {log}\n")
     fake.chmod(0o755)
     env = {**os.environ, "T3VF_RL": str(fake), "WORK": str(tmp_path / "work")}
-    done = subprocess.run(["bash", str(script), "tabletop-meta"], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=60)
+    done = subprocess.run(["bash", str(ROOT / "scripts" / "reproduce_checkpoint.sh"), name], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    calls = [line.rstrip("\x1f").split("\x1f") for line in log.read_text().splitlines()]
+    return [line.rstrip("\x1f").split("\x1f") for line in log.read_text().splitlines()]
+
+
+def test_reproduce_script_runs_the_venvs_t3vf_rl_with_accepted_options(tmp_path, monkeypatch, capsys):
+    """scripts/reproduce_checkpoint.sh calls ``$T3VF_RL`` (default the clone's .venv), never a bare ``t3vf-rl``."""
+    script = ROOT / "scripts" / "reproduce_checkpoint.sh"
+    assert not re.findall(r"^\s*t3vf-rl\s", script.read_text(), re.M)
+    calls = _script_calls(tmp_path, "tabletop-meta")
     # tabletop-meta without INIT: the tabletop-perturbed demos and BC run first, then the ttt-meta fine-tune
     assert [c[0] for c in calls] == ["collect", "train", "train"] and "ttt-meta" in calls[2]
     for argv in calls:
@@ -216,18 +221,7 @@ def test_reproduce_script_runs_the_venvs_t3vf_rl_with_accepted_options(tmp_path,
 
 def test_reproduce_script_tabletop_dynamics_calls_parse(tmp_path, monkeypatch, capsys):
     """The two rounds of ``tabletop-dynamics``, then the schedule written into the final model's metadata."""
-    import os
-    import subprocess
-
-    script = ROOT / "scripts" / "reproduce_checkpoint.sh"
-    log, fake = tmp_path / "calls", tmp_path / "fake-t3vf-rl"
-    fake.write_text(f"#!/usr/bin/env bash\nprintf '%s\\037' \"$@\" >> {log}\necho >> {log}\n")
-    fake.chmod(0o755)
-    env = {**os.environ, "T3VF_RL": str(fake), "WORK": str(tmp_path / "work")}
-    done = subprocess.run(["bash", str(script), "tabletop-dynamics"], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=60)
-    assert done.returncode == 0, done.stderr
-    calls = [line.rstrip("\x1f").split("\x1f") for line in log.read_text().splitlines()]
+    calls = _script_calls(tmp_path, "tabletop-dynamics")
     assert [c[0] for c in calls] == ["collect", "collect", "train", "collect", "train", "set-ttt"]
     assert calls[-1][1].endswith("tabletop-dynamics/run/model") and "--familiarity" in calls[-1]
     for argv in calls:
