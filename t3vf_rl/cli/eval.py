@@ -65,7 +65,7 @@ def _run(config: EvalConfig) -> int:
 
         print(f"\ntest-time settings: {describe_ttt_settings(result.ttt_settings)}")
         print("where test-time training helps and where it hurts (per episode, continual): "
-              "docs/adaptation.md, section 7")
+              "docs/adaptation.md, sections 7 and 10-11 (the maps)")
     print("\nsuccess % [95% Wilson CI]; Δ in points vs base, p = exact McNemar (paired episodes)")
     skipped = sum(int(r.get("skipped_updates") or 0) for r in result.records)
     if skipped:
