@@ -171,7 +171,7 @@ def write_checkpoint_ttt(checkpoint_dir: str | Path, settings: dict[str, Any]) -
     data = json.loads(path.read_text())
     if not isinstance(data, dict):
         raise ConfigError(f"checkpoint: {path} holds no checkpoint config (a JSON object)")
-    metadata = data.setdefault("metadata", {}) or {}
+    metadata = data.get("metadata") or {}
     data["metadata"] = metadata
     ttt = dict(metadata.get("ttt") or {})
     for name, value in settings.items():

@@ -63,8 +63,8 @@ class FamiliarityGate(Transform):
 
     Put it after the :class:`~t3vf_rl.transforms.RollingQuantileGate` (it ANDs the gate's decision in
     ``("next", *accept_key)``) and before the :class:`~t3vf_rl.transforms.DelayedPairing`. At each reset it
-    scores the reset frame of the envs flagged by ``"_reset"`` (all envs when absent) and keeps the verdict
-    per env in a registered buffer until that env's next reset. The score is written to ``score_key`` at
+    scores the reset frame of the envs flagged by ``"_reset"`` (all envs when absent) and keeps the score
+    per env in a registered buffer until that env's next reset (the verdict is ``score <= threshold``). The score is written to ``score_key`` at
     reset and at every step (``NaN`` before the first reset), so a rollout records it.
 
     Args:
@@ -118,8 +118,7 @@ class FamiliarityGate(Transform):
         self.accept_key = accept_key
         self.score_key = score_key
         self.register_buffer("reference", reference.detach().float().clone())
-        self.register_buffer("familiar", torch.ones(num_envs, dtype=torch.bool))
-        self.register_buffer("score", torch.full((num_envs,), float("nan")))
+        self.register_buffer("score", torch.full((num_envs,), float("nan")))  # NaN until the env's first reset
 
     @classmethod
     def calibrate(
@@ -135,6 +134,11 @@ class FamiliarityGate(Transform):
         threshold = float(torch.quantile(scores.double(), float(quantile)))
         return cls(num_envs, reference, threshold, resolution=resolution, **kwargs)
 
+    @property
+    def familiar(self) -> torch.Tensor:
+        """``bool [N]``: each env's episode passed the test (an env not yet reset counts as familiar)."""
+        return ~(self.score > self.threshold)
+
     @torch.no_grad()
     def scores(self, images: torch.Tensor) -> torch.Tensor:
         """The familiarity score ``[N]`` of frames ``[N, 3, H, W]`` (lower is more familiar)."""
@@ -142,15 +146,13 @@ class FamiliarityGate(Transform):
 
     # -- TorchRL transform API -------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        mask = reset_mask(tensordict, self.num_envs).to(self.familiar.device)
+        mask = reset_mask(tensordict, self.num_envs).to(self.score.device)
         images = tensordict_reset.get(self.image_key, None)
         if images is None:
             raise KeyError(f"FamiliarityGate: the reset output has no {self.image_key!r} (the frame it scores)")
         if mask.any():
             frames = images.reshape(self.num_envs, *images.shape[-3:])[mask.to(images.device)]
-            score = self.scores(frames).to(self.score.device)
-            self.score[mask] = score
-            self.familiar[mask] = score <= self.threshold
+            self.score[mask] = self.scores(frames).to(self.score.device)
         tensordict_reset.set(self.score_key, self.score.clone().reshape(tensordict_reset.batch_size))
         return tensordict_reset
 
