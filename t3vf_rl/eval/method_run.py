@@ -102,7 +102,6 @@ def env_backend_of(config: Any, suite: Suite) -> str:
     return "batched" if offers and not config.env_processes else "serial"
 
 
-
 def _familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_size: int):
     """``--familiarity Q``: the first-frame test calibrated on the suite's clean frames (``None`` when unset)."""
     if config.familiarity is None:
@@ -115,6 +114,7 @@ def _familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_siz
 
     reference, calibration = frames(image_size=image_size)
     return FamiliarityGate.calibrate(num_envs, reference, calibration, quantile=config.familiarity)
+
 
 def _make_batched_env(suite: Suite, image_size: int, env_episodes: Sequence[Any]):
     """``suite.make_batched_env``: one env of batch size ``len(env_episodes)``, env ``i`` running ``env_episodes[i]``."""

@@ -63,4 +63,8 @@ class Suite(Protocol):
         of batch size ``len(env_episodes)`` whose env ``i`` runs
         ``env_episodes[i]`` (a list, or the run's shared queue view) as
         ``make_env`` would; ``--env-backend batched`` needs it.
+
+        Optional as well: ``familiarity_frames(*, image_size)``, clean first frames ``(reference,
+        calibration)`` (uint8 ``[M, 3, H, W]``, no eval episode among them) for ``--familiarity``
+        (:class:`~t3vf_rl.transforms.FamiliarityGate`).
         """
