@@ -164,6 +164,16 @@ def write_checkpoint_ttt(checkpoint_dir: str | Path, settings: dict[str, Any]) -
     Each value must pass the option's own check (:class:`ConfigError` naming it otherwise); ``None`` removes
     a setting. The ``config.json`` is replaced atomically (a crash leaves the old one). Returns the new
     ``ttt`` metadata. The weights are not touched.
+
+    Examples:
+        >>> import tempfile
+        >>> from t3vf_rl.modules import ReferenceVF, ReferenceVFConfig
+        >>> from t3vf_rl.modules.checkpoint import save_checkpoint
+        >>> path = save_checkpoint(ReferenceVF(ReferenceVFConfig.tiny()), tempfile.mkdtemp() + "/ckpt")
+        >>> write_checkpoint_ttt(path, {"max_updates": 1, "gate_mode": "history"})
+        {'max_updates': 1, 'gate_mode': 'history'}
+        >>> checkpoint_ttt(str(path))
+        {'gate_mode': 'history', 'max_updates': 1}
     """
     from t3vf_rl.modules.checkpoint import CONFIG_NAME
 
