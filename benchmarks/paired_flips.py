@@ -60,39 +60,32 @@ def flips(base: dict[str, dict], records: Iterable[dict], threshold: float | Non
     return gained, lost
 
 
-def familiarity_scores(run: str | Path, keys: Iterable[str]) -> dict[str, float]:
-    """The first-frame familiarity score of each episode ``key`` of the run directory ``run`` (its split from
-    its ``config.json``), against the tabletop suite's clean reference frames."""
-    import numpy as np
-    import torch
-
-    from t3vf_rl.envs.tabletop import TabletopSim
-    from t3vf_rl.eval.suites.tabletop import TabletopSuite
-    from t3vf_rl.transforms import FamiliarityGate
-
-    p = Path(run)
-    p = p if p.is_dir() else p.parent
-    split = json.loads((p / "config.json").read_text())["config"]["split"]
-    suite = TabletopSuite()
-    specs = {e.key: e.spec for e in suite.episodes(split)}
-    wanted = [k for k in dict.fromkeys(keys) if k in specs]
-    sim = TabletopSim(pool="train")
-    try:
-        frames = torch.from_numpy(np.stack([sim.reset(specs[k])["image"] for k in wanted])).permute(0, 3, 1, 2)
-    finally:
-        sim.close()
-    reference, calibration = suite.familiarity_frames(image_size=frames.shape[-1])
-    gate = FamiliarityGate.calibrate(1, reference, calibration, quantile=1.0)
-    return dict(zip(wanted, gate.scores(frames).tolist(), strict=True))
-
-
-def familiarity_thresholds(quantiles: Sequence[float], image_size: int = 64) -> dict[float, float]:
-    """``--familiarity Q`` -> the score threshold it calibrates to (the tabletop suite's clean frames)."""
+def _familiarity_gate(quantile: float = 1.0, image_size: int = 64):
+    """The ``--familiarity quantile`` test of the tabletop suite (its clean reference frames)."""
     from t3vf_rl.eval.suites.tabletop import TabletopSuite
     from t3vf_rl.transforms import FamiliarityGate
 
     reference, calibration = TabletopSuite().familiarity_frames(image_size=image_size)
-    return {q: FamiliarityGate.calibrate(1, reference, calibration, quantile=q).threshold for q in quantiles}
+    return FamiliarityGate.calibrate(1, reference, calibration, quantile=quantile)
+
+
+def familiarity_scores(run: str | Path, keys: Iterable[str]) -> dict[str, float]:
+    """The first-frame familiarity score of each episode ``key`` of the run directory ``run`` (its split from
+    its ``config.json``), against the tabletop suite's clean reference frames."""
+    from t3vf_rl.eval.suites.tabletop import TabletopSuite, first_frames
+
+    p = Path(run)
+    p = p if p.is_dir() else p.parent
+    split = json.loads((p / "config.json").read_text())["config"]["split"]
+    specs = {e.key: e.spec for e in TabletopSuite().episodes(split)}
+    wanted = [k for k in dict.fromkeys(keys) if k in specs]
+    scores = _familiarity_gate().scores(first_frames([specs[k] for k in wanted]))
+    return dict(zip(wanted, scores.tolist(), strict=True))
+
+
+def familiarity_thresholds(quantiles: Sequence[float], image_size: int = 64) -> dict[float, float]:
+    """``--familiarity Q`` -> the score threshold it calibrates to (the tabletop suite's clean frames)."""
+    return {q: _familiarity_gate(q, image_size).threshold for q in quantiles}
 
 
 def table(base_records: Sequence[dict], runs: Sequence[tuple[str, Sequence[dict]]], pool: Sequence[str],

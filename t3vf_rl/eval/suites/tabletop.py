@@ -11,27 +11,30 @@ import torch
 from t3vf_rl.eval.suites._base import EvalEpisode
 from t3vf_rl.validation import ConfigError, did_you_mean
 
-__all__ = ["TabletopSuite"]
+__all__ = ["TabletopSuite", "first_frames"]
+
+
+def first_frames(specs: Sequence, *, image_size: int = 64) -> torch.Tensor:
+    """The reset frame of each episode spec, uint8 ``[M, 3, H, W]`` (one simulator, rendered in order)."""
+    import numpy as np
+
+    from t3vf_rl.envs.tabletop import TabletopSim
+
+    sim = TabletopSim(image_size=image_size, pool="train")  # a spec's own pool wins over this default
+    try:
+        frames = np.stack([sim.reset(e)["image"] for e in specs])
+    finally:
+        sim.close()
+    return torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
 
 
 @functools.lru_cache(maxsize=2)
 def _familiarity_frames(image_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    import numpy as np
-
     from t3vf_rl.envs import get_episode_set
-    from t3vf_rl.envs.tabletop import TabletopSim
 
-    sim = TabletopSim(image_size=image_size, pool="train")
-    try:
-        def first_frames(episodes) -> torch.Tensor:
-            frames = np.stack([sim.reset(e)["image"] for e in episodes])
-            return torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
-
-        reference = [e for e in get_episode_set("train-clean") if e.seed % 16 == 0]
-        calibration = get_episode_set("validation") + get_episode_set("clean-validation-dynamics")
-        return first_frames(reference), first_frames(calibration)
-    finally:
-        sim.close()
+    reference = [e for e in get_episode_set("train-clean") if e.seed % 16 == 0]
+    calibration = get_episode_set("validation") + get_episode_set("clean-validation-dynamics")
+    return first_frames(reference, image_size=image_size), first_frames(calibration, image_size=image_size)
 
 
 class TabletopSuite:
