@@ -1,6 +1,7 @@
 """Offscreen rendering of the tabletop scene: the GL backend choice and the shared-context renderer.
 
-The one place the package sets ``MUJOCO_GL`` (EGL unless the user chose another backend):
+The one place the package sets ``MUJOCO_GL`` (EGL unless the user chose another backend) and
+``LP_NUM_THREADS`` (0: Mesa's software rasterizer renders in the calling thread):
 mujoco and dm_control pick their GL backend when first imported, so :mod:`t3vf_rl.envs`
 imports this module before anything that imports them.
 """
@@ -10,6 +11,12 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software rasterizer (llvmpipe, what EGL is on a machine without a GPU) splits every frame over
+# one thread per core by default. For a 64x64 frame the hand-off costs more than it saves, and those
+# threads take the core the policy's forward (or another worker) runs on: an 8-env evaluation ran
+# 1.29x faster with the rasterizer in the rendering thread (docs/scale.md). Set before Mesa loads (the
+# first GL context); a value the user set wins; GPU drivers ignore it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import contextlib  # noqa: E402
 import threading  # noqa: E402

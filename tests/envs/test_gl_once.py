@@ -28,3 +28,28 @@ def test_a_fresh_process_without_mujoco_gl_renders_through_egl():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["None", "egl", "(16,", "16,", "3)", "True"], out.stdout + out.stderr[-2000:]
+
+
+def _rasterizer_threads(value: str | None) -> tuple[str, int]:
+    """``LP_NUM_THREADS`` after a render in a fresh process (``value``: what the user set) and its thread count."""
+    code = ("import os; from t3vf_rl.envs import EpisodeSpec, TabletopSim; sim = TabletopSim(image_size=16); "
+            "sim.reset(EpisodeSpec('lift_red')); "
+            "print(os.environ.get('LP_NUM_THREADS'), len(os.listdir(f'/proc/{os.getpid()}/task')))")
+    env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    if value is not None:
+        env["LP_NUM_THREADS"] = value
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    setting, threads = out.stdout.split()
+    return setting, int(threads)
+
+
+def test_the_software_rasterizer_renders_in_the_calling_thread_unless_the_user_says_otherwise():
+    default, default_threads = _rasterizer_threads(None)
+    assert default == "0"
+    setting, threads = _rasterizer_threads("3")
+    assert setting == "3"  # the user's value wins
+    if os.environ.get("MUJOCO_GL", "egl") == "egl" and not pathlib.Path("/dev/nvidia0").exists():
+        # without a GPU, EGL is Mesa's llvmpipe: it starts 3 rasterizer threads for LP_NUM_THREADS=3, none for 0
+        assert default_threads < threads, (default_threads, threads)
