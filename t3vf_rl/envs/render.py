@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's software rasterizer (llvmpipe, what EGL is on a machine without a GPU) splits every frame over
 # one thread per core by default. For a 64x64 frame the hand-off costs more than it saves, and those
 # threads take the core the policy's forward (or another worker) runs on: an 8-env evaluation ran
-# 1.29x faster with the rasterizer in the rendering thread (docs/scale.md). Set before Mesa loads (the
+# 1.26x faster with the rasterizer in the rendering thread (docs/scale.md). Set before Mesa loads (the
 # first GL context); a value the user set wins; GPU drivers ignore it.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
