@@ -18,16 +18,22 @@ def test_mujoco_gl_is_set_in_one_module():
     assert len(setters) == 1, setters
 
 
+def _fresh_python(code: str, drop: tuple[str, ...], **extra: str) -> str:
+    """stdout of ``code`` in a fresh interpreter whose environment lacks ``drop`` and adds ``extra``."""
+    env = {k: v for k, v in os.environ.items() if k not in drop} | extra
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
 def test_a_fresh_process_without_mujoco_gl_renders_through_egl():
     code = ("import os, sys; import t3vf_rl, t3vf_rl.keys; before = os.environ.get('MUJOCO_GL'); "
             "from t3vf_rl.envs import EpisodeSpec, TabletopSim; sim = TabletopSim(image_size=16); "
             "obs = sim.reset(EpisodeSpec('lift_red')); "
             "print(before, os.environ.get('MUJOCO_GL'), obs['image'].shape, int(obs['image'].max()) > 0)")
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["None", "egl", "(16,", "16,", "3)", "True"], out.stdout + out.stderr[-2000:]
+    out = _fresh_python(code, drop=("MUJOCO_GL", "PYOPENGL_PLATFORM"))
+    assert out.split() == ["None", "egl", "(16,", "16,", "3)", "True"], out
 
 
 def _rasterizer_threads(value: str | None) -> tuple[str, int]:
@@ -35,13 +41,8 @@ def _rasterizer_threads(value: str | None) -> tuple[str, int]:
     code = ("import os; from t3vf_rl.envs import EpisodeSpec, TabletopSim; sim = TabletopSim(image_size=16); "
             "sim.reset(EpisodeSpec('lift_red')); "
             "print(os.environ.get('LP_NUM_THREADS'), len(os.listdir(f'/proc/{os.getpid()}/task')))")
-    env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
-    if value is not None:
-        env["LP_NUM_THREADS"] = value
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    setting, threads = out.stdout.split()
+    extra = {} if value is None else {"LP_NUM_THREADS": value}
+    setting, threads = _fresh_python(code, drop=("LP_NUM_THREADS",), **extra).split()
     return setting, int(threads)
 
 
