@@ -154,7 +154,7 @@ class _Run:
     def build(cls, cfg: TrainConfig, data: _Data) -> _Run:
         model = build_model(cfg)
         gap = model.config.foresight_gap if cfg.gap < 0 else cfg.gap
-        groups = model.parameter_groups(cfg.weight_decay)
+        groups = _shared_lr_groups(model.parameter_groups(cfg.weight_decay), model, cfg)
         meta, meta_sampler = _meta_objective(cfg, model, data.train, gap, groups)
         optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
         scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -191,6 +191,25 @@ class _Run:
             with torch.no_grad():
                 self.meta.log_inner_lr.fill_(float(extra["log_inner_lr"]))
         return start, elapsed_s
+
+
+def _shared_lr_groups(groups: list[dict[str, Any]], model: ReferenceVF, cfg: TrainConfig) -> list[dict[str, Any]]:
+    """``groups`` with every weight outside ``cfg.meta.group`` at ``cfg.shared_lr_ratio`` x ``cfg.lr``.
+
+    Each group is split in two (the adapted group at the full rate, the rest scaled) so weight decay
+    stays as :meth:`parameter_groups` set it; LambdaLR then scales each group's own initial rate. With
+    the ratio 1 the groups are returned unchanged (the optimizer state of earlier runs resumes as before).
+    """
+    if cfg.shared_lr_ratio == 1.0:
+        return groups
+    adapted = {id(p) for p in model.adapted_parameters(cfg.meta.group).values()}
+    out: list[dict[str, Any]] = []
+    for g in groups:
+        own = [p for p in g["params"] if id(p) in adapted]
+        shared = [p for p in g["params"] if id(p) not in adapted]
+        out += [{**g, "params": own}] if own else []
+        out += [{**g, "params": shared, "lr": cfg.lr * cfg.shared_lr_ratio}] if shared else []
+    return out
 
 
 def _meta_objective(cfg: TrainConfig, model: ReferenceVF, data: DemoDataset, gap: int,
@@ -289,7 +308,7 @@ def _loop(cfg: TrainConfig, run_dir: Path, data: _Data, run: _Run, start: int,
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             log.log({"step": step, **{k: float(v) for k, v in info.items()},
-                     "lr": run.optimizer.param_groups[0]["lr"], "grad_norm": float(gnorm),
+                     "lr": max(g["lr"] for g in run.optimizer.param_groups), "grad_norm": float(gnorm),
                      "elapsed_s": round(elapsed(), 1)})
             bar.set_postfix(img=f"{ema['loss_image']:.4f}", act=f"{ema['loss_action']:.3f}")
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:

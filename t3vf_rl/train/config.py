@@ -150,6 +150,10 @@ class TrainConfig:
     """Peak learning rate."""
     min_lr_ratio: float = 0.05
     """Final LR as a fraction of the peak (cosine floor)."""
+    shared_lr_ratio: float = 1.0
+    """LR of every weight outside ``--meta-group`` (the shared weights) as a fraction of ``--lr``; the
+    adapted group (q0) and ttt-meta's learned step size keep the full rate. 1: one rate for all (as the
+    paper and every earlier run); below 1 keeps a fine-tuned base close to its start; 0 freezes it."""
     warmup_steps: int = 300
     """Linear warmup steps."""
     weight_decay: float = 0.01
@@ -224,6 +228,8 @@ class TrainConfig:
             raise ConfigError(f"--gap: got {gap}; expected an integer >= 1, or -1 for the model's foresight_gap")
         check_float("--lr", self.lr, min=0.0, min_open=True, max=1.0, what=" (the peak learning rate)")
         check_float("--min-lr-ratio", self.min_lr_ratio, min=0.0, max=1.0)
+        check_float("--shared-lr-ratio", self.shared_lr_ratio, min=0.0, max=1.0,
+                    what=" (a fraction of --lr for the weights outside --meta-group)")
         check_float("--max-memory-gb", self.max_memory_gb, min=0.0, min_open=True)
         for name in ("weight_decay", "grad_clip", "action_weight", "image_weight", "max_minutes"):
             check_float(_opt(name), getattr(self, name), min=0.0)

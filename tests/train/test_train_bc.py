@@ -60,6 +60,26 @@ def test_resume_after_interruption_equals_uninterrupted(demos, tmp_path):
     assert losses("straight") == losses("resumed") and len(losses("straight")) == 6
 
 
+def test_shared_lr_ratio_freezes_or_slows_the_shared_weights_and_resumes(demos, tmp_path):
+    train(_cfg(demos, tmp_path / "start", steps=3))
+    start = load_checkpoint(tmp_path / "start" / "model")
+    init = dict(init_checkpoint=str(tmp_path / "start" / "model"), preset="default")
+    train(_cfg(demos, tmp_path / "frozen", shared_lr_ratio=0.0, **init))
+    frozen = load_checkpoint(tmp_path / "frozen" / "model")
+    q = set(start.adapted_parameters("image_queries"))
+    a, b = start.state_dict(), frozen.state_dict()
+    assert q and all(torch.equal(a[k], b[k]) for k in a if k not in q)  # lr 0: no step, no decay
+    assert any(not torch.equal(a[k], b[k]) for k in q)  # q0 trains at the full rate
+    # split groups (4 instead of 2) restore exactly on resume
+    train(_cfg(demos, tmp_path / "straight", shared_lr_ratio=0.5, **init))
+    train(_cfg(demos, tmp_path / "resumed", shared_lr_ratio=0.5, stop_after=3, **init))
+    train(_cfg(demos, tmp_path / "resumed", shared_lr_ratio=0.5, **init))
+    c = load_checkpoint(tmp_path / "straight" / "model").state_dict()
+    d = load_checkpoint(tmp_path / "resumed" / "model").state_dict()
+    assert all(torch.equal(c[k], d[k]) for k in c)
+    assert any(not torch.equal(a[k], c[k]) for k in a if k not in q)
+
+
 def test_cosine_schedule_shape():
     lrs = [cosine_with_warmup(s, total=100, warmup=10, min_ratio=0.1) for s in range(101)]
     assert lrs[0] == pytest.approx(0.1) and max(lrs) == pytest.approx(1.0)
