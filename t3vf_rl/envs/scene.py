@@ -15,6 +15,8 @@ Units are metres; the table top is the plane ``z = 0``; the camera looks from
 
 from __future__ import annotations
 
+import copy
+import functools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -398,11 +400,35 @@ def build_scene(
     Returns:
         The compiled ``mujoco.MjModel`` and the resolved :class:`SceneHandles`.
 
+    Every call returns a model of its own (a sim edits its fields per episode): the compiled model of a
+    structure is kept (the last :data:`_COMPILED_STRUCTURES`) and copied, ~0.3 ms against ~30-70 ms to
+    compose and compile it again, so N sims of one structure (a batched env, each method's envs)
+    compile it once.
+
     Examples:
         >>> model, handles = build_scene()
         >>> model.nmocap, len(handles.block_body)
         (1, 3)
+        >>> again, _ = build_scene()
+        >>> again is model, bool((again.geom_rgba == model.geom_rgba).all())
+        (False, True)
     """
+    model, handles = _compiled(_key(distractors), int(image_size))
+    return copy.copy(model), handles  # MjModel's copy is a deep copy (mj_copyModel)
+
+
+#: Compiled scene structures kept by :func:`build_scene` (each ~0.5 MB; the layout dimension has a few).
+_COMPILED_STRUCTURES = 32
+
+
+def _key(distractors: Sequence[tuple[str, tuple[float, ...], tuple[float, ...]]]) -> tuple:
+    """``distractors`` as a hashable key (lists from JSON become tuples)."""
+    return tuple((str(g), tuple(float(x) for x in size), tuple(float(x) for x in euler))
+                 for g, size, euler in distractors)
+
+
+@functools.lru_cache(maxsize=_COMPILED_STRUCTURES)
+def _compiled(distractors: tuple, image_size: int) -> tuple[mujoco.MjModel, SceneHandles]:
     root = mjcf.RootElement(model="t3vf_tabletop")
     _add_settings_and_assets(root, image_size)
     _add_room(root)
