@@ -289,7 +289,10 @@ class MethodRun:
             devices = {"policy_device": config.device, "storing_device": config.device}
         # a NaN/inf observation or action: the env's FiniteCheck (make_t3vf_env) names it before the env
         # steps, never an env crash; the backbone refuses a NaN output from a finite but absurd input
-        self.collector = Collector(self.env, policy, frames_per_batch=n, total_frames=-1,
+        # return_same_td: the collector refills one batch in place instead of cloning it (images
+        # included) every step; nothing keeps a batch past its step (the pair buffer and the frame
+        # recorder copy what they keep, the tracker reads numbers)
+        self.collector = Collector(self.env, policy, frames_per_batch=n, total_frames=-1, return_same_td=True,
                                    auto_register_policy_transforms=False, **devices)
         self.trainer = None
         if method.adapt:
