@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 set -euo pipefail
-cd /work/main
+cd "$(dirname "$0")/../../.."
 t=.venv/bin/t3vf-rl
 start=$(date +%s)
 [ -f runs/r6/demos/meta.json ] || $t collect --pool train --output runs/r6/demos --seed 0 --no-progress

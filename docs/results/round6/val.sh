@@ -1,7 +1,7 @@
 #!/bin/bash
 # validation of a round-6 candidate: $1 = model dir, $2 = output prefix (PROTOCOL.md's test-time rule)
 set -e
-cd /work/main
+cd "$(dirname "$0")/../../.."
 M=$1; O=$2
 read S LR <<<$(.venv/bin/python -c "
 import json; t=json.load(open('$M/config.json'))['metadata']['ttt']; print(t['grad_steps'], t['lr'])")
