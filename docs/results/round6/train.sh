@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# round-6 training: $1 = run number (9, 10), $2 = --shared-lr-ratio (0.1, 0.3); run from the clone root
+# round-6 training: $1 = run number (9, 10), $2 = --shared-lr-ratio (0.1, 0.3), $3 = --meta-inner-updates (3; run11: 1); run from the clone root
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 start=$(date +%s)
 .venv/bin/t3vf-rl train --objective ttt-meta --dataset runs/r6/onpolicy --base-dataset runs/r6/demos \
   --init-checkpoint tabletop-dynamics --output runs/r6/run$1 --steps 300 \
   --batch-size 16 --lr 2e-4 --warmup-steps 30 --min-lr-ratio 0.05 --weight-decay 0.01 --meta-inner-rule nsgd \
-  --meta-inner-lr 0.05 --meta-inner-steps 3 --meta-inner-updates 3 --shared-lr-ratio $2 --meta-oracle-weight 1.0 \
+  --meta-inner-lr 0.05 --meta-inner-steps 3 --meta-inner-updates $3 --shared-lr-ratio $2 --meta-oracle-weight 1.0 \
   --meta-align-weight 0.5 --seed 0 --held-out 0.05 --log-every 25 --checkpoint-every 50 --eval-episodes 10 --no-progress
 end=$(date +%s)
 echo "{\"train_s\": $((end-start))}" > runs/r6/run$1/wall_time.json
