@@ -401,7 +401,7 @@ def build_scene(
         The compiled ``mujoco.MjModel`` and the resolved :class:`SceneHandles`.
 
     Every call returns a model of its own (a sim edits its fields per episode): the compiled model of a
-    structure is kept (the last :data:`_COMPILED_STRUCTURES`) and copied, ~0.3 ms against ~30-70 ms to
+    structure is kept (the last :data:`_COMPILED_STRUCTURES`) and copied, ~0.2-0.4 ms against ~15 ms to
     compose and compile it again, so N sims of one structure (a batched env, each method's envs)
     compile it once.
 
