@@ -1,19 +1,5 @@
 #!/bin/bash
-# validation of a candidate: $1 = model dir, $2 = output prefix
-set -e
-cd /work/main
-M=$1; O=$2
-read S LR <<<$(.venv/bin/python -c "
-import json; t=json.load(open('$M/config.json'))['metadata']['ttt']; print(t['grad_steps'], t['lr'])")
-R=$(.venv/bin/python -c "print(round($S*$LR,3))")
-echo "grad_steps $S lr $LR max-drift $R"
-C="--num-envs 8 --no-progress --videos 0 --no-plots --gate-mode history --familiarity 0.95"
-[ -f $O-clean/episodes.jsonl ] || .venv/bin/t3vf-rl eval --checkpoint $M --split clean-validation-dynamics --episodes 0 --methods ttt --max-updates 1 --max-drift $R $C --output-dir $O-clean
-ML=$(.venv/bin/python -c "
-import json,numpy as np
-x=[json.loads(l)['ttt_loss'] for l in open('$O-clean/episodes.jsonl')]
-x=[v for v in x if v is not None and v==v]; print(round(float(np.quantile(x,0.95)),4), round(float(np.median(x)),4), len(x))")
-echo "clean first-batch loss q95 median n: $ML"
-ML=${ML%% *}
-.venv/bin/t3vf-rl eval --checkpoint $M --split validation-dynamics --episodes 160 --methods base t3vf --max-updates 1 --max-drift $R --min-loss $ML $C --output-dir $O-dyn
-.venv/bin/python benchmarks/paired_flips.py $O-dyn $O-dyn 2>&1 | tail -20
+# validation of a round-5 candidate: $1 = model dir, $2 = output prefix. Round 5's rule is the one-update
+# rule, which round 6's script runs with its third argument 1 (the same commands: the clean quantile with
+# one update and max-drift = grad_steps x lr, then validation-dynamics base + t3vf, then the flips).
+exec "$(dirname "$0")/../round6/val.sh" "$1" "$2" 1
