@@ -324,6 +324,11 @@ class CollectConfig:
     the noise options are then unused. Empty: expert demonstrations."""
     beta: float = 0.0
     """With ``policy``: probability of executing the expert's action at a step (beta-DAgger; 0: pure on-policy)."""
+    adapt: bool = False
+    """With ``policy``: the policy adapts while it collects, as ``t3vf-rl eval --methods t3vf`` does (per-env
+    slots, the delayed pairs, the gate and the updates, with the checkpoint's test-time settings, which
+    ``t3vf-rl set-ttt`` writes), so the states after an update are the adapted policy's (ours; the default
+    rolls the unadapted policy)."""
 
     def validate(self) -> CollectConfig:
         """Check every value (no torch needed: task and dimension names are checked by the command)."""
@@ -345,6 +350,9 @@ class CollectConfig:
         elif self.beta > 0:
             raise ConfigError(f"--beta: got {self.beta} without --policy; beta mixes the expert into a "
                               "policy's rollouts: give --policy <checkpoint>, or leave --beta at 0")
+        if self.adapt and not self.policy:
+            raise ConfigError("--adapt: given without --policy; only a checkpoint's own rollouts can adapt: "
+                              "give --policy <checkpoint>, or leave --adapt out")
         if not self.dimensions:
             raise ConfigError("--dimensions: needs at least one dimension name, or 'all'")
         if self.pool == "none" and self.dimensions not in (["all"], "all"):

@@ -33,7 +33,7 @@ from torchrl.envs import Compose, EnvBase, SerialEnv, TransformedEnv
 
 from t3vf_rl.modules.contract import VFBackbone
 
-__all__ = ["evaluate_episodes", "evaluate_clean", "summarize", "level_slice", "policy_envs"]
+__all__ = ["evaluate_episodes", "evaluate_clean", "summarize", "level_slice", "policy_envs", "tabletop_envs"]
 
 logger = logging.getLogger(__name__)
 
@@ -162,16 +162,23 @@ def policy_envs(per_env: Sequence[Sequence[Any]], *, image_size: int, max_instru
         torch.Size([1, 64])
         >>> env.close()
     """
-    from t3vf_rl.envs import TabletopEnv
     from t3vf_rl.modules.tokenizer import ByteTokenizer
     from t3vf_rl.transforms import AdaptationSlot, TokenizeInstruction
 
     n = len(per_env)
     return TransformedEnv(
-        SerialEnv(n, [partial(TabletopEnv, image_size=image_size, pool=pool, episodes=per_env[e]) for e in range(n)]),
+        tabletop_envs(per_env, image_size=image_size, pool=pool),
         Compose(TokenizeInstruction(n, tokenizer=ByteTokenizer(max_instruction_length)),
                 AdaptationSlot(n, shared=True)),
     )
+
+
+def tabletop_envs(per_env: Sequence[Sequence[Any]], *, image_size: int, pool: str = "eval") -> SerialEnv:
+    """A ``SerialEnv`` of tabletop envs, env ``e`` running the specs ``per_env[e]`` (no transforms)."""
+    from t3vf_rl.envs import TabletopEnv
+
+    return SerialEnv(len(per_env), [partial(TabletopEnv, image_size=image_size, pool=pool, episodes=per_env[e])
+                                    for e in range(len(per_env))])
 
 
 def evaluate_clean(

@@ -27,9 +27,11 @@ they are where the labels matter most.
 key, written for every env at once each step; only envs that finish an episode
 are visited in Python (to cut their episode out).
 
-Departures: the policy is rolled without test-time training (q unadapted), so
-the later states are those of the unadapted policy, not of the partly adapted
-one T3VF runs at test time (iterate: collect with the new checkpoint, retrain).
+Departures: by default the policy is rolled without test-time training (q
+unadapted), so the later states are those of the unadapted policy, not of the
+partly adapted one T3VF runs at test time. ``--adapt`` (ours,
+:mod:`t3vf_rl.train.adapting`) rolls it adapting, with the checkpoint's
+test-time settings, as ``t3vf-rl eval --methods t3vf`` does.
 
 Examples:
     >>> import sys; sys.path.insert(0, "tests")
@@ -128,7 +130,7 @@ def record_episodes(
     horizon: int,
     fields: Mapping[str, Any] | None = None,
     max_steps: int = 1_000_000,
-    on_step: Callable[[], None] | None = None,
+    on_step: Callable[[TensorDictBase], None] | None = None,
 ) -> Iterator[tuple[tuple[int, int, str], TensorDict]]:
     """Step ``env`` until sub-env ``i`` has finished ``num_episodes[i]`` episodes; yield each as it ends.
 
@@ -145,7 +147,9 @@ def record_episodes(
         fields: ``{stored name: key of the policy's output}`` recorded per action row
             (default ``{"action": "action"}``); ``"action"`` must be among them (the label).
         max_steps: safety bound on batched steps.
-        on_step: called once per batched step.
+        on_step: called once per batched step with the stepped tensordict (its ``"next"`` holds the
+            step's outputs), before the episodes that step ended are yielded (e.g.
+            :class:`~t3vf_rl.train.adapting.AdaptingStep`).
 
     Yields:
         ``((env_index, episode_index_in_env, instruction), episode)``: ``episode`` a TensorDict
@@ -183,7 +187,7 @@ def record_episodes(
             buf[name][rows, t] = ft.get(key).reshape(n, *buf[name].shape[2:]).to(buf[name].dtype)
         td, root = env.step_and_maybe_reset(td)
         if on_step is not None:
-            on_step()
+            on_step(td)
         nxt = _flat(td.get("next"), n)
         done = nxt["done"].reshape(n)
         success = nxt.get(K.SUCCESS_KEY, torch.zeros(n, 1, dtype=torch.bool)).reshape(n)
@@ -259,15 +263,23 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
         split_over_envs,
         write_dataset,
     )
-    from t3vf_rl.train.evaluate import policy_envs
+    from t3vf_rl.train.evaluate import policy_envs, tabletop_envs
     from t3vf_rl.ttt.recipe import make_policy
 
     torch.set_num_threads(1)
     model = _load_policy(cfg)
     specs = episode_specs(cfg)
     per_env = split_over_envs(specs, cfg.num_envs, cfg.episodes_per_task)
-    env = policy_envs(per_env, image_size=cfg.image_size, pool="train",
-                      max_instruction_length=int(getattr(model.config, "max_instruction_length", 64)))
+    adapting, ttt_settings = None, None
+    if getattr(cfg, "adapt", False):  # the loop of `eval --methods t3vf` (train.adapting)
+        from t3vf_rl.train.adapting import adapting_rollout
+
+        env, adapting, ttt_settings = adapting_rollout(
+            model, tabletop_envs(per_env, image_size=cfg.image_size, pool="train"), cfg.policy,
+            image_size=cfg.image_size)
+    else:
+        env = policy_envs(per_env, image_size=cfg.image_size, pool="train",
+                          max_instruction_length=int(getattr(model.config, "max_instruction_length", 64)))
     policy = DAggerPolicy(env, make_policy(model), beta=cfg.beta, seed=cfg.seed)
     fields = {"action": EXPERT_ACTION_KEY, "executed_action": K.ACTION_KEY,
               "expert_executed": EXPERT_EXECUTED_KEY}
@@ -278,7 +290,7 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
 
     def episodes() -> Iterator[tuple[Any, str, TensorDict]]:
         for (e, k, text), ep in record_episodes(env, policy, [len(p) for p in per_env], horizon=horizon,
-                                                fields=fields):
+                                                fields=fields, on_step=adapting):
             spec = per_env[e][k]
             ok = bool(ep["success"].any())
             stats["success"] += ok
@@ -286,10 +298,15 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
             bar.update(1)
             bar.set_postfix(success=f"{stats['success'] / stats['episodes']:.2f}")
             executed = ep["expert_executed"][ep["has_action"]]
-            yield episode_info(spec, {"pool": spec.pool or "train", "onpolicy": True,
-                                      "expert_fraction": round(float(executed.float().mean()), 4)}), text, ep
+            extra = {"pool": spec.pool or "train", "onpolicy": True,
+                     "expert_fraction": round(float(executed.float().mean()), 4)}
+            if adapting is not None:
+                extra["ttt_updates"] = int(adapting.finished_updates[e])
+            yield episode_info(spec, extra), text, ep
 
     config = {**_jsonable(cfg), "kind": "onpolicy", "policy_dir": source}
+    if ttt_settings is not None:
+        config["ttt_settings"] = ttt_settings
     capacity = sum(TASKS[s.task].horizon + 1 for s in specs)
     try:
         with set_interaction_type(InteractionType.RANDOM), torch.no_grad():
