@@ -1,6 +1,7 @@
 """Paired outcome flips of adapted runs against a base run, per dimension and level group.
 
     python benchmarks/paired_flips.py BASE_RUN RUN [RUN ...] [--thresholds 0.06 0.063] [--familiarity 0.95]
+                                      [--base-method t3vf]
 
 ``BASE_RUN`` is a run directory (or its ``episodes.jsonl``) holding the ``base``
 method's episodes; each ``RUN`` is compared method by method on the episodes it
@@ -23,6 +24,11 @@ the same way on a run made without it: the first frame of each episode is render
 known) and scored against the tabletop suite's clean reference frames; an episode
 above the threshold would have taken no update, so its flip is dropped. Both
 replays may be given together (an episode counts only if it passes both).
+
+``--base-method M`` compares against ``BASE_RUN``'s episodes of method ``M`` instead of ``base``
+(each ``RUN``'s own ``base`` episodes are then left out): e.g. a three-update T3VF run against the
+one-update T3VF run of the same model, which measures what the later updates did
+(``docs/adaptation.md`` section 14).
 """
 
 from __future__ import annotations
@@ -90,10 +96,12 @@ def familiarity_thresholds(quantiles: Sequence[float], image_size: int = 64) -> 
 
 def table(base_records: Sequence[dict], runs: Sequence[tuple[str, Sequence[dict]]], pool: Sequence[str],
           thresholds: Sequence[float | None] = (None,),
-          familiarity: Sequence[tuple[float | None, frozenset[str]]] = ((None, frozenset()),)) -> list[str]:
+          familiarity: Sequence[tuple[float | None, frozenset[str]]] = ((None, frozenset()),),
+          base_method: str = "base") -> list[str]:
     """The report's lines, one per (run, method, threshold, familiarity quantile, level group);
-    ``familiarity`` pairs a quantile with the keys of the episodes it finds unfamiliar."""
-    base = {r["key"]: r for r in base_records if r["method"] == "base"}
+    ``familiarity`` pairs a quantile with the keys of the episodes it finds unfamiliar; ``base_method``
+    is the method of ``base_records`` compared against."""
+    base = {r["key"]: r for r in base_records if r["method"] == base_method}
     lines = []
     for name, records in runs:
         for method in sorted({r["method"] for r in records} - {"base"}):
@@ -130,6 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="replay --min-loss X on a --max-updates 1 run without it")
     p.add_argument("--familiarity", nargs="*", type=float, default=[],
                    help="replay --familiarity Q on a run without it (renders the episodes' first frames)")
+    p.add_argument("--base-method", default="base",
+                   help="the method of BASE_RUN to compare against (default: base)")
     args = p.parse_args(argv)
     thresholds = args.thresholds or [None]
     if any(t < 0 for t in args.thresholds):
@@ -144,7 +154,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             scores.update(familiarity_scores(r, (x["key"] for x in records if x["key"] not in scores)))
         cut = familiarity_thresholds(args.familiarity)
         familiarity = [(q, frozenset(k for k, s in scores.items() if s > cut[q])) for q in args.familiarity]
-    for line in table(load(args.base), runs, args.pool, thresholds, familiarity):
+    base = load(args.base)
+    if not any(r["method"] == args.base_method for r in base):
+        p.error(f"--base-method: got {args.base_method!r}, but {args.base} holds no episode of that method "
+                f"(it has {sorted({r['method'] for r in base})})")
+    for line in table(base, runs, args.pool, thresholds, familiarity, args.base_method):
         print(line)
     return 0
 

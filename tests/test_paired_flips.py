@@ -61,3 +61,20 @@ def test_familiarity_replay_drops_the_flips_of_unfamiliar_episodes(tmp_path, cap
     with pytest.raises(SystemExit) as exit_:
         pf.main([str(runs["vis"]), str(runs["vis"]), "--familiarity", "1.5"])
     assert exit_.value.code == 2 and "--familiarity: got [1.5]" in capsys.readouterr().err
+
+
+def test_base_method_compares_against_another_adapted_run(tmp_path, capsys):
+    """``--base-method t3vf``: a three-update run against the one-update run of the same model."""
+    one = [_rec("base", "latency", 4, 0, False), _rec("t3vf", "latency", 4, 0, True, 0.1, 1),
+           _rec("t3vf", "latency", 4, 1, True, 0.1, 1), _rec("t3vf", "rotation", 3, 0, False, 0.1, 1)]
+    three = [_rec("base", "latency", 4, 0, False), _rec("t3vf", "latency", 4, 0, False, 0.1, 3),
+             _rec("t3vf", "latency", 4, 1, True, 0.1, 3), _rec("t3vf", "rotation", 3, 0, True, 0.1, 2)]
+    for name, rows in (("one", one), ("three", three)):
+        (tmp_path / f"{name}.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    assert pf.main([str(tmp_path / "one.jsonl"), str(tmp_path / "three.jsonl"), "--base-method", "t3vf"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 3  # one line per level group: t3vf only
+    assert out[0].endswith("pooled +1/-1 (p=1)") and " base " not in out[0], out  # the run's base is left out
+    with pytest.raises(SystemExit) as exit_:
+        pf.main([str(tmp_path / "one.jsonl"), str(tmp_path / "three.jsonl"), "--base-method", "ttt"])
+    assert exit_.value.code == 2 and "--base-method: got 'ttt'" in capsys.readouterr().err
