@@ -5,10 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../../.."
 t=.venv/bin/t3vf-rl
 P=runs/r7/collector9
-if [ ! -f $P/config.json ]; then
-  mkdir -p runs/r7 && cp -r runs/r6/run9/model $P
-  $t set-ttt $P --gate-mode history --max-updates 3 --max-drift 0.45 --min-loss 0.0602 --familiarity 0.95
-fi
+bash docs/results/round7/collector.sh runs/r6/run9/model $P 0.0602
 D="--policy $P --beta 0.2 --pool train --episodes-per-task 128 --seed 4000 --clean-fraction 0.1 \
   --dimensions gain gain gain rotation rotation latency latency bias camera robot language light background noise layout --no-progress"
 start=$(date +%s)

@@ -1,14 +1,11 @@
 #!/usr/bin/env bash
-# round 8 (PROTOCOL.md's 16:27 addendum): run12 collects adapting, run14 = run12's command from run12 on it,
+# round 8 (PROTOCOL.md's 16:21 addendum): run12 collects adapting, run14 = run12's command from run12 on it,
 # then validation with three updates and with one (round 6's val.sh); run from anywhere in the clone
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 t=.venv/bin/t3vf-rl
 P=runs/r8/collector12
-if [ ! -f $P/config.json ]; then
-  mkdir -p runs/r8 && cp -r runs/r7/run12/model $P
-  $t set-ttt $P --gate-mode history --max-updates 3 --max-drift 0.45 --min-loss 0.0636 --familiarity 0.95
-fi
+bash docs/results/round7/collector.sh runs/r7/run12/model $P 0.0636
 [ -f runs/r8/adapted/meta.json ] || $t collect --policy $P --adapt --beta 0.2 --pool train --episodes-per-task 128 \
   --seed 5000 --clean-fraction 0.1 --dimensions gain gain gain rotation rotation latency latency bias camera robot \
   language light background noise layout --output runs/r8/adapted --no-progress
