@@ -102,7 +102,7 @@ def env_backend_of(config: Any, suite: Suite) -> str:
     return "batched" if offers and not config.env_processes else "serial"
 
 
-def _familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_size: int):
+def familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_size: int):
     """``--familiarity Q``: the first-frame test calibrated on the suite's clean frames (``None`` when unset)."""
     if config.familiarity is None:
         return None
@@ -266,7 +266,7 @@ class MethodRun:
         self._base_env = base_env  # closed by __init__ if the rest of the build fails
         if method.adapt:  # e.g. a prefix group needs the raw inputs in each stored pair
             self.backbone.prepare_group(config.group)
-        familiarity = _familiarity_gate(suite, config, n, image_size) if method.adapt else None
+        familiarity = familiarity_gate(suite, config, n, image_size) if method.adapt else None
         self.env = make_t3vf_env(base_env, self.backbone, num_envs=n, gap=config.gap, gate=method.gate,
                                  familiarity=familiarity)
         self.env.append_transform(StepCounter())  # the per-episode step t of the noise key

@@ -8,9 +8,9 @@ different mistakes, with less mismatch left to read (``docs/adaptation.md`` sect
 
 * the env carries the T3VF transforms (:func:`~t3vf_rl.ttt.recipe.make_t3vf_env`: one adaptation slot
   per env, the gate, the delayed pairing, the familiarity test when the checkpoint sets one);
-* after every batched step :class:`AdaptingStep` adds the step's valid pairs to a
-  :class:`~t3vf_rl.ttt.trainer.TTTTrainer`, updates every ready slot and resets the slots whose
-  episode ended (as :func:`~t3vf_rl.ttt.loop.run_ttt` does, in the same order);
+* after every batched step :class:`AdaptingStep` runs :func:`~t3vf_rl.ttt.loop.ttt_step`, the step of
+  :func:`~t3vf_rl.ttt.loop.run_ttt`: the step's valid pairs into a :class:`~t3vf_rl.ttt.trainer.TTTTrainer`,
+  an update of every ready slot, the reset policy for the slots whose episode ended;
 * the test-time settings are the checkpoint's ``ttt`` metadata (the rule it was trained for and the
   schedule ``t3vf-rl set-ttt`` wrote), else the paper's (:func:`~t3vf_rl.eval.ttt_settings.resolve_ttt_settings`).
 
@@ -24,55 +24,43 @@ Examples:
     >>> from t3vf_rl.ttt.config import TTTConfig
     >>> from t3vf_rl.ttt.trainer import TTTTrainer
     >>> step = AdaptingStep(TTTTrainer(TinyBackbone(num_slots=2), TTTConfig(batch_size=2)), num_envs=2)
-    >>> step.episode_updates.tolist()
-    [0, 0]
+    >>> step.finished  # env -> the record of its last finished episode
+    {}
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
-
-from t3vf_rl import keys as K
 
 __all__ = ["AdaptingStep", "adapting_rollout"]
 
 
 class AdaptingStep:
-    """Called with each stepped tensordict: observe its pairs, update the ready slots, reset finished episodes.
+    """Called with each stepped tensordict: :func:`~t3vf_rl.ttt.loop.ttt_step` (pairs, updates, resets).
 
     Args:
         trainer: the :class:`~t3vf_rl.ttt.trainer.TTTTrainer` of the collecting policy (one slot per env).
         num_envs: N.
 
-    ``episode_updates[i]`` counts the updates of env ``i``'s running episode; when an episode ends,
-    ``finished_updates[i]`` holds its count (read it before env ``i``'s next episode ends).
+    ``finished[i]`` is the :class:`~t3vf_rl.ttt.loop.EpisodeRecord` of env ``i``'s last finished
+    episode (its updates, accept rate, ...); read it before env ``i``'s next episode ends.
     """
 
     def __init__(self, trainer: Any, num_envs: int):
+        from t3vf_rl.ttt.loop import EpisodeTracker
+
         self.trainer = trainer
-        self.num_envs = int(num_envs)
-        self.episode_updates = torch.zeros(self.num_envs, dtype=torch.long)
-        self.finished_updates = torch.zeros(self.num_envs, dtype=torch.long)
+        self.tracker = EpisodeTracker(int(num_envs))
+        self.finished: dict[int, Any] = {}
 
     def __call__(self, stepped: TensorDictBase) -> None:
-        n = self.num_envs
-        nxt = stepped.get("next")
-        pairs = nxt.get(K.PAIR_KEY, None)
-        if pairs is not None:
-            self.trainer.observe(pairs)
-        result = self.trainer.update()
-        slots = stepped.get(K.SLOT_KEY).reshape(n)
-        if result.slots.numel():
-            self.episode_updates += torch.isin(slots, result.slots).long()
-        done = nxt.get("done").reshape(n)
-        if bool(done.any()):
-            self.trainer.end_episodes(slots[done])
-            self.finished_updates[done] = self.episode_updates[done]
-            self.episode_updates[done] = 0
+        from t3vf_rl.ttt.loop import ttt_step
+
+        for record in ttt_step(self.trainer, stepped, self.tracker):
+            self.finished[record.env] = record
 
 
 def adapting_rollout(model: Any, base_env: EnvBase, checkpoint: str, *, image_size: int,
@@ -82,24 +70,18 @@ def adapting_rollout(model: Any, base_env: EnvBase, checkpoint: str, *, image_si
     ``model`` is the loaded ``checkpoint``; its slots become one per env of ``base_env``.
     """
     from t3vf_rl.eval.config import EvalConfig
+    from t3vf_rl.eval.method_run import familiarity_gate, method_for
     from t3vf_rl.eval.oracle import ttt_config_of
+    from t3vf_rl.eval.suites.tabletop import TabletopSuite
     from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
-    from t3vf_rl.ttt.config import GateConfig
     from t3vf_rl.ttt.recipe import make_t3vf_env
     from t3vf_rl.ttt.trainer import TTTTrainer
 
     config = EvalConfig(checkpoint=checkpoint)
-    table = resolve_ttt_settings(config)
+    table = resolve_ttt_settings(config)  # the checkpoint's test-time settings, else the paper's
+    gate = method_for("t3vf", config).gate
     n = max(1, base_env.batch_size.numel())
-    familiarity = None
-    if config.familiarity is not None:
-        from t3vf_rl.eval.suites.tabletop import TabletopSuite
-        from t3vf_rl.transforms import FamiliarityGate
-
-        reference, calibration = TabletopSuite().familiarity_frames(image_size=image_size)
-        familiarity = FamiliarityGate.calibrate(n, reference, calibration, quantile=config.familiarity)
-    gate = GateConfig(mode=config.gate_mode, window=config.window, rho=config.rho, warmup=config.warmup)
     env = make_t3vf_env(base_env, model, num_envs=n, gap=config.gap, gate=gate, group=config.group,
-                        familiarity=familiarity)
+                        familiarity=familiarity_gate(TabletopSuite(), config, n, image_size))
     trainer = TTTTrainer(model, ttt_config_of(config))
     return env, AdaptingStep(trainer, n), table

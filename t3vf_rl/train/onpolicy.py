@@ -301,7 +301,7 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
             extra = {"pool": spec.pool or "train", "onpolicy": True,
                      "expert_fraction": round(float(executed.float().mean()), 4)}
             if adapting is not None:
-                extra["ttt_updates"] = int(adapting.finished_updates[e])
+                extra["ttt_updates"] = adapting.finished[e].updates
             yield episode_info(spec, extra), text, ep
 
     config = {**_jsonable(cfg), "kind": "onpolicy", "policy_dir": source}

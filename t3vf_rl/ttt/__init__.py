@@ -12,7 +12,7 @@ _EXPORTS = {
     "TTTConfig": "config", "GateConfig": "config", "OPTIMIZERS": "config", "RESET_POLICIES": "config",
     "SlotQueryOptimizer": "query_optimizer",
     "TTTTrainer": "trainer", "UpdateResult": "trainer",
-    "EpisodeRecord": "loop", "EpisodeTracker": "loop", "run_ttt": "loop",
+    "EpisodeRecord": "loop", "EpisodeTracker": "loop", "run_ttt": "loop", "ttt_step": "loop",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -13,7 +13,7 @@ from tensordict.utils import NestedKey
 from t3vf_rl import keys as K
 from t3vf_rl.ttt.trainer import TTTTrainer
 
-__all__ = ["EpisodeRecord", "EpisodeTracker", "run_ttt"]
+__all__ = ["EpisodeRecord", "EpisodeTracker", "run_ttt", "ttt_step"]
 
 
 @dataclass
@@ -160,6 +160,38 @@ def _live(pairs: TensorDictBase, step: TensorDictBase, num_envs: int,
     return valid.reshape(num_envs) & live
 
 
+def ttt_step(
+    trainer: TTTTrainer | None,
+    step: TensorDictBase,
+    tracker: EpisodeTracker,
+    *,
+    pair_key: NestedKey = ("next",) + tuple(K.PAIR_KEY),
+    slot_key: NestedKey = K.SLOT_KEY,
+    idle_key: NestedKey | None = None,
+) -> list[EpisodeRecord]:
+    """One step ``[N]`` of every env (the step's ``"next"`` included): Algorithm 1's work after it.
+
+    Count the step, add its valid pairs to the trainer's buffer, update every slot holding >= B pairs,
+    apply the reset policy to the slots whose episode ended at this step; returns those episodes'
+    records. ``trainer=None`` only counts. Shared by :func:`run_ttt` (a collector's batches) and
+    :class:`~t3vf_rl.train.adapting.AdaptingStep` (rollouts that adapt while they are recorded);
+    ``idle_key`` as in :func:`run_ttt`.
+    """
+    n = tracker.num_envs
+    done = tracker.record_step(step)
+    if trainer is not None:
+        pairs = step.get(pair_key, None)
+        if pairs is not None:
+            trainer.observe(pairs, _live(pairs, step, n, idle_key))
+        result = trainer.update()
+        env_slots = step.get(slot_key).reshape(n)
+        tracker.record_update(env_slots, result.slots, result.losses, result.seconds)
+        tracker.record_skipped(env_slots, result.skipped)
+        if done.any():
+            trainer.end_episodes(env_slots[done])
+    return tracker.finish(step, done)
+
+
 def run_ttt(
     collector,
     trainer: TTTTrainer | None,
@@ -206,19 +238,8 @@ def run_ttt(
             batch = batch.unsqueeze(-1)  # a single step per env: [N] -> [N, 1]
         batch = batch.reshape(num_envs, -1)
         for t in range(batch.shape[1]):  # loop over time, never over envs
-            step = batch[:, t]
-            done = tracker.record_step(step)
-            if trainer is not None:
-                pairs = step.get(pair_key, None)
-                if pairs is not None:
-                    trainer.observe(pairs, _live(pairs, step, num_envs, idle_key))
-                result = trainer.update()
-                env_slots = step.get(slot_key).reshape(num_envs)
-                tracker.record_update(env_slots, result.slots, result.losses, result.seconds)
-                tracker.record_skipped(env_slots, result.skipped)
-                if done.any():
-                    trainer.end_episodes(env_slots[done])
-            for record in tracker.finish(step, done):
+            for record in ttt_step(trainer, batch[:, t], tracker, pair_key=pair_key, slot_key=slot_key,
+                                   idle_key=idle_key):
                 yield record
                 finished += 1
                 if max_episodes is not None and finished >= max_episodes:

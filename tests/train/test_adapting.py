@@ -35,7 +35,7 @@ class _FakeTrainer:
     def update(self):
         slots = torch.tensor(self.updates.pop(0), dtype=torch.long)
         self.calls.append(("update", slots.tolist()))
-        return UpdateResult(slots=slots)
+        return UpdateResult(slots=slots, losses=torch.full((slots.numel(),), 0.1))
 
     def end_episodes(self, slots):
         self.calls.append(("end", slots.tolist()))
@@ -43,21 +43,20 @@ class _FakeTrainer:
 
 def _stepped(done: list[bool], slots: list[int]) -> TensorDict:
     n = len(done)
-    nxt = TensorDict({"done": torch.tensor(done).reshape(n, 1), K.PAIR_KEY: TensorDict({"valid": torch.ones(n, 1)},
-                                                                                         batch_size=[n])},
-                     batch_size=[n])
+    pairs = TensorDict({"valid": torch.ones(n, dtype=torch.bool)}, batch_size=[n])
+    nxt = TensorDict({"done": torch.tensor(done).reshape(n, 1), K.PAIR_KEY: pairs}, batch_size=[n])
     return TensorDict({"next": nxt, K.SLOT_KEY: torch.tensor(slots)}, batch_size=[n])
 
 
-def test_adapting_step_counts_updates_per_episode_and_resets_finished_slots():
+def test_adapting_step_runs_the_ttt_step_and_keeps_each_finished_episode():
     trainer = _FakeTrainer([[1], [0, 1], []])
     step = AdaptingStep(trainer, num_envs=2)
     step(_stepped([False, False], [0, 1]))
     step(_stepped([False, True], [0, 1]))  # env 1 ends after its second update
     assert trainer.calls == [("observe", 2), ("update", [1]), ("observe", 2), ("update", [0, 1]), ("end", [1])]
-    assert step.finished_updates.tolist() == [0, 2] and step.episode_updates.tolist() == [1, 0]
+    assert list(step.finished) == [1] and step.finished[1].updates == 2 and step.finished[1].steps == 2
     step(_stepped([True, False], [0, 1]))
-    assert step.finished_updates.tolist() == [1, 2] and step.episode_updates.tolist() == [0, 0]
+    assert step.finished[0].updates == 1 and step.finished[0].steps == 3 and step.finished[1].updates == 2
 
 
 @pytest.fixture(scope="module")
