@@ -68,6 +68,19 @@ def adapting_rollout(model: Any, base_env: EnvBase, checkpoint: str, *, image_si
     """The T3VF env over ``base_env``, its :class:`AdaptingStep` and the test-time settings table used.
 
     ``model`` is the loaded ``checkpoint``; its slots become one per env of ``base_env``.
+
+    Examples:
+        >>> import tempfile
+        >>> from t3vf_rl.envs import EpisodeSpec
+        >>> from t3vf_rl.modules import ReferenceVF, ReferenceVFConfig
+        >>> from t3vf_rl.modules.checkpoint import load_checkpoint, save_checkpoint
+        >>> from t3vf_rl.train.evaluate import tabletop_envs
+        >>> path = save_checkpoint(ReferenceVF(ReferenceVFConfig.tiny(image_size=32)), tempfile.mkdtemp() + "/c")
+        >>> base = tabletop_envs([[EpisodeSpec("lift_red", "clean", 0, 7)]] * 2, image_size=32)
+        >>> env, step, table = adapting_rollout(load_checkpoint(path), base, str(path), image_size=32)
+        >>> table["optimizer"], env.reset()["t3vf", "slot"].tolist()  # no ttt metadata: the paper's rule
+        ({'value': 'adam', 'source': 'default'}, [0, 1])
+        >>> env.close()
     """
     from t3vf_rl.eval.config import EvalConfig
     from t3vf_rl.eval.method_run import familiarity_gate, method_for

@@ -174,7 +174,15 @@ def policy_envs(per_env: Sequence[Sequence[Any]], *, image_size: int, max_instru
 
 
 def tabletop_envs(per_env: Sequence[Sequence[Any]], *, image_size: int, pool: str = "eval") -> SerialEnv:
-    """A ``SerialEnv`` of tabletop envs, env ``e`` running the specs ``per_env[e]`` (no transforms)."""
+    """A ``SerialEnv`` of tabletop envs, env ``e`` running the specs ``per_env[e]`` (no transforms).
+
+    Examples:
+        >>> from t3vf_rl.envs import EpisodeSpec
+        >>> env = tabletop_envs([[EpisodeSpec("lift_red", "clean", 0, 7)]] * 2, image_size=32)
+        >>> env.batch_size, env.reset()["done"].shape
+        (torch.Size([2]), torch.Size([2, 1]))
+        >>> env.close()
+    """
     from t3vf_rl.envs import TabletopEnv
 
     return SerialEnv(len(per_env), [partial(TabletopEnv, image_size=image_size, pool=pool, episodes=per_env[e])

@@ -176,6 +176,12 @@ def ttt_step(
     records. ``trainer=None`` only counts. Shared by :func:`run_ttt` (a collector's batches) and
     :class:`~t3vf_rl.train.adapting.AdaptingStep` (rollouts that adapt while they are recorded);
     ``idle_key`` as in :func:`run_ttt`.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> step = TensorDict({"next": TensorDict({"done": torch.tensor([[False], [True]])}, [2])}, [2])
+        >>> [(r.env, r.steps) for r in ttt_step(None, step, EpisodeTracker(2))]  # env 1's episode ended
+        [(1, 1)]
     """
     n = tracker.num_envs
     done = tracker.record_step(step)
