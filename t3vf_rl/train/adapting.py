@@ -35,6 +35,9 @@ from typing import Any
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
+from t3vf_rl.ttt.loop import EpisodeRecord, EpisodeTracker, ttt_step
+from t3vf_rl.ttt.trainer import TTTTrainer
+
 __all__ = ["AdaptingStep", "adapting_rollout"]
 
 
@@ -49,16 +52,12 @@ class AdaptingStep:
     episode (its updates, accept rate, ...); read it before env ``i``'s next episode ends.
     """
 
-    def __init__(self, trainer: Any, num_envs: int):
-        from t3vf_rl.ttt.loop import EpisodeTracker
-
+    def __init__(self, trainer: TTTTrainer, num_envs: int):
         self.trainer = trainer
         self.tracker = EpisodeTracker(int(num_envs))
-        self.finished: dict[int, Any] = {}
+        self.finished: dict[int, EpisodeRecord] = {}
 
     def __call__(self, stepped: TensorDictBase) -> None:
-        from t3vf_rl.ttt.loop import ttt_step
-
         for record in ttt_step(self.trainer, stepped, self.tracker):
             self.finished[record.env] = record
 
@@ -88,7 +87,6 @@ def adapting_rollout(model: Any, base_env: EnvBase, checkpoint: str, *, image_si
     from t3vf_rl.eval.suites.tabletop import TabletopSuite
     from t3vf_rl.eval.ttt_settings import resolve_ttt_settings
     from t3vf_rl.ttt.recipe import make_t3vf_env
-    from t3vf_rl.ttt.trainer import TTTTrainer
 
     config = EvalConfig(checkpoint=checkpoint)
     table = resolve_ttt_settings(config)  # the checkpoint's test-time settings, else the paper's

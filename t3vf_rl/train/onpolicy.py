@@ -271,7 +271,7 @@ def collect_onpolicy(cfg: Any) -> dict[str, Any]:
     specs = episode_specs(cfg)
     per_env = split_over_envs(specs, cfg.num_envs, cfg.episodes_per_task)
     adapting, ttt_settings = None, None
-    if getattr(cfg, "adapt", False):  # the loop of `eval --methods t3vf` (train.adapting)
+    if cfg.adapt:  # the loop of `eval --methods t3vf` (train.adapting)
         from t3vf_rl.train.adapting import adapting_rollout
 
         env, adapting, ttt_settings = adapting_rollout(
