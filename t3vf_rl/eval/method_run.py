@@ -103,7 +103,13 @@ def env_backend_of(config: Any, suite: Suite) -> str:
 
 
 def familiarity_gate(suite: Suite, config: EvalConfig, num_envs: int, image_size: int):
-    """``--familiarity Q``: the first-frame test calibrated on the suite's clean frames (``None`` when unset)."""
+    """``--familiarity Q``: the first-frame test calibrated on the suite's clean frames (``None`` when unset).
+
+    Examples:
+        >>> from t3vf_rl.eval.suites.tabletop import TabletopSuite
+        >>> familiarity_gate(TabletopSuite(), EvalConfig(), num_envs=2, image_size=64) is None  # unset
+        True
+    """
     if config.familiarity is None:
         return None
     frames = getattr(suite, "familiarity_frames", None)
